@@ -1,0 +1,1 @@
+"""vfjax: ValueFormer in JAX."""
