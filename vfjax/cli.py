@@ -1,0 +1,132 @@
+"""The `vf` command: one subcommand per step of the job (`vf --help` lists them)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    help="vfjax: ValueFormer, a causal transformer value function for robot rollouts.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+labels_app = typer.Typer(help="The per-frame labels: inspect and plot the label shapes.")
+config_app = typer.Typer(help="The registry of named configurations.")
+annotations_app = typer.Typer(help="Annotation tables beside a dataset: validate them.")
+app.add_typer(labels_app, name="labels", no_args_is_help=True)
+app.add_typer(config_app, name="config", no_args_is_help=True)
+app.add_typer(annotations_app, name="annotations", no_args_is_help=True)
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+# ---------------------------------------------------------------------------------- labels
+
+
+@labels_app.command("show")
+def labels_show(
+    frames: Annotated[int, typer.Option(help="Number of sampled frames N in the episode.")],
+    n_stages: Annotated[int, typer.Option(help="Number of task stages N_s.")],
+    stages_done: Annotated[
+        int | None,
+        typer.Option(help="Stages completed before the failure (s_fail); omit for a success."),
+    ] = None,
+    shape: Annotated[
+        str,
+        typer.Option(
+            help="Failure shape: mc-smooth, outcome-scaled, cliff, c-linear, c-late or flat-zero."
+        ),
+    ] = "mc-smooth",
+    gamma: Annotated[float, typer.Option(help="Horizon discount per sample.")] = 0.99,
+    rho: Annotated[float, typer.Option(help="C-late's late fraction of the window.")] = 0.25,
+) -> None:
+    """Print the per-frame V_mc of one synthetic episode as CSV (header `k,v_mc`)."""
+    import numpy as np
+
+    from vfjax import labels as L
+
+    if frames < 1:
+        _fail(f"--frames must be >= 1, got {frames}")
+    if n_stages < 1:
+        _fail(f"--n-stages must be >= 1, got {n_stages}")
+    if stages_done is not None and not 0 <= stages_done <= n_stages:
+        _fail(f"--stages-done must be in [0, {n_stages}], got {stages_done}")
+    if not 0.0 < gamma < 1.0:
+        _fail(f"--gamma must be in (0, 1), got {gamma}")
+    try:
+        params = L.LabelParams.create(shape=shape, gamma=gamma, rho=rho)
+    except ValueError as e:
+        _fail(str(e))
+    ep = L.synthetic_episode(frames, n_stages, stages_done)
+    v = np.asarray(L.episode_labels(ep, params).v_mc, dtype=np.float64)
+    lines = ["k,v_mc"] + [f"{k},{x:.7g}" for k, x in enumerate(v)]
+    sys.stdout.write("\n".join(lines) + "\n")
+
+
+@labels_app.command("plot")
+def labels_plot(
+    out: Annotated[Path, typer.Option(help="PNG file to write.")],
+    frames: Annotated[
+        int,
+        typer.Option(help="Sampled frames per episode (133 reproduces the paper's figure peaks)."),
+    ] = 133,
+    n_stages: Annotated[int, typer.Option(help="Number of task stages N_s.")] = 6,
+    gamma: Annotated[float, typer.Option(help="Horizon discount per sample.")] = 0.99,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing file.")] = False,
+) -> None:
+    """Draw the paper's label figures: gamma panel, success, the five failure shapes."""
+    from vfjax.plots import plot_label_shapes
+
+    if out.exists() and not force:
+        _fail(f"{out} exists; pass --force to overwrite it")
+    if n_stages < 4 or frames < 2:
+        _fail(
+            "the figure draws failures at stages 1, 2 and 4: needs --n-stages >= 4, --frames >= 2"
+        )
+    plot_label_shapes(out, frames=frames, n_stages=n_stages, gamma=gamma)
+    typer.echo(f"wrote {out}")
+
+
+# ---------------------------------------------------------------------------------- config
+
+
+@config_app.command("list")
+def config_list() -> None:
+    """List the named configurations with a one-line description each."""
+    from vfjax.config import CONFIGS
+
+    for name, cfg in CONFIGS.items():
+        typer.echo(f"{name:22s} {cfg.description}")
+
+
+@config_app.command("show")
+def config_show(
+    name: Annotated[str, typer.Argument(help="A name from `vf config list`.")],
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a field: section.field=value (repeatable)."),
+    ] = None,
+) -> None:
+    """Print a configuration as JSON, after any --set overrides (validated)."""
+    from vfjax.config import get_config, override
+
+    try:
+        cfg = override(get_config(name), set_ or [])
+    except ValueError as e:
+        _fail(str(e))
+    typer.echo(cfg.to_json())
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,276 @@
+"""Frozen, validated configuration and the registry of named configurations.
+
+Static settings (shapes, counts, file layout) live here; values that a sweep varies are copied
+into small pytrees (e.g. `vfjax.labels.LabelParams`) so that changing them never recompiles.
+Each field's comment is its documentation; `vf config show NAME` prints a whole configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from vfjax.labels import SHAPE_NAMES, LabelParams
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """The per-frame targets (paper: stage-aware labels, the sharp target, takeovers)."""
+
+    shape: str = "mc-smooth"  # failure shape of V_mc: one of vfjax.labels.SHAPE_NAMES
+    gamma: float = 0.99  # horizon discount per sample (paper: 0.99 in all experiments)
+    rho: float = 0.25  # C-late: share of the pre-failure window that diverges (paper: 0.25)
+    vbin_route: str = "single-point"  # V_bin from "single-point" t_fail or mistake "intervals"
+    use_takeovers: bool = True  # add intervention-derived segments from the takeover flag
+    lead_s: float = 1.5  # lambda: takeover V_bin target starts this much before the flag
+    ambiguous_s: float = 5.0  # run-up before a takeover left out of the binary loss
+    takeover_weight: float = 0.5  # V_mc regression weight on takeover frames (paper: 0.5)
+    takeover_severity: float = 0.5  # depth of the V_mc dip over a takeover (paper: unstated)
+    dip_ramp_s: float = 1.0  # trapezoid ramp at each end of a dipped interval
+
+    def __post_init__(self):
+        _check(self.shape in SHAPE_NAMES, f"labels.shape {self.shape!r} not in {SHAPE_NAMES}")
+        _check(0.0 < self.gamma < 1.0, f"labels.gamma must be in (0, 1), got {self.gamma}")
+        _check(0.0 < self.rho <= 1.0, f"labels.rho must be in (0, 1], got {self.rho}")
+        _check(
+            self.vbin_route in ("single-point", "intervals"),
+            f"labels.vbin_route must be 'single-point' or 'intervals', got {self.vbin_route!r}",
+        )
+        _check(self.lead_s >= 0.0, f"labels.lead_s must be >= 0, got {self.lead_s}")
+        _check(
+            self.ambiguous_s >= self.lead_s,
+            f"labels.ambiguous_s ({self.ambiguous_s}) must be >= labels.lead_s ({self.lead_s})",
+        )
+        _check(0.0 <= self.takeover_weight, "labels.takeover_weight must be >= 0")
+        _check(0.0 <= self.takeover_severity <= 1.0, "labels.takeover_severity must be in [0, 1]")
+        _check(self.dip_ramp_s >= 0.0, "labels.dip_ramp_s must be >= 0")
+
+    def params(self) -> LabelParams:
+        """The traced form of these settings, for `vfjax.labels.episode_labels`."""
+        return LabelParams.create(
+            shape=self.shape,
+            gamma=self.gamma,
+            rho=self.rho,
+            lead_s=self.lead_s,
+            ambiguous_s=self.ambiguous_s,
+            takeover_weight=self.takeover_weight,
+            takeover_severity=self.takeover_severity,
+            dip_ramp_s=self.dip_ramp_s,
+            use_intervals=self.vbin_route == "intervals",
+            use_takeovers=self.use_takeovers,
+        )
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """ValueFormer's shape (paper: architecture section and Table I)."""
+
+    n_views: int = 6  # views per frame: 3 cameras + 3 gripper ROIs
+    view_dim: int = 1024  # CLS width of the frozen encoder (DINOv3 ViT-L/16: 1024)
+    state_dim: int = 14  # joint state (bimanual, 7 per arm)
+    d_model: int = 256
+    n_layers: int = 2
+    n_heads: int = 4
+    seq_len: int = 16  # causal window in samples (16 x 0.5 s = 8 s)
+    dropout: float = 0.2  # in the transformer body
+    bin_dropout: float = 0.4  # on the path that feeds the V_bin head
+    time_features: str = "paper"  # "paper" (seconds, fraction), "seconds", "horizon"
+    nominal_horizon_s: float = 75.0  # the fraction's denominator for time_features="horizon"
+
+    def __post_init__(self):
+        for name in ("n_views", "view_dim", "state_dim", "d_model", "n_layers", "n_heads"):
+            _check(getattr(self, name) >= 1, f"model.{name} must be >= 1")
+        _check(self.seq_len >= 1, f"model.seq_len must be >= 1, got {self.seq_len}")
+        _check(
+            self.d_model % self.n_heads == 0,
+            f"model.d_model ({self.d_model}) must be divisible by model.n_heads ({self.n_heads})",
+        )
+        _check(0.0 <= self.dropout < 1.0, "model.dropout must be in [0, 1)")
+        _check(0.0 <= self.bin_dropout < 1.0, "model.bin_dropout must be in [0, 1)")
+        _check(
+            self.time_features in ("paper", "seconds", "horizon"),
+            f"model.time_features must be paper, seconds or horizon, got {self.time_features!r}",
+        )
+        _check(self.nominal_horizon_s > 0.0, "model.nominal_horizon_s must be > 0")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The training objective and optimiser (paper: training objective section)."""
+
+    lr: float = 1e-4  # AdamW peak learning rate
+    weight_decay: float = 0.05
+    warmup_epochs: int = 5  # linear warm-up, then cosine to zero
+    batch_size: int = 256
+    max_epochs: int = 100
+    patience: int = 15  # early stopping on validation MSE of V_mc
+    w_fail: float = 1.0  # BCE up-weight of frames whose V_mc target is 0
+    beta: float = 1.0  # weight of the V_bin loss
+    pos_weight_clip: tuple[float, float] = (0.1, 10.0)  # alpha_+ = clip(n_0 / n_1, lo, hi)
+    takeover_share: float = 0.2  # cap on takeover frames' share of the sampler's mass
+    val_fraction: float = 0.15  # share of episodes held out for validation (by episode)
+    seed: int = 0
+
+    def __post_init__(self):
+        _check(self.lr > 0.0, "train.lr must be > 0")
+        _check(self.weight_decay >= 0.0, "train.weight_decay must be >= 0")
+        _check(self.batch_size >= 1, "train.batch_size must be >= 1")
+        _check(self.max_epochs >= 1, "train.max_epochs must be >= 1")
+        _check(0 <= self.warmup_epochs < self.max_epochs, "train.warmup_epochs < max_epochs")
+        _check(self.patience >= 1, "train.patience must be >= 1")
+        _check(self.w_fail >= 0.0 and self.beta >= 0.0, "train.w_fail and beta must be >= 0")
+        lo, hi = self.pos_weight_clip
+        _check(0.0 < lo <= hi, "train.pos_weight_clip must be 0 < lo <= hi")
+        _check(0.0 <= self.takeover_share <= 1.0, "train.takeover_share must be in [0, 1]")
+        _check(0.0 < self.val_fraction < 1.0, "train.val_fraction must be in (0, 1)")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """How samples are drawn from episodes (paper: every 15 frames at 30 fps)."""
+
+    stride_s: float = 0.5  # seconds between samples
+    task: str = "sandwich"  # stage vocabulary for free-text reasons (vfjax.stages.TASKS)
+
+    def __post_init__(self):
+        _check(self.stride_s > 0.0, f"data.stride_s must be > 0, got {self.stride_s}")
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str
+    description: str
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
+def override(cfg: Config, assignments: list[str]) -> Config:
+    """Apply `section.field=value` assignments (values parsed to the field's type)."""
+    for assignment in assignments:
+        key, sep, raw = assignment.partition("=")
+        section, _, name = key.strip().partition(".")
+        _check(
+            bool(sep and name), f"override {assignment!r} is not of the form section.field=value"
+        )
+        _check(
+            section in ("labels", "model", "train", "data"),
+            f"override {assignment!r}: no section {section!r} (labels, model, train, data)",
+        )
+        sub = getattr(cfg, section)
+        fields = {f.name: f for f in dataclasses.fields(sub)}
+        if name not in fields:
+            close = difflib.get_close_matches(name, fields, n=1)
+            hint = f"; did you mean {section}.{close[0]}?" if close else ""
+            raise ValueError(f"override {assignment!r}: {section} has no field {name!r}{hint}")
+        hints = typing.get_type_hints(type(sub))
+        value = _parse(raw.strip(), hints[name], assignment)
+        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(sub, **{name: value})})
+    return cfg
+
+
+def _parse(raw: str, kind: Any, assignment: str) -> Any:
+    try:
+        if kind is bool:
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(raw)
+            return raw.lower() in ("true", "1")
+        if kind is int:
+            return int(raw)
+        if kind is float:
+            value = float(raw)
+            if not math.isfinite(value):
+                raise ValueError(raw)
+            return value
+        if typing.get_origin(kind) is tuple:
+            return tuple(float(x) for x in raw.strip("()").split(","))
+        return raw
+    except ValueError:
+        raise ValueError(f"override {assignment!r}: {raw!r} is not a valid {kind}") from None
+
+
+# ------------------------------------------------------------------------------ the registry
+
+CONFIGS: dict[str, Config] = {}
+
+
+def register(cfg: Config) -> Config:
+    _check(cfg.name not in CONFIGS, f"configuration {cfg.name!r} registered twice")
+    CONFIGS[cfg.name] = cfg
+    return cfg
+
+
+def get_config(name: str) -> Config:
+    if name in CONFIGS:
+        return CONFIGS[name]
+    close = difflib.get_close_matches(name, CONFIGS, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise ValueError(f"unknown configuration {name!r} (known: {', '.join(CONFIGS)}){hint}")
+
+
+register(
+    Config(
+        name="paper-main",
+        description=(
+            "The paper's main dual-head configuration (Table I): six views of DINOv3 ViT-L/16 "
+            "CLS, d_model 256, 2 layers, 4 heads, seq_len 16, MC-smooth labels, single-point V_bin."
+        ),
+    )
+)
+register(
+    Config(
+        name="paper-label-ablation",
+        description=(
+            "The legacy recipe of the labeling-scheme comparison (Table III): four views "
+            "(3 cameras + cam_high ROI), a 32-sample window; sweep labels.shape over the five shapes."
+        ),
+        model=ModelConfig(n_views=4, seq_len=32),
+    )
+)
+register(
+    Config(
+        name="paper-hil",
+        description=(
+            "Manual + intervention supervision (Table IV): V_bin from mistake intervals plus "
+            "takeover segments, takeovers capped at 20 % of the sampler's mass."
+        ),
+        labels=LabelConfig(vbin_route="intervals", use_takeovers=True),
+    )
+)
+register(
+    Config(
+        name="sim-aloha",
+        description=(
+            "The simulated ALOHA benchmark: three cameras + three gripper ROIs of a small "
+            "DINOv3 (384-dim CLS), 4 task stages, V_bin from intervals and takeovers."
+        ),
+        labels=LabelConfig(vbin_route="intervals"),
+        model=ModelConfig(view_dim=384),
+        data=DataConfig(task="transfer-cube"),
+    )
+)
+register(
+    Config(
+        name="tiny",
+        description="A miniature for tests and smoke runs: 2 views of 32 dims, d_model 32, 1 layer.",
+        model=ModelConfig(n_views=2, view_dim=32, d_model=32, n_layers=1, n_heads=2, seq_len=8),
+        train=TrainConfig(batch_size=32, max_epochs=3, warmup_epochs=1, patience=2),
+    )
+)
