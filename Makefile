@@ -1,0 +1,55 @@
+# vfjax: the two commands of the README are `make demo` and `make test`; both set up first.
+SHELL := /bin/bash
+VENV ?= .venv
+BIN := $(VENV)/bin
+UV_VERSION := 0.13.8
+STAMP := $(VENV)/.setup-done
+# Keep every step offline once installed: weights and data come from local paths only.
+export HF_HUB_OFFLINE := 1
+export TRANSFORMERS_OFFLINE := 1
+export HF_DATASETS_OFFLINE := 1
+export WANDB_MODE := disabled
+export MPLBACKEND := Agg
+
+.PHONY: setup setup-jax test test-fast lint format demo bench clean
+
+setup: $(STAMP)
+
+# Everything: the JAX side, the PyTorch side (torch, lerobot, transformers), the simulator, dev
+# tools. System packages (FFmpeg for torchcodec, Mesa/EGL for MuJoCo rendering) via apt as root.
+$(STAMP): pyproject.toml uv.lock
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  need=""; for p in ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6; do dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; done; \
+	  if [ -n "$$need" ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need; fi; \
+	else echo "not root: skipping apt packages (ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6); install them yourself"; fi
+	@uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)" || python3 -m pip install --quiet "uv==$(UV_VERSION)"
+	uv sync --frozen --all-extras
+	@touch $@
+
+# Only the JAX side (train and evaluate on a precomputed feature store; no torch).
+setup-jax:
+	@uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)" || python3 -m pip install --quiet "uv==$(UV_VERSION)"
+	uv sync --frozen
+
+test: setup
+	$(BIN)/pytest -q
+
+test-fast: setup
+	$(BIN)/pytest -q -m "not slow"
+
+lint: setup
+	$(BIN)/ruff check vfjax features experiments tests
+	$(BIN)/ruff format --check vfjax features experiments tests
+
+format: setup
+	$(BIN)/ruff check --fix vfjax features experiments tests
+	$(BIN)/ruff format vfjax features experiments tests
+
+demo: setup
+	@echo "vf demo is not built yet (issue 10: the main job on a fresh machine)."; exit 1
+
+bench: setup
+	$(BIN)/python experiments/bench_labels.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
