@@ -7,10 +7,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from vfjax import labels as L  # noqa: E402
+from vfjax import labels as L
 
 # The paper's label figures draw failures at the patty, cheese and lettuce stages of the
 # six-stage sandwich task (stages done 1, 2 and 4).

@@ -1,0 +1,90 @@
+"""Named configurations: the paper's defaults, validation, overrides."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from vfjax import labels as L
+from vfjax.config import CONFIGS, LabelConfig, ModelConfig, get_config, override
+
+
+def test_paper_main_holds_the_papers_defaults():
+    cfg = get_config("paper-main")
+    m, t, lab, d = cfg.model, cfg.train, cfg.labels, cfg.data
+    assert (m.n_views, m.view_dim, m.state_dim) == (6, 1024, 14)
+    assert (m.d_model, m.n_layers, m.n_heads, m.seq_len) == (256, 2, 4, 16)
+    assert (m.dropout, m.bin_dropout) == (0.2, 0.4)
+    assert (t.lr, t.weight_decay, t.warmup_epochs, t.batch_size) == (1e-4, 0.05, 5, 256)
+    assert (t.max_epochs, t.patience, t.beta, t.pos_weight_clip) == (100, 15, 1.0, (0.1, 10.0))
+    assert t.takeover_share == 0.2
+    assert (lab.shape, lab.gamma, lab.rho, lab.vbin_route) == (
+        "mc-smooth",
+        0.99,
+        0.25,
+        "single-point",
+    )
+    assert (lab.lead_s, lab.ambiguous_s, lab.takeover_weight) == (1.5, 5.0, 0.5)
+    assert d.stride_s == 0.5
+    ablation = get_config("paper-label-ablation").model
+    assert (ablation.n_views, ablation.seq_len) == (4, 32)
+
+
+def test_every_registered_configuration_is_valid_and_serialises():
+    for name, cfg in CONFIGS.items():
+        assert cfg.name == name and cfg.description
+        assert json.loads(cfg.to_json())["name"] == name
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: LabelConfig(gamma=1.0), "gamma must be in"),
+        (lambda: LabelConfig(shape="clif"), "labels.shape"),
+        (lambda: LabelConfig(lead_s=2.0, ambiguous_s=1.0), "ambiguous_s"),
+        (lambda: LabelConfig(vbin_route="both"), "vbin_route"),
+        (lambda: ModelConfig(d_model=250, n_heads=4), "divisible"),
+        (lambda: ModelConfig(time_features="minutes"), "time_features"),
+    ],
+)
+def test_invalid_settings_are_refused_with_the_field_named(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+def test_configurations_are_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        get_config("paper-main").labels.gamma = 0.5
+
+
+def test_unknown_names_get_a_did_you_mean():
+    with pytest.raises(ValueError, match="did you mean 'paper-main'"):
+        get_config("paper-mian")
+    with pytest.raises(ValueError, match=r"did you mean labels\.gamma"):
+        override(get_config("paper-main"), ["labels.gama=0.9"])
+
+
+def test_overrides_parse_to_the_field_type_and_revalidate():
+    cfg = override(
+        get_config("paper-main"),
+        [
+            "labels.gamma=0.95",
+            "model.seq_len=32",
+            "labels.use_takeovers=false",
+            "labels.shape=cliff",
+        ],
+    )
+    assert (cfg.labels.gamma, cfg.model.seq_len, cfg.labels.use_takeovers) == (0.95, 32, False)
+    assert get_config("paper-main").labels.gamma == 0.99  # the registry is untouched
+    with pytest.raises(ValueError, match="not a valid"):
+        override(cfg, ["model.seq_len=long"])
+    with pytest.raises(ValueError, match="gamma must be in"):
+        override(cfg, ["labels.gamma=1.5"])
+
+
+def test_label_config_becomes_traced_parameters():
+    p = LabelConfig(shape="c-late", vbin_route="intervals").params()
+    assert int(p.shape) == L.SHAPE_NAMES.index("c-late")
+    assert bool(p.use_intervals) and bool(p.use_takeovers)
+    np.testing.assert_allclose(float(p.gamma), 0.99)
