@@ -124,6 +124,25 @@ def config_show(
     typer.echo(cfg.to_json())
 
 
+# ------------------------------------------------------------------- the PyTorch-side steps
+# Steps that need torch, lerobot or MuJoCo live in features/. Each such module defines
+# `register(app)`, adding its commands with typer signatures only; torch is imported inside the
+# command when it runs, so `vf --help` and the JAX-side commands work without the torch extra.
+FEATURE_COMMANDS = ("features.extract_cli", "features.sim_cli")
+
+
+def _register_feature_commands() -> None:
+    import importlib
+    import importlib.util
+
+    for name in FEATURE_COMMANDS:
+        if importlib.util.find_spec(name) is not None:
+            importlib.import_module(name).register(app)
+
+
+_register_feature_commands()
+
+
 def main() -> None:
     app()
 
