@@ -1,0 +1,703 @@
+"""The annotation tables: failures.csv, intervals.csv and severity.csv (docs/annotations.md).
+
+Reading and writing share one validator: a table is parsed into rows of text cells, the rows are
+checked against the dataset's episodes and the task's stages, and every problem found in any file is
+collected before one AnnotationError reports them all. The writer builds the rows it would write and
+runs them through the same validator, so what it writes always reads back.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import secrets
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from vfjax.stages import StageMatchError, TaskStages
+
+OUTCOMES = ("success", "failure")
+MAX_INTERVALS = 3
+FAILURES_CSV, INTERVALS_CSV, SEVERITY_CSV = "failures.csv", "intervals.csv", "severity.csv"
+PAIR_COLUMNS = tuple(f"{end}_{j}" for j in range(1, MAX_INTERVALS + 1) for end in ("start", "end"))
+FAILURES_COLUMNS = ("episode", "t_fail", "stages_done", "reason")
+INTERVALS_COLUMNS = ("episode", "outcome", *PAIR_COLUMNS, "stages_done", "reason")
+SEVERITY_COLUMNS = ("episode", "interval", "severity")
+# Columns a file must have; the others may be left out of a hand-written file and read as blank.
+_REQUIRED = {
+    FAILURES_CSV: ("episode",),
+    INTERVALS_CSV: ("episode", "outcome"),
+    SEVERITY_CSV: SEVERITY_COLUMNS,
+}
+_KNOWN = {
+    FAILURES_CSV: FAILURES_COLUMNS,
+    INTERVALS_CSV: INTERVALS_COLUMNS,
+    SEVERITY_CSV: SEVERITY_COLUMNS,
+}
+_PAIR = re.compile(r"(start|end)_([1-9]\d*)")
+DEFAULT_OUTCOME_BY_SOURCE: Mapping[str, str] = MappingProxyType({"expert": "success"})
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """What the dataset or feature store knows about an episode."""
+
+    episode: int
+    duration_s: float  # frames / fps
+    outcome: str | None = None  # "success" | "failure" | None when the dataset records none
+    source: str | None = None  # "expert" | "rollout" | "hil" | None
+
+
+@dataclass(frozen=True)
+class Interval:
+    start_s: float
+    end_s: float  # half-open [start_s, end_s)
+    severity: float = 0.0  # in [0, 1]; 0 = no V_mc dip (an interval without a severity row)
+
+
+@dataclass(frozen=True)
+class EpisodeAnnotation:
+    episode: int
+    outcome: str  # "success" | "failure"
+    # s_fail, the number of completed stages. Set for annotated failures; None for successes and for
+    # failures known only from the dataset's outcome, with no failures.csv or intervals.csv row.
+    stages_done: int | None = None
+    t_fail: float | None = None  # single-point failure time in seconds, if given
+    intervals: tuple[Interval, ...] = ()  # at most three, in time order, not overlapping
+    reason: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "intervals", tuple(self.intervals))
+
+
+@dataclass(frozen=True)
+class Problem:
+    file: str
+    line: int | None  # 1-based line in the CSV; the header is line 1
+    episode: int | None
+    message: str
+
+    def __str__(self):
+        where = self.file if self.line is None else f"{self.file}:{self.line}"
+        episode = "" if self.episode is None else f"episode {self.episode}: "
+        return f"{where}: {episode}{self.message}"
+
+
+class AnnotationError(ValueError):
+    """Every problem found in a set of annotation tables, one per line."""
+
+    def __init__(self, problems: Sequence[Problem]):
+        self.problems = list(problems)
+        super().__init__("\n".join(map(str, self.problems)))
+
+
+@dataclass(frozen=True)
+class AnnotationSet:
+    episodes: dict[int, EpisodeAnnotation]  # every episode whose outcome is known
+    unknown: tuple[int, ...]  # episodes whose outcome is not known: reported and left out
+
+
+def _seconds(x: float) -> str:
+    return repr(round(x, 3))
+
+
+@dataclass
+class _Row:
+    """One CSV row under validation; its parse methods record problems instead of raising."""
+
+    file: str
+    line: int
+    cells: dict[str, str]
+    problems: list[Problem]
+    episode: int | None = None
+    ok: bool = True  # false once a problem is recorded, so later checks do not pile onto it
+
+    def problem(self, message: str) -> None:
+        self.problems.append(Problem(self.file, self.line, self.episode, message))
+        self.ok = False
+
+    def integer(self, column: str, *, required: bool = False) -> int | None:
+        text = self.cells.get(column, "")
+        if not text:
+            if required:
+                self.problem(f"{column} is blank")
+            return None
+        try:
+            return int(text)
+        except ValueError:
+            self.problem(f"{column} {text!r} is not an integer")
+            return None
+
+    def number(self, column: str, *, required: bool = False) -> float | None:
+        text = self.cells.get(column, "")
+        if not text:
+            if required:
+                self.problem(f"{column} is blank")
+            return None
+        try:
+            value = float(text)
+        except ValueError:
+            self.problem(f"{column} {text!r} is not a number")
+            return None
+        if not math.isfinite(value):
+            self.problem(f"{column} {text!r} is not a finite number")
+            return None
+        return value
+
+    def time(self, column: str, duration_s: float) -> float | None:
+        t = self.number(column)
+        if t is not None and not 0.0 <= t <= duration_s:
+            self.problem(
+                f"{column} {_seconds(t)} s is outside the episode (0 to {_seconds(duration_s)} s)"
+            )
+            return None
+        return t
+
+    def stages_done(self, task: TaskStages) -> int | None:
+        count = self.integer("stages_done")
+        if count is not None and not 0 <= count <= task.n_stages:
+            self.problem(
+                f"stages_done {count} is outside 0 to {task.n_stages} "
+                f"(task {task.name!r} has {task.n_stages} stages)"
+            )
+            return None
+        return count
+
+
+@dataclass
+class _Failure:  # a parsed failures.csv row
+    row: _Row
+    t_fail: float | None
+    stages_done: int | None
+    reason: str
+
+
+@dataclass
+class _Outcome:  # a parsed intervals.csv row
+    row: _Row
+    outcome: str | None
+    pairs: list[tuple[float, float]]
+    stages_done: int | None
+    reason: str
+    severity: dict[int, float] = field(default_factory=dict)
+
+
+def _read_csv(path: Path, label: str, problems: list[Problem]) -> list[_Row]:
+    """The rows of one table as stripped text cells; header problems are recorded, not raised."""
+    if not path.exists():
+        return []
+
+    def problem(line: int | None, message: str) -> None:
+        problems.append(Problem(label, line, None, message))
+
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # -sig: spreadsheets often write a BOM
+    except UnicodeDecodeError as e:
+        problem(None, f"is not UTF-8 text ({e.reason} at byte {e.start})")
+        return []
+    known = _KNOWN[path.name]
+    reader = csv.reader(io.StringIO(text, newline=""), skipinitialspace=True)
+    header: list[str] | None = None
+    rows: list[_Row] = []
+    try:
+        for raw in reader:
+            cells = [cell.strip() for cell in raw]
+            line = reader.line_num
+            if not any(cells):
+                continue
+            if header is None:
+                header = [cell.lower() for cell in cells]
+                if not set(header) & set(known):
+                    problem(
+                        line, f"has no header line (it must name the columns: {','.join(known)})"
+                    )
+                    return []
+                before = len(problems)
+                for column in sorted({c for c in header if header.count(c) > 1}):
+                    problem(line, f"column {column!r} appears twice in the header")
+                for column in header:
+                    if column not in known and not (
+                        path.name == INTERVALS_CSV and _PAIR.fullmatch(column)
+                    ):
+                        problem(line, f"unknown column {column!r} (columns: {', '.join(known)})")
+                if missing := [c for c in _REQUIRED[path.name] if c not in header]:
+                    problem(line, f"missing required column(s) {', '.join(missing)} in the header")
+                if len(problems) > before:
+                    return []  # without a sound header no row can be read
+            elif len(cells) > len(header):
+                problem(
+                    line,
+                    f"row has {len(cells)} fields but the header has {len(header)} "
+                    "(put a reason that contains a comma in double quotes)",
+                )
+            else:
+                rows.append(_Row(label, line, dict(zip(header, cells, strict=False)), problems))
+    except csv.Error as e:
+        problem(reader.line_num, f"is not valid CSV: {e}")
+        return []
+    return rows
+
+
+def _not_in_dataset(episodes: Mapping[int, EpisodeInfo]) -> str:
+    span = f", numbered {min(episodes)} to {max(episodes)}" if episodes else ""
+    return f"not in the dataset ({len(episodes)} episodes{span})"
+
+
+def _episode(row: _Row, episodes: Mapping[int, EpisodeInfo], seen: dict[int, int]) -> int | None:
+    """The row's episode, if it is a known one seen for the first time in this file."""
+    episode = row.integer("episode", required=True)
+    if episode is None:
+        return None
+    row.episode = episode
+    if episode not in episodes:
+        row.problem(_not_in_dataset(episodes))
+        return None
+    if episode in seen:
+        row.problem(f"appears twice in the file (first on line {seen[episode]})")
+        return None
+    seen[episode] = row.line
+    return episode
+
+
+def _parse_failures(rows, episodes, task) -> dict[int, _Failure]:
+    out: dict[int, _Failure] = {}
+    seen: dict[int, int] = {}
+    for row in rows:
+        episode = _episode(row, episodes, seen)
+        if episode is None:
+            continue
+        t_fail = row.time("t_fail", episodes[episode].duration_s)
+        out[episode] = _Failure(row, t_fail, row.stages_done(task), row.cells.get("reason", ""))
+    return out
+
+
+def _parse_pairs(row: _Row, duration_s: float) -> list[tuple[float, float]]:
+    given = sorted({int(m[2]) for c in row.cells if (m := _PAIR.fullmatch(c)) and row.cells[c]})
+    if given and given[-1] > MAX_INTERVALS:
+        row.problem(
+            f"more than three intervals (interval {given[-1]} is given; at most {MAX_INTERVALS})"
+        )
+        return []
+    if given and given != list(range(1, len(given) + 1)):
+        blank = min(set(range(1, given[-1] + 1)) - set(given))
+        row.problem(
+            f"interval {given[-1]} is given but interval {blank} is blank (fill pairs from 1)"
+        )
+        return []
+    pairs: list[tuple[float, float]] = []
+    previous = 0  # the number of the last interval kept, for messages
+    for j in given:
+        start, end = f"start_{j}", f"end_{j}"
+        if not row.cells.get(start) or not row.cells.get(end):
+            have, lack = (start, end) if row.cells.get(start) else (end, start)
+            row.problem(f"interval {j} has {have} but no {lack} (a pair needs both ends)")
+            continue
+        t0, t1 = row.time(start, duration_s), row.time(end, duration_s)
+        if t0 is None or t1 is None:
+            continue
+        if t1 <= t0:
+            row.problem(
+                f"interval {j}: end {_seconds(t1)} s is before or at its start {_seconds(t0)} s"
+            )
+            continue
+        if pairs and t0 < pairs[-1][1]:
+            p0, p1 = pairs[-1]
+            if t0 < p0:
+                row.problem(
+                    f"interval {j} starts before interval {previous} (list intervals in time order)"
+                )
+            else:
+                row.problem(
+                    f"overlapping intervals: interval {j} ({_seconds(t0)} to {_seconds(t1)} s) "
+                    f"overlaps interval {previous} ({_seconds(p0)} to {_seconds(p1)} s)"
+                )
+            continue
+        pairs.append((t0, t1))
+        previous = j
+    return pairs
+
+
+def _parse_intervals(rows, episodes, task) -> dict[int, _Outcome]:
+    out: dict[int, _Outcome] = {}
+    seen: dict[int, int] = {}
+    for row in rows:
+        episode = _episode(row, episodes, seen)
+        if episode is None:
+            continue
+        word = row.cells.get("outcome", "").lower()
+        outcome = word if word in OUTCOMES else None
+        if outcome is None:
+            shown = repr(row.cells.get("outcome", "")) if word else "blank"
+            row.problem(f"outcome {shown} is not one of {', '.join(OUTCOMES)}")
+        pairs = _parse_pairs(row, episodes[episode].duration_s)
+        stages_done = row.stages_done(task)
+        if outcome == "success" and stages_done is not None:
+            row.problem(
+                "stages_done is given for a successful episode (it counts a failure's stages)"
+            )
+        out[episode] = _Outcome(row, outcome, pairs, stages_done, row.cells.get("reason", ""))
+    return out
+
+
+def _parse_severity(rows, episodes, outcomes: dict[int, _Outcome]) -> None:
+    seen: dict[tuple[int, int], int] = {}
+    for row in rows:
+        episode = row.integer("episode", required=True)
+        row.episode = episode
+        if episode is not None and episode not in episodes:
+            row.problem(_not_in_dataset(episodes))
+        j, severity = row.integer("interval", required=True), row.number("severity", required=True)
+        if severity is not None and not 0.0 <= severity <= 1.0:
+            row.problem(f"severity {severity!r} is outside [0, 1]")
+        if j is not None and j < 1:
+            row.problem(f"interval {j} is not a 1-based interval number")
+        if not row.ok:
+            continue
+        if (episode, j) in seen:
+            row.problem(
+                f"severity for interval {j} is given twice (first on line {seen[episode, j]})"
+            )
+            continue
+        seen[episode, j] = row.line
+        target = outcomes.get(episode)
+        if target is None:
+            row.problem(f"severity for interval {j}, but the episode has no {INTERVALS_CSV} row")
+        elif target.row.ok and j > len(target.pairs):
+            row.problem(
+                f"severity for interval {j}, which does not exist: {INTERVALS_CSV} line "
+                f"{target.row.line} gives {len(target.pairs)} interval(s)"
+            )
+        else:
+            target.severity[j] = severity
+
+
+def _stages_done(failure, outcome, task: TaskStages) -> int | None:
+    """A failure's stages_done: the one its rows give, else read from the failures.csv reason,
+    else from the intervals.csv reason."""
+    rows = [r for r in (failure, outcome) if r is not None]
+    given = [r for r in rows if r.stages_done is not None]
+    if len(given) == 2 and given[0].stages_done != given[1].stages_done:
+        failure.row.problem(
+            f"stages_done {failure.stages_done} disagrees with {INTERVALS_CSV} line "
+            f"{outcome.row.line} ({outcome.stages_done})"
+        )
+        return None
+    if given:
+        return given[0].stages_done
+    with_reason = [r for r in rows if r.reason]
+    if not with_reason:
+        rows[0].row.problem("stages_done is blank and there is no reason to read it from")
+        return None
+    try:
+        return task.match(with_reason[0].reason)
+    except StageMatchError as e:
+        with_reason[0].row.problem(f"{e}; fill in stages_done")
+        return None
+
+
+def _merge(
+    episode: int,
+    failure: _Failure | None,
+    outcome: _Outcome | None,
+    recorded: str | None,
+    task: TaskStages,
+) -> EpisodeAnnotation | None:
+    """One episode's rows as an annotation, or None after recording why they do not fit together."""
+    if not all(r.row.ok for r in (failure, outcome) if r is not None):
+        return None  # already reported; checking further would only repeat it
+    word = outcome.outcome if outcome is not None else "failure"
+    if failure is not None and outcome is not None and word == "success":
+        failure.row.problem(
+            f"failure row for a successful episode "
+            f"({INTERVALS_CSV} line {outcome.row.line} says success)"
+        )
+        return None
+    if recorded is not None and recorded != word:
+        which = "failure row for a successful" if word == "failure" else "success row for a failed"
+        (failure or outcome).row.problem(f"{which} episode (the dataset records {recorded})")
+        return None
+    stages_done = None
+    if word == "failure" and (stages_done := _stages_done(failure, outcome, task)) is None:
+        return None
+    intervals = ()
+    if outcome is not None:
+        severity = outcome.severity
+        intervals = tuple(
+            Interval(t0, t1, severity.get(j, 0.0)) for j, (t0, t1) in enumerate(outcome.pairs, 1)
+        )
+    reasons = [r.reason for r in (failure, outcome) if r is not None and r.reason]
+    return EpisodeAnnotation(
+        episode=episode,
+        outcome=word,
+        stages_done=stages_done,
+        t_fail=failure.t_fail if failure is not None else None,
+        intervals=intervals,
+        reason=reasons[0] if reasons else "",
+    )
+
+
+def _resolve(
+    tables: Mapping[str, list[_Row]],
+    episodes: Mapping[int, EpisodeInfo],
+    task: TaskStages,
+    default_outcome_by_source: Mapping[str, str],
+    problems: list[Problem],
+) -> AnnotationSet:
+    failures = _parse_failures(tables[FAILURES_CSV], episodes, task)
+    outcomes = _parse_intervals(tables[INTERVALS_CSV], episodes, task)
+    _parse_severity(tables[SEVERITY_CSV], episodes, outcomes)
+    annotated: dict[int, EpisodeAnnotation] = {}
+    unknown = []
+    for episode, info in sorted(episodes.items()):
+        if episode in failures or episode in outcomes:
+            merged = _merge(
+                episode, failures.get(episode), outcomes.get(episode), info.outcome, task
+            )
+            if merged is not None:
+                annotated[episode] = merged
+            continue
+        word = info.outcome or (default_outcome_by_source.get(info.source) if info.source else None)
+        if word is None:
+            unknown.append(episode)
+        else:
+            annotated[episode] = EpisodeAnnotation(episode, word)
+    return AnnotationSet(annotated, tuple(unknown))
+
+
+def _check_inputs(episodes: Mapping[int, EpisodeInfo], defaults: Mapping[str, str]) -> None:
+    # These come from code, not from a hand-edited file, so a bad one is a plain ValueError.
+    for episode, info in episodes.items():
+        if info.outcome not in (None, *OUTCOMES):
+            raise ValueError(
+                f"episode {episode}: EpisodeInfo.outcome {info.outcome!r} is not one of {OUTCOMES}"
+            )
+    for source, word in defaults.items():
+        if word not in OUTCOMES:
+            raise ValueError(
+                f"default outcome {word!r} for source {source!r} is not one of {OUTCOMES}"
+            )
+
+
+def read_annotations(
+    directory: str | Path,
+    episodes: Mapping[int, EpisodeInfo],
+    task: TaskStages,
+    *,
+    default_outcome_by_source: Mapping[str, str] = DEFAULT_OUTCOME_BY_SOURCE,
+) -> AnnotationSet:
+    """Read and validate an annotation directory; AnnotationError lists every problem in it.
+
+    An episode's outcome comes from the tables, else from EpisodeInfo.outcome, else from
+    default_outcome_by_source[source]; episodes with none are listed in AnnotationSet.unknown.
+    """
+    _check_inputs(episodes, default_outcome_by_source)
+    directory = Path(directory)
+    problems: list[Problem] = []
+    tables = {
+        name: _read_csv(directory / name, str(directory / name), problems)
+        for name in (FAILURES_CSV, INTERVALS_CSV, SEVERITY_CSV)
+    }
+    result = _resolve(tables, episodes, task, default_outcome_by_source, problems)
+    if problems:
+        raise AnnotationError(sorted(problems, key=_order))
+    return result
+
+
+def _order(p: Problem):
+    return (p.file, p.line or 0)
+
+
+def _cell(value, *, seconds: bool = False) -> str:
+    if value is None:
+        return ""
+    if seconds and not isinstance(value, bool):
+        try:
+            return repr(float(value))  # repr is the shortest text that reads back as the same float
+        except (TypeError, ValueError):
+            pass
+    return str(value)
+
+
+def _rows_to_write(
+    annotations: Mapping[int, EpisodeAnnotation],
+) -> dict[str, tuple[list[str], list[list[str]]]]:
+    """Every annotated episode gets an intervals.csv row (its outcome); every failure a failures.csv
+    row (its t_fail); every interval with a non-zero severity a severity.csv row."""
+    most = max((len(a.intervals) for a in annotations.values()), default=0)
+    pair_columns = [
+        f"{end}_{j}" for j in range(1, max(most, MAX_INTERVALS) + 1) for end in ("start", "end")
+    ]
+    failures, outcomes, severity = [], [], []
+    for episode, a in sorted(annotations.items()):
+        pairs = [_cell(t, seconds=True) for i in a.intervals for t in (i.start_s, i.end_s)]
+        pairs += [""] * (len(pair_columns) - len(pairs))
+        outcomes.append([str(episode), str(a.outcome), *pairs, _cell(a.stages_done), a.reason])
+        if a.outcome != "success" or a.t_fail is not None:
+            failures.append(
+                [str(episode), _cell(a.t_fail, seconds=True), _cell(a.stages_done), a.reason]
+            )
+        for j, interval in enumerate(a.intervals, 1):
+            if interval.severity != 0:
+                severity.append([str(episode), str(j), _cell(interval.severity, seconds=True)])
+    return {
+        FAILURES_CSV: (list(FAILURES_COLUMNS), failures),
+        INTERVALS_CSV: (["episode", "outcome", *pair_columns, "stages_done", "reason"], outcomes),
+        SEVERITY_CSV: (list(SEVERITY_COLUMNS), severity),
+    }
+
+
+def write_annotations(
+    directory: str | Path,
+    annotations: Mapping[int, EpisodeAnnotation],
+    episodes: Mapping[int, EpisodeInfo],
+    task: TaskStages,
+) -> None:
+    """Write all three tables, replacing existing ones, only if they pass read_annotations' checks.
+
+    Files go to temporary names in the same directory and are renamed into place once all are
+    written, so a failure leaves the old tables as they were and no temporary files behind.
+    """
+    _check_inputs(episodes, {})
+    directory = Path(directory)
+    problems = [
+        Problem(
+            str(directory), None, key, f"is keyed {key} but the annotation says episode {a.episode}"
+        )
+        for key, a in annotations.items()
+        if key != a.episode
+    ]
+    tables = _rows_to_write(annotations)
+    rows = {
+        name: [
+            _Row(str(directory / name), line, dict(zip(columns, cells, strict=True)), problems)
+            for line, cells in enumerate(body, 2)
+        ]
+        for name, (columns, body) in tables.items()
+    }
+    _resolve(rows, episodes, task, {}, problems)
+    if problems:
+        raise AnnotationError(sorted(problems, key=_order))
+
+    directory.mkdir(parents=True, exist_ok=True)
+    written: list[tuple[Path, Path]] = []
+    try:
+        for name, (columns, body) in tables.items():
+            tmp = directory / f".{name}.{secrets.token_hex(4)}.tmp"
+            written.append((tmp, directory / name))
+            with tmp.open("x", encoding="utf-8", newline="") as f:
+                csv.writer(f, lineterminator="\n").writerows([columns, *body])
+                f.flush()
+                os.fsync(f.fileno())
+        for tmp, target in written:
+            os.replace(tmp, target)
+    finally:
+        for tmp, _ in written:
+            tmp.unlink(missing_ok=True)
+
+
+def _incomplete(root: Path, what: str) -> ValueError:
+    return ValueError(f"{root} is not a complete LeRobot dataset: {what}")
+
+
+def read_lerobot_episodes(dataset_root: str | Path) -> dict[int, EpisodeInfo]:
+    """Episode durations of a local LeRobot dataset (v2.0, v2.1 or v3.0), read without lerobot.
+
+    LeRobot records no outcome or source, so those are None.
+    """
+    root = Path(dataset_root)
+    if not root.is_dir():
+        raise _incomplete(root, "no such directory")
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        raise _incomplete(root, "meta/info.json is missing")
+    try:
+        info = json.loads(info_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise _incomplete(root, f"meta/info.json is not valid JSON ({e})") from e
+    fps = info.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
+        raise _incomplete(root, f"meta/info.json has no positive fps (got {fps!r})")
+    version = str(info.get("codebase_version", ""))
+    if version in ("v2.0", "v2.1"):
+        pairs = _episodes_jsonl(root)
+    elif version == "v3.0":
+        pairs = _episodes_parquet(root)
+    else:
+        raise _incomplete(root, f"codebase_version {version!r} is not v2.0, v2.1 or v3.0")
+    lengths: dict[int, int] = {}
+    for episode, length in pairs:
+        if episode in lengths:
+            raise _incomplete(root, f"episode {episode} is listed twice in the episode metadata")
+        lengths[episode] = length
+    total = info.get("total_episodes")
+    if total is not None and total != len(lengths):
+        raise _incomplete(
+            root,
+            f"meta/info.json says {total} episodes but the episode metadata lists {len(lengths)}",
+        )
+    return {ep: EpisodeInfo(ep, length / fps) for ep, length in sorted(lengths.items())}
+
+
+def _episodes_jsonl(root: Path) -> list[tuple[int, int]]:
+    path = root / "meta" / "episodes.jsonl"
+    if not path.is_file():
+        raise _incomplete(root, "meta/episodes.jsonl is missing")
+    pairs = []
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+            pairs.append((int(record["episode_index"]), int(record["length"])))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise _incomplete(
+                root, f"meta/episodes.jsonl line {n} has no episode_index and length ({e!r})"
+            ) from e
+    return pairs
+
+
+def _episodes_parquet(root: Path) -> list[tuple[int, int]]:
+    import pyarrow as pa  # only v3.0 metadata needs pyarrow; keep reading the CSV tables light
+    import pyarrow.parquet as pq
+
+    files = sorted(root.glob("meta/episodes/chunk-*/file-*.parquet"))
+    if not files:
+        raise _incomplete(root, "no meta/episodes/chunk-*/file-*.parquet files")
+    pairs = []
+    for path in files:
+        try:
+            table = pq.read_table(path, columns=["episode_index", "length"])
+        except (pa.ArrowException, KeyError, OSError) as e:
+            raise _incomplete(
+                root, f"{path.relative_to(root)} has no episode_index and length columns ({e})"
+            ) from e
+        pairs += zip(table["episode_index"].to_pylist(), table["length"].to_pylist(), strict=True)
+    return pairs
+
+
+def takeover_segments(flag, t, end_s: float) -> list[tuple[float, float]]:
+    """(t_start, t_end) for each contiguous run of True in a per-sample takeover flag.
+
+    t_start is the run's first sample time; t_end the time of the first sample after it, or end_s
+    when the run lasts to the end of the episode.
+    """
+    flag = np.asarray(flag).astype(bool)
+    t = np.asarray(t, dtype=np.float64)
+    if flag.ndim != 1 or flag.shape != t.shape:
+        raise ValueError(
+            f"flag and t must be 1-D and of one length, got {flag.shape} and {t.shape}"
+        )
+    if t.size and (np.any(np.diff(t) <= 0) or end_s < t[-1]):
+        raise ValueError("t must increase strictly and end_s must not come before the last sample")
+    edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    times = np.append(t, end_s)
+    return [(float(t[a]), float(times[b])) for a, b in zip(starts, stops, strict=True)]
