@@ -108,3 +108,43 @@ def test_every_command_explains_itself(command):
     assert "Usage" in res.output
     if command == ["labels", "show"]:
         assert "Stages completed before the failure" in res.output
+
+
+G1 = "datasets/g1_pick_bottle_v21"
+
+
+def test_annotations_check_summarises_a_valid_directory(shared_dir, tmp_path):
+    (tmp_path / "failures.csv").write_text(
+        "episode,t_fail,stages_done,reason\n3,10.5,,couldn't pick lettuce\n"
+    )
+    (tmp_path / "intervals.csv").write_text(
+        "episode,outcome,start_1,end_1,stages_done,reason\n5,success,2.0,4.5,,regrasp of the bottle\n"
+    )
+    res = run(
+        "annotations",
+        "check",
+        str(shared_dir / G1),
+        "--annotations",
+        str(tmp_path),
+        "--source",
+        "expert",
+    )
+    assert res.exit_code == 0, res.output
+    assert "12 episodes" in res.stdout
+    assert "12 (11 success, 1 failure)" in res.stdout
+    assert "4: 1" in res.stdout and "1 successful episodes with a recovered mistake" in res.stdout
+    res = run("annotations", "check", str(shared_dir / G1), "--annotations", str(tmp_path))
+    assert "outcome unknown, left out: 10 episode(s)" in res.stdout
+
+
+def test_annotations_check_lists_every_problem_with_file_and_line(shared_dir, tmp_path):
+    (tmp_path / "failures.csv").write_text(
+        "episode,t_fail,stages_done,reason\n3,1000,,couldn't pick lettuce\n44,1.0,2,two patties\n"
+    )
+    res = run("annotations", "check", str(shared_dir / G1), "--annotations", str(tmp_path))
+    assert res.exit_code == 2
+    assert "2 problem(s)" in res.output
+    assert "failures.csv:2: episode 3: t_fail 1000.0 s is outside the episode" in res.output
+    assert "failures.csv:3: episode 44: not in the dataset" in res.output
+    res = run("annotations", "check", str(tmp_path), "--annotations", str(tmp_path))
+    assert res.exit_code == 2 and str(tmp_path) in res.output

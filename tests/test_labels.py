@@ -305,3 +305,26 @@ def test_takeover_targets_match_the_segment_by_segment_transcription(flags, stri
     assert np.all(np.asarray(out.bin_mask)[n:] == 0)
     lab = np.asarray(out.v_mc)
     assert np.all((lab >= 0) & (lab <= 1))
+
+
+def test_labels_from_an_annotation_row():
+    from vfjax.annotations import EpisodeAnnotation, Interval
+
+    t = np.arange(30) * 0.5
+    ann = EpisodeAnnotation(
+        episode=7,
+        outcome="failure",
+        stages_done=2,
+        t_fail=9.0,
+        intervals=(Interval(4.0, 6.0, 0.5), Interval(9.0, 15.0)),
+        reason="dropped cube during handover",
+    )
+    ep = L.inputs_from_annotation(ann, t, 4, length=32)
+    single = L.episode_labels(ep, L.LabelParams.create())
+    np.testing.assert_array_equal(np.asarray(single.v_bin)[:30], (t < 9.0).astype(np.float32))
+    by_interval = L.episode_labels(ep, L.LabelParams.create(use_intervals=True))
+    bad = ((t >= 4.0) & (t < 6.0)) | (t >= 9.0)
+    np.testing.assert_array_equal(np.asarray(by_interval.v_bin)[:30], (~bad).astype(np.float32))
+    assert np.asarray(single.v_mc)[10] < v_mc(30, 4, 2)[10]  # the severity-0.5 dip at 5 s
+    with pytest.raises(ValueError, match="episode 3 failed but has no completed-stage count"):
+        L.inputs_from_annotation(EpisodeAnnotation(episode=3, outcome="failure"), t, 4)

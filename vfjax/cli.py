@@ -124,6 +124,95 @@ def config_show(
     typer.echo(cfg.to_json())
 
 
+# ----------------------------------------------------------------------------- annotations
+
+
+def _task(task: str, task_file: Path | None):
+    from vfjax.stages import get_task, load_task
+
+    return load_task(task_file) if task_file is not None else get_task(task)
+
+
+@annotations_app.command("check")
+def annotations_check(
+    dataset: Annotated[Path, typer.Argument(help="A local LeRobot dataset (v2.0, v2.1 or v3.0).")],
+    annotations: Annotated[
+        Path | None,
+        typer.Option(
+            help="Directory of failures.csv, intervals.csv, severity.csv "
+            "[default: DATASET/annotations]."
+        ),
+    ] = None,
+    task: Annotated[
+        str,
+        typer.Option(
+            help="Stage vocabulary for free-text reasons (sandwich, transfer-cube, insertion)."
+        ),
+    ] = "sandwich",
+    task_file: Annotated[
+        Path | None, typer.Option(help="A task of your own as TOML (overrides --task).")
+    ] = None,
+    source: Annotated[
+        str | None,
+        typer.Option(
+            help="Source tag of the dataset (expert, rollout, hil); unannotated "
+            "episodes of an expert dataset count as successes."
+        ),
+    ] = None,
+) -> None:
+    """Validate the annotation tables against the dataset and summarise them."""
+    import dataclasses
+    from collections import Counter
+
+    from vfjax.annotations import AnnotationError, read_annotations, read_lerobot_episodes
+
+    directory = annotations if annotations is not None else dataset / "annotations"
+    if not directory.is_dir():
+        _fail(f"{directory}: no annotation directory")
+    try:
+        stages = _task(task, task_file)
+        episodes = read_lerobot_episodes(dataset)
+        if source is not None:
+            if source not in ("expert", "rollout", "hil"):
+                raise ValueError(f"--source must be expert, rollout or hil, not {source!r}")
+            episodes = {k: dataclasses.replace(v, source=source) for k, v in episodes.items()}
+        result = read_annotations(directory, episodes, stages)
+    except AnnotationError as e:
+        _fail(f"{len(e.problems)} problem(s) in {directory}:\n{e}")
+    except ValueError as e:
+        _fail(str(e))
+    anns = result.episodes.values()
+    failures = [a for a in anns if a.outcome == "failure"]
+    recovered = [a for a in anns if a.outcome == "success" and a.intervals]
+    done = Counter(a.stages_done for a in failures)
+    typer.echo(
+        f"{dataset}: {len(episodes)} episodes; task {stages.name!r} ({stages.n_stages} stages)"
+    )
+    typer.echo(
+        f"  outcome known: {len(result.episodes)} ({len(anns) - len(failures)} success, "
+        f"{len(failures)} failure)"
+    )
+    typer.echo(
+        "  failures by stages done: "
+        + (
+            ", ".join(
+                f"{k if k is not None else 'unannotated'}: {v}"
+                for k, v in sorted(done.items(), key=str)
+            )
+            or "none"
+        )
+    )
+    typer.echo(
+        f"  mistake intervals: {sum(len(a.intervals) for a in anns)} "
+        f"({len(recovered)} successful episodes with a recovered mistake)"
+    )
+    if result.unknown:
+        shown = ", ".join(map(str, result.unknown[:20])) + (
+            " ..." if len(result.unknown) > 20 else ""
+        )
+        typer.echo(f"  outcome unknown, left out: {len(result.unknown)} episode(s): {shown}")
+
+
 # ------------------------------------------------------------------- the PyTorch-side steps
 # Steps that need torch, lerobot or MuJoCo live in features/. Each such module defines
 # `register(app)`, adding its commands with typer signatures only; torch is imported inside the

@@ -341,6 +341,39 @@ def pack_episode(
     )
 
 
+def inputs_from_annotation(
+    annotation,
+    t: np.ndarray,
+    n_stages: int,
+    *,
+    takeover: np.ndarray | None = None,
+    duration: float | None = None,
+    length: int | None = None,
+) -> EpisodeInputs:
+    """Padded inputs of one episode from its `vfjax.annotations.EpisodeAnnotation`.
+
+    `t` are the episode's sample times (the feature store's `timestamp` rows, from 0).
+    """
+    failed = annotation.outcome == "failure"
+    if failed and annotation.stages_done is None:
+        raise ValueError(
+            f"episode {annotation.episode} failed but has no completed-stage count: give it a "
+            "failures.csv row with stages_done or a reason the task's matcher understands"
+        )
+    return pack_episode(
+        len(t),
+        t,
+        success=not failed,
+        n_stages=n_stages,
+        stages_done=annotation.stages_done,
+        t_fail=annotation.t_fail,
+        intervals=tuple((iv.start_s, iv.end_s, iv.severity) for iv in annotation.intervals),
+        takeover=takeover,
+        duration=duration,
+        length=length,
+    )
+
+
 def stack(episodes: list[EpisodeInputs]) -> EpisodeInputs:
     """Stack same-length episodes into one batch for `batch_labels`."""
     return jax.tree.map(lambda *xs: np.stack(xs), *episodes)
