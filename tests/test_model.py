@@ -1,0 +1,123 @@
+"""ValueFormer's architecture against Table I, and its causality."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vfjax.config import ModelConfig, get_config
+from vfjax.model import ValueFormer, count_params, init_params, time_dim, time_features, window_rows
+
+
+def block_counts(params):
+    top = {k: count_params(v) for k, v in params.items()}
+    return {
+        "vision": top["vision_proj"],
+        "state": top["state_proj"],
+        "time": top["time_proj"],
+        "pos": top["pos_embed"],
+        "transformer": sum(v for k, v in top.items() if k.startswith("layers_")),
+        "final_norm": top["final_norm"],
+        "mc_head": top["mc_head"],
+        "bin_head": top["bin_head"],
+    }
+
+
+def test_parameter_count_matches_table_1_block_by_block():
+    cfg = get_config("paper-main").model
+    params = jax.eval_shape(lambda k: init_params(cfg, k), jax.random.key(0))
+    assert block_counts(params) == {
+        "vision": 1_573_120,
+        "state": 3_840,
+        "time": 768,
+        "pos": 4_096,
+        "transformer": 1_579_520,
+        "final_norm": 512,
+        "mc_head": 264_705,
+        "bin_head": 33_025,
+    }
+    assert count_params(params) == 3_459_586
+
+
+def tiny():
+    return get_config("tiny").model
+
+
+def inputs(cfg, key, batch=3):
+    k1, k2, k3 = jax.random.split(key, 3)
+    S = cfg.seq_len
+    return (
+        jax.random.normal(k1, (batch, S, cfg.n_views * cfg.view_dim)),
+        jax.random.normal(k2, (batch, S, cfg.state_dim)),
+        jax.random.uniform(k3, (batch, S, time_dim(cfg))),
+    )
+
+
+def test_causality_through_gradients():
+    cfg = tiny()
+    model = ValueFormer(cfg)
+    params = init_params(cfg, jax.random.key(0))
+    feats, state, tfeat = inputs(cfg, jax.random.key(1), batch=1)
+    S = cfg.seq_len
+
+    def outputs(feats):  # [S]: both heads at every position
+        v_mc, v_bin = model.apply({"params": params}, feats, state, tfeat, all_positions=True)
+        return (v_mc + v_bin)[0]
+
+    jac = jax.jit(jax.jacrev(outputs))(feats)[:, 0]  # [S out, S in, F]
+    dependence = np.asarray(jnp.abs(jac).sum(axis=-1))  # [S out, S in]
+    future = np.triu(np.ones((S, S), bool), k=1)
+    assert np.all(dependence[future] == 0.0), "a position sees a later frame"
+    assert np.all(dependence[~future] > 0.0), "a position ignores an earlier frame"
+
+
+def test_changing_a_later_frame_never_changes_an_earlier_output():
+    cfg = tiny()
+    model = ValueFormer(cfg)
+    params = init_params(cfg, jax.random.key(0))
+    feats, state, tfeat = inputs(cfg, jax.random.key(1))
+    apply = jax.jit(lambda f, s: model.apply({"params": params}, f, s, tfeat, all_positions=True))
+    base_mc, base_bin = apply(feats, state)
+    t = cfg.seq_len // 2
+    mc, b = apply(feats.at[:, t:].add(5.0), state.at[:, t:].add(5.0))
+    np.testing.assert_array_equal(mc[:, :t], base_mc[:, :t])
+    np.testing.assert_array_equal(b[:, :t], base_bin[:, :t])
+    assert not np.allclose(mc[:, t:], base_mc[:, t:])
+    # The last-token output (what training and serving read) is the last position's.
+    last_mc, _ = model.apply({"params": params}, feats, state, tfeat)
+    np.testing.assert_allclose(last_mc, base_mc[:, -1], rtol=1e-5, atol=1e-6)
+
+
+def test_dropout_only_in_training_and_shapes():
+    cfg = tiny()
+    model = ValueFormer(cfg)
+    params = init_params(cfg, jax.random.key(0))
+    x = inputs(cfg, jax.random.key(2), batch=4)
+    a = model.apply({"params": params}, *x)
+    b = model.apply({"params": params}, *x)
+    assert a[0].shape == (4,) and a[1].shape == (4,)
+    np.testing.assert_array_equal(a[0], b[0])
+    r = model.apply({"params": params}, *x, train=True, rngs={"dropout": jax.random.key(3)})
+    assert not np.allclose(r[0], a[0])
+
+
+def test_bad_feature_width_is_named():
+    cfg = tiny()
+    params = init_params(cfg, jax.random.key(0))
+    feats, state, tfeat = inputs(cfg, jax.random.key(1))
+    with pytest.raises(ValueError, match="2 views x 32"):
+        ValueFormer(cfg).apply({"params": params}, feats[..., :10], state, tfeat)
+
+
+def test_window_is_left_padded_with_the_first_frame():
+    rows = window_rows(jnp.array([10, 12, 30]), jnp.array([10, 10, 20]), 4)
+    np.testing.assert_array_equal(rows, [[10, 10, 10, 10], [10, 10, 11, 12], [27, 28, 29, 30]])
+
+
+def test_time_feature_variants():
+    t = jnp.array([0.0, 5.0, 10.0])
+    paper = time_features(t, 20.0, ModelConfig())
+    np.testing.assert_allclose(paper, [[0, 0], [5, 0.25], [10, 0.5]])
+    horizon = time_features(t, 20.0, ModelConfig(time_features="horizon", nominal_horizon_s=40.0))
+    np.testing.assert_allclose(horizon[:, 1], [0, 0.125, 0.25])
+    assert time_features(t, 20.0, ModelConfig(time_features="seconds")).shape == (3, 1)

@@ -1,0 +1,173 @@
+"""ValueFormer in Flax: the paper's architecture section and Table I.
+
+One window of `seq_len` samples in, two logits out. Per frame the concatenated view CLS features,
+the joint state and the time features are each projected to `d_model` and summed (Eq. mixer); a
+learnable positional embedding is added; a causal pre-norm transformer encoder runs over the
+window; the last token is LayerNorm'd and feeds the `V_mc` head (256-512-256-1, LayerNorm, GELU,
+dropout) and the `V_bin` head (256-128-1, with dropout 0.4 on the path that feeds it).
+
+Tensors are named by shape: B batch, S window, D d_model, F features, H heads, K head dim.
+Parameter names follow PyTorch's nn.TransformerEncoderLayer (fused `in_proj` q/k/v, `out_proj`,
+`linear1`, `linear2`, `norm1`, `norm2`) so that the export to the torch twin is one explicit map.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from vfjax.config import ModelConfig
+
+
+def time_features(t_s: jax.Array, duration_s: jax.Array, cfg: ModelConfig) -> jax.Array:
+    """The time features of samples at `t_s` seconds, `[..., time_dim(cfg)]`.
+
+    "paper": (seconds, fraction of the episode), which needs the episode's length and so is not
+    available to a live robot; "horizon": (seconds, seconds / nominal horizon), known online;
+    "seconds": seconds only.
+    """
+    t_s = jnp.asarray(t_s, jnp.float32)
+    if cfg.time_features == "seconds":
+        return t_s[..., None]
+    if cfg.time_features == "horizon":
+        frac = t_s / cfg.nominal_horizon_s
+    else:
+        frac = t_s / jnp.maximum(jnp.asarray(duration_s, jnp.float32), 1e-6)
+    return jnp.stack([t_s, frac], axis=-1)
+
+
+def time_dim(cfg: ModelConfig) -> int:
+    return 1 if cfg.time_features == "seconds" else 2
+
+
+def window_rows(row: jax.Array, first_row: jax.Array, seq_len: int) -> jax.Array:
+    """Store rows of the causal window ending at `row`, left-padded with the episode's first frame.
+
+    `row` and `first_row` may carry any batch shape; the result adds a trailing `seq_len` axis.
+    """
+    offsets = jnp.arange(1 - seq_len, 1)
+    return jnp.maximum(row[..., None] + offsets, first_row[..., None])
+
+
+class CausalSelfAttention(nn.Module):
+    d_model: int
+    n_heads: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, x_BSD: jax.Array, train: bool) -> jax.Array:
+        B, S, D = x_BSD.shape
+        H, K = self.n_heads, self.d_model // self.n_heads
+        qkv = nn.Dense(3 * D, name="in_proj")(x_BSD).reshape(B, S, 3, H, K)
+        q_BSHK, k_BSHK, v_BSHK = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        logits_BHSS = jnp.einsum("bshk,bthk->bhst", q_BSHK, k_BSHK) / jnp.sqrt(K).astype(
+            x_BSD.dtype
+        )
+        causal_SS = jnp.tril(jnp.ones((S, S), bool))  # query s attends to keys t <= s only
+        logits_BHSS = jnp.where(causal_SS, logits_BHSS, jnp.finfo(logits_BHSS.dtype).min)
+        attn_BHSS = jax.nn.softmax(logits_BHSS, axis=-1)
+        attn_BHSS = nn.Dropout(self.dropout)(attn_BHSS, deterministic=not train)
+        out_BSHK = jnp.einsum("bhst,bthk->bshk", attn_BHSS, v_BSHK)
+        return nn.Dense(D, name="out_proj")(out_BSHK.reshape(B, S, D))
+
+
+class EncoderLayer(nn.Module):
+    """Pre-norm: x + drop(attn(norm1(x))), then x + drop(ffn(norm2(x))); GELU, FFN 4 x d_model."""
+
+    d_model: int
+    n_heads: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, x_BSD: jax.Array, train: bool) -> jax.Array:
+        drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=not train)  # noqa: E731
+        h = CausalSelfAttention(self.d_model, self.n_heads, self.dropout, name="self_attn")(
+            nn.LayerNorm(name="norm1")(x_BSD), train
+        )
+        x_BSD = x_BSD + drop(h)
+        h = nn.Dense(4 * self.d_model, name="linear1")(nn.LayerNorm(name="norm2")(x_BSD))
+        h = nn.Dense(self.d_model, name="linear2")(drop(nn.gelu(h, approximate=False)))
+        return x_BSD + drop(h)
+
+
+class ValueHead(nn.Module):
+    """`V_mc`: Linear-LayerNorm-GELU-Dropout twice, then Linear to one logit (256-512-256-1)."""
+
+    dropout: float
+
+    @nn.compact
+    def __call__(self, h: jax.Array, train: bool) -> jax.Array:
+        for i, width in enumerate((512, 256)):
+            h = nn.Dense(width, name=f"fc{i}")(h)
+            h = nn.gelu(nn.LayerNorm(name=f"norm{i}")(h), approximate=False)
+            h = nn.Dropout(self.dropout)(h, deterministic=not train)
+        return nn.Dense(1, name="out")(h)[..., 0]
+
+
+class BinaryHead(nn.Module):
+    """`V_bin`: 256-128-1 with GELU."""
+
+    @nn.compact
+    def __call__(self, h: jax.Array) -> jax.Array:
+        h = nn.gelu(nn.Dense(128, name="fc0")(h), approximate=False)
+        return nn.Dense(1, name="out")(h)[..., 0]
+
+
+class ValueFormer(nn.Module):
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(
+        self,
+        features_BSF: jax.Array,
+        state_BSQ: jax.Array,
+        time_BST: jax.Array,
+        train: bool = False,
+        all_positions: bool = False,
+    ) -> tuple[jax.Array, jax.Array]:
+        """(`V_mc` logit, `V_bin` logit), each `[B]` (or `[B, S]` with `all_positions`).
+
+        `all_positions` applies the final norm and the heads to every position; position s then
+        sees only samples 0..s of the window, which is how the causality test reads it.
+        """
+        c = self.cfg
+        if features_BSF.shape[-1] != c.n_views * c.view_dim:
+            raise ValueError(
+                f"features have width {features_BSF.shape[-1]}, the model expects "
+                f"{c.n_views} views x {c.view_dim} = {c.n_views * c.view_dim}"
+            )
+        S = features_BSF.shape[1]
+        if S > c.seq_len:
+            raise ValueError(f"window of {S} samples is longer than seq_len {c.seq_len}")
+        x_BSD = (
+            nn.Dense(c.d_model, name="vision_proj")(features_BSF)
+            + nn.Dense(c.d_model, name="state_proj")(state_BSQ)
+            + nn.Dense(c.d_model, name="time_proj")(time_BST)
+        )
+        pos_SD = self.param("pos_embed", nn.initializers.normal(0.02), (c.seq_len, c.d_model))
+        x_BSD = x_BSD + pos_SD[:S]
+        for i in range(c.n_layers):
+            x_BSD = EncoderLayer(c.d_model, c.n_heads, c.dropout, name=f"layers_{i}")(x_BSD, train)
+        h = x_BSD if all_positions else x_BSD[:, -1]
+        h = nn.LayerNorm(name="final_norm")(h)
+        v_mc = ValueHead(c.dropout, name="mc_head")(h, train)
+        h_bin = nn.Dropout(c.bin_dropout)(h, deterministic=not train)
+        v_bin = BinaryHead(name="bin_head")(h_bin)
+        return v_mc, v_bin
+
+
+def init_params(cfg: ModelConfig, key: jax.Array):
+    """Parameters of a fresh model (shape-first: nothing but the init runs)."""
+    model = ValueFormer(cfg)
+    S = cfg.seq_len
+    dummy = (
+        jnp.zeros((1, S, cfg.n_views * cfg.view_dim)),
+        jnp.zeros((1, S, cfg.state_dim)),
+        jnp.zeros((1, S, time_dim(cfg))),
+    )
+    return jax.jit(model.init)(key, *dummy)["params"]
+
+
+def count_params(params) -> int:
+    return sum(x.size for x in jax.tree.leaves(params))
