@@ -1,0 +1,128 @@
+"""The training stack end to end on a small corpus: it learns, checkpoints, resumes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from toy import toy_corpus
+
+from vfjax import losses
+from vfjax.config import get_config, override
+from vfjax.data import GROUPS, build_train_data, n_train_rows
+from vfjax.run import RunExistsError, fit, load_best_params
+from vfjax.sampler import row_probabilities, sample_rows
+from vfjax.train import HParams, make_train, stack_members
+
+CFG = override(get_config("tiny"), ["train.max_epochs=8", "train.patience=8", "train.lr=0.001"])
+
+
+@pytest.fixture(scope="module")
+def toy():
+    corpus, anns = toy_corpus()
+    data, split = build_train_data(corpus, anns, CFG, n_stages=4)
+    return data, split, n_train_rows(data)
+
+
+def members(*seeds):
+    return stack_members([HParams.from_config(CFG, seed=s) for s in seeds])
+
+
+def test_split_is_by_episode_and_seeded(toy):
+    _, split, _ = toy
+    assert not set(split.train) & set(split.val)
+    assert len(split.val) == round(0.15 * 24)
+    corpus, anns = toy_corpus()
+    _, again = build_train_data(corpus, anns, CFG, n_stages=4)
+    assert again == split
+    _, named = build_train_data(corpus, anns, CFG, n_stages=4, val_episodes=[1, 2])
+    assert named.val == (1, 2)
+
+
+@pytest.mark.slow
+def test_training_learns_checkpoints_and_keeps_the_best(toy, tmp_path):
+    data, split, n_train = toy
+    res = fit(CFG, data, split, n_train, members(0), tmp_path / "run", log=lambda s: None)
+    hist = res.history
+    assert res.epochs_run == 8 and len(hist) == 8
+    assert hist[-1]["loss"] < hist[0]["loss"]
+    assert res.best_val_mse[0] < hist[0]["val_mse"]
+    assert res.best_val_mse[0] == min(h["val_mse"] for h in hist)
+    assert (tmp_path / "run" / "history.csv").read_text().count("\n") == 9
+    best = load_best_params(tmp_path / "run", CFG)
+    trainer = make_train(CFG, data, n_train)
+    hp = HParams.from_config(CFG, seed=0)
+    one = jax.tree.map(lambda x: x[0], best)
+    again = trainer.evaluate(one, hp, data)
+    assert float(again["val_mse"]) == pytest.approx(res.best_val_mse[0], rel=1e-5)
+    with pytest.raises(RunExistsError, match="--resume"):
+        fit(CFG, data, split, n_train, members(0), tmp_path / "run", log=lambda s: None)
+
+
+@pytest.mark.slow
+def test_resume_reaches_the_same_result_as_an_uninterrupted_run(toy, tmp_path):
+    data, split, n_train = toy
+    cfg = override(CFG, ["train.max_epochs=4"])
+    full = fit(cfg, data, split, n_train, members(3), tmp_path / "full", log=lambda s: None)
+    fit(cfg, data, split, n_train, members(3), tmp_path / "cut", max_epochs=2, log=lambda s: None)
+    resumed = fit(
+        cfg, data, split, n_train, members(3), tmp_path / "cut", resume=True, log=lambda s: None
+    )
+    assert resumed.epochs_run == 4
+    assert [h["val_mse"] for h in resumed.history] == [h["val_mse"] for h in full.history]
+    a, b = load_best_params(tmp_path / "full", cfg), load_best_params(tmp_path / "cut", cfg)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_no_recompile_after_the_first_epoch(toy):
+    data, _, n_train = toy
+    trainer = make_train(CFG, data, n_train)
+    traces = []
+
+    def counted(state, hp, data):
+        traces.append(1)
+        return trainer.epoch(state, hp, data)
+
+    epoch = jax.jit(jax.vmap(counted, in_axes=(0, 0, None)), donate_argnums=0)
+    hp = members(0)
+    state = jax.jit(jax.vmap(trainer.init))(hp)
+    for _ in range(3):
+        state, _ = epoch(state, hp, data)
+    assert len(traces) == 1
+
+
+def test_sampler_balances_groups_and_caps_takeovers():
+    # 90 expert-success rows, 10 rollout-fail rows of which 5 are takeovers, 20 not training.
+    group = jnp.array([0] * 90 + [3] * 10 + [2] * 20)
+    is_train = jnp.arange(120) < 100
+    takeover = (jnp.arange(120) >= 95) & (jnp.arange(120) < 100)
+    p = row_probabilities(group, is_train, takeover, jnp.float32(1.0))
+    np.testing.assert_allclose(
+        [p[:90].sum(), p[90:100].sum(), p[100:].sum()], [0.5, 0.5, 0.0], atol=1e-6
+    )
+    p = row_probabilities(group, is_train, takeover, jnp.float32(0.1))  # 0.25 capped to 0.1
+    np.testing.assert_allclose(p[95:100].sum(), 0.1, atol=1e-6)
+    np.testing.assert_allclose(p.sum(), 1.0, atol=1e-6)
+    np.testing.assert_allclose(
+        p[:90].sum() / p[90:95].sum(), 2.0, rtol=1e-5
+    )  # rest rescaled evenly
+    rows = sample_rows(jax.random.PRNGKey(0), jnp.cumsum(p), 20000)
+    assert not np.any(np.asarray(rows) >= 100)
+    np.testing.assert_allclose(np.mean(np.asarray(rows) >= 95), 0.1, atol=0.01)
+    assert GROUPS[1] == "expert-fail"  # the empty group dropped out above
+
+
+def test_losses_match_hand_computed_values():
+    logit, v = jnp.array([0.0, 2.0]), jnp.array([0.5, 0.0])
+    want = [np.log(2), np.log1p(np.exp(2.0))]
+    np.testing.assert_allclose(losses.bce_with_logits(logit, v), want, rtol=1e-6)
+    w = jnp.array([1.0, 0.5])
+    np.testing.assert_allclose(
+        losses.mc_loss(logit, v, w, 3.0), (want[0] + 0.5 * 3 * want[1]) / 2, rtol=1e-6
+    )
+    # 3 good frames, 1 mistake, 1 ignored: alpha_+ = clip(1/3) = 1/3 on the good terms.
+    lb, vb = jnp.array([1.0, 1.0, 1.0, -1.0, 5.0]), jnp.array([1.0, 1.0, 1.0, 0.0, 0.0])
+    mask = jnp.array([1.0, 1.0, 1.0, 1.0, 0.0])
+    sp = np.log1p(np.exp(-1.0))
+    np.testing.assert_allclose(losses.bin_loss(lb, vb, mask), (3 * sp / 3 + sp) / 4, rtol=1e-6)
+    assert float(losses.pos_weight(jnp.ones(100), jnp.ones(100), (0.1, 10.0))) == pytest.approx(0.1)

@@ -1,0 +1,201 @@
+"""From a corpus of episodes (feature-store rows + annotations) to arrays held on the device.
+
+A `Corpus` is what the feature store holds, in host memory: one row per sample, rows of an
+episode contiguous, plus an episode table. `build_train_data` adds what training needs and moves
+it to the device once: the label inputs of every episode padded to one length (so labels are
+recomputed on the device for any swept label setting), each row's episode and position, the
+sampler's groups, and the by-episode train/validation split.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vfjax import labels as L
+from vfjax.config import Config
+from vfjax.model import time_features
+
+# The paper's four sampler groups; hil rollouts are rollouts (their takeovers are capped apart).
+GROUPS = ("expert-success", "expert-fail", "rollout-success", "rollout-fail")
+# Validation runs in chunks of this many windows (the validation rows are padded to a multiple).
+EVAL_CHUNK = 256
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One row of the episode table."""
+
+    episode: int  # episode id, unique within the corpus
+    source: str  # expert | rollout | hil
+    first_row: int
+    n_rows: int
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class Corpus:
+    features: np.ndarray  # [n, n_views * view_dim]
+    state: np.ndarray  # [n, state_dim]
+    timestamp: np.ndarray  # [n] seconds from the episode start
+    takeover: np.ndarray  # [n] bool
+    episodes: tuple[EpisodeRecord, ...]
+
+    def __post_init__(self):
+        n = len(self.features)
+        for name in ("state", "timestamp", "takeover"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"corpus: {name} has {len(getattr(self, name))} rows, not {n}")
+        row = 0
+        for ep in self.episodes:
+            if ep.first_row != row or ep.n_rows < 1:
+                raise ValueError(
+                    f"corpus: episode {ep.episode} rows [{ep.first_row}, +{ep.n_rows}) are not "
+                    f"contiguous after row {row}"
+                )
+            row += ep.n_rows
+        if row != n:
+            raise ValueError(f"corpus: the episode table covers {row} rows, the arrays {n}")
+
+
+@flax.struct.dataclass
+class TrainData:
+    """Everything the jitted epoch reads, on the device; never vmapped over sweep members."""
+
+    features: jax.Array  # [n, F]
+    state: jax.Array  # [n, Q]
+    time: jax.Array  # [n, T] time features
+    first_row: jax.Array  # [n] int32: first row of the row's episode (window left-padding)
+    row_episode: jax.Array  # [n] int32: index into `episodes`
+    row_k: jax.Array  # [n] int32: sample index within its episode
+    group: jax.Array  # [n] int32: sampler group (index into GROUPS)
+    takeover: jax.Array  # [n] bool
+    is_train: jax.Array  # [n] bool
+    val_rows: jax.Array  # [n_val_padded] int32: validation rows, padded with row 0
+    val_valid: jax.Array  # [n_val_padded] bool
+    episodes: L.EpisodeInputs  # [E, L] label inputs
+
+
+@dataclass(frozen=True)
+class Split:
+    train: tuple[int, ...]  # episode ids
+    val: tuple[int, ...]
+    left_out: tuple[int, ...]  # outcome unknown (or otherwise unusable), reported
+
+
+def split_episodes(
+    episode_ids: Sequence[int], val_fraction: float, seed: int, val_episodes: Sequence[int] = ()
+) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """A seeded by-episode split; `val_episodes` names the validation set instead when given."""
+    ids = sorted(episode_ids)
+    if val_episodes:
+        missing = sorted(set(val_episodes) - set(ids))
+        if missing:
+            raise ValueError(f"validation episodes {missing} are not usable training episodes")
+        val = tuple(sorted(val_episodes))
+    else:
+        rng = np.random.default_rng(seed)
+        n_val = max(1, round(val_fraction * len(ids))) if len(ids) > 1 else 0
+        val = tuple(sorted(int(i) for i in rng.permutation(ids)[:n_val]))
+    train = tuple(i for i in ids if i not in set(val))
+    if not train:
+        raise ValueError("no training episodes left after the validation split")
+    return train, val
+
+
+def build_train_data(
+    corpus: Corpus,
+    annotations: Mapping[int, object],
+    cfg: Config,
+    n_stages: int,
+    *,
+    val_episodes: Sequence[int] = (),
+) -> tuple[TrainData, Split]:
+    """Device arrays for training; `annotations` maps episode id to an `EpisodeAnnotation`.
+
+    Episodes without an annotation (outcome unknown) are left out of training and validation.
+    """
+    usable = [ep for ep in corpus.episodes if ep.episode in annotations]
+    left_out = tuple(ep.episode for ep in corpus.episodes if ep.episode not in annotations)
+    if not usable:
+        raise ValueError("no episode of the corpus has a known outcome")
+    train_ids, val_ids = split_episodes(
+        [ep.episode for ep in usable], cfg.train.val_fraction, cfg.train.seed, val_episodes
+    )
+    length = max(ep.n_rows for ep in usable)
+    n = len(corpus.features)
+    row_episode = np.zeros(n, np.int32)
+    row_k = np.zeros(n, np.int32)
+    first_row = np.zeros(n, np.int32)
+    group = np.zeros(n, np.int32)
+    is_train = np.zeros(n, bool)
+    is_val = np.zeros(n, bool)
+    duration = np.zeros(n, np.float32)
+    inputs, train_set, val_set = [], set(train_ids), set(val_ids)
+    for ep in corpus.episodes:
+        rows = slice(ep.first_row, ep.first_row + ep.n_rows)
+        first_row[rows] = ep.first_row
+        row_k[rows] = np.arange(ep.n_rows)
+        duration[rows] = ep.duration_s
+        if ep.episode not in annotations:
+            continue
+        ann = annotations[ep.episode]
+        row_episode[rows] = len(inputs)
+        inputs.append(
+            L.inputs_from_annotation(
+                ann,
+                corpus.timestamp[rows],
+                n_stages,
+                takeover=corpus.takeover[rows],
+                duration=ep.duration_s,
+                length=length,
+            )
+        )
+        expert = ep.source == "expert"
+        failed = ann.outcome == "failure"
+        group[rows] = GROUPS.index(
+            f"{'expert' if expert else 'rollout'}-{'fail' if failed else 'success'}"
+        )
+        is_train[rows] = ep.episode in train_set
+        is_val[rows] = ep.episode in val_set
+    val = np.flatnonzero(is_val).astype(np.int32)
+    padded = max(EVAL_CHUNK, -(-len(val) // EVAL_CHUNK) * EVAL_CHUNK)
+    val_rows = np.zeros(padded, np.int32)
+    val_rows[: len(val)] = val
+    val_valid = np.arange(padded) < len(val)
+    data = TrainData(
+        features=jnp.asarray(corpus.features, jnp.float32),
+        state=jnp.asarray(corpus.state, jnp.float32),
+        time=time_features(corpus.timestamp, duration, cfg.model),
+        first_row=jnp.asarray(first_row),
+        row_episode=jnp.asarray(row_episode),
+        row_k=jnp.asarray(row_k),
+        group=jnp.asarray(group),
+        takeover=jnp.asarray(corpus.takeover, bool),
+        is_train=jnp.asarray(is_train),
+        val_rows=jnp.asarray(val_rows),
+        val_valid=jnp.asarray(val_valid),
+        episodes=jax.tree.map(jnp.asarray, L.stack(inputs)),
+    )
+    return data, Split(train=train_ids, val=val_ids, left_out=left_out)
+
+
+def row_labels(data: TrainData, params: L.LabelParams) -> L.Labels:
+    """Per-row labels `[n]` for one set of (traced) label parameters."""
+    per_episode = L.batch_labels(data.episodes, params)  # [E, L]
+    return jax.tree.map(lambda x: x[data.row_episode, data.row_k], per_episode)
+
+
+def n_train_rows(data: TrainData) -> int:
+    return int(np.asarray(data.is_train).sum())
+
+
+def describe(split: Split) -> str:
+    return f"{len(split.train)} training episodes, {len(split.val)} validation episodes" + (
+        f", {len(split.left_out)} left out (outcome unknown)" if split.left_out else ""
+    )

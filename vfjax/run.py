@@ -1,0 +1,226 @@
+"""The host loop around the jitted epoch: checkpoints, early stopping, history, resume.
+
+A run trains M members (M = 1 for `vf train`, more for a sweep) as one vmapped program. After
+every epoch it keeps each member's best parameters (by validation MSE of `V_mc`), applies early
+stopping as bookkeeping (a stopped member keeps its best; the loop ends when all have stopped or
+`max_epochs` is reached), and checkpoints with Orbax. A run directory holds:
+
+    config.json         the configuration
+    assets.json         what evaluation and export need besides weights: the feature store's
+                        header, the split, each member's hyperparameters
+    history.csv         one line per member and epoch
+    checkpoints/N/      Orbax: `state` (to resume), `best` (inference parameters), `meta`
+
+Evaluation and export restore only the `best` item; `--resume` restores all three.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from vfjax.config import Config
+from vfjax.data import Split, TrainData
+from vfjax.train import HParams, make_train
+
+HISTORY_COLUMNS = (
+    "epoch", "member", "loss", "loss_mc", "loss_bin",
+    "val_mse", "val_mae", "val_loss_mc", "val_loss_bin", "windows_per_s",
+)  # fmt: skip
+
+
+class RunExistsError(ValueError):
+    pass
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    best_epoch: list[int]  # per member, 1-based (0: never validated)
+    best_val_mse: list[float]
+    epochs_run: int
+    history: list[dict[str, Any]]
+
+
+def _hparams_json(hp: HParams) -> list[dict[str, Any]]:
+    flat = {
+        k: np.asarray(v).tolist()
+        for k, v in {
+            "seed": hp.seed, "lr": hp.lr, "weight_decay": hp.weight_decay, "w_fail": hp.w_fail,
+            "beta": hp.beta, "takeover_share": hp.takeover_share,
+            "label_shape": hp.labels.shape, "gamma": hp.labels.gamma,
+        }.items()
+    }  # fmt: skip
+    n = len(flat["seed"])
+    return [{k: v[i] for k, v in flat.items()} for i in range(n)]
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _history_csv(history: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=HISTORY_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(history)
+    return buf.getvalue()
+
+
+def prepare_run_dir(out: Path, *, resume: bool, force: bool) -> bool:
+    """Create or reuse `out`; returns whether there is a checkpoint to resume from."""
+    has_ckpt = (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir())
+    if out.exists() and any(out.iterdir()):
+        if force:
+            shutil.rmtree(out)
+        elif resume:
+            if not has_ckpt:
+                raise RunExistsError(f"{out}: nothing to resume (no checkpoint); use --force")
+            return True
+        else:
+            raise RunExistsError(
+                f"{out} exists; pass --resume to continue it or --force to start over"
+            )
+    elif resume:
+        raise RunExistsError(f"{out}: nothing to resume (no such run)")
+    out.mkdir(parents=True, exist_ok=True)
+    return False
+
+
+def fit(
+    cfg: Config,
+    data: TrainData,
+    split: Split,
+    n_train_rows: int,
+    members: HParams,
+    out: Path,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    assets: dict[str, Any] | None = None,
+    max_epochs: int | None = None,
+    log=print,
+) -> RunResult:
+    """Train the stacked `members` (leading axis M) and checkpoint into `out`."""
+    out = Path(out).absolute()
+    resuming = prepare_run_dir(out, resume=resume, force=force)
+    trainer = make_train(cfg, data, n_train_rows)
+    n_members = int(np.asarray(members.seed).shape[0])
+    max_epochs = cfg.train.max_epochs if max_epochs is None else max_epochs
+    patience = cfg.train.patience
+
+    init = jax.jit(jax.vmap(trainer.init))
+    epoch_fn = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
+
+    @jax.jit
+    def keep_best(best, params, improved):
+        pick = lambda b, p: jnp.where(improved.reshape((-1,) + (1,) * (p.ndim - 1)), p, b)  # noqa: E731
+        return jax.tree.map(pick, best, params)
+
+    manager = ocp.CheckpointManager(
+        out / "checkpoints",
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True),
+        item_names=("state", "best", "meta"),
+    )
+    abstract_state = jax.eval_shape(init, members)
+    if resuming:
+        step = manager.latest_step()
+        restored = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract_state),
+                best=ocp.args.StandardRestore(abstract_state.params),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
+        state, best, meta = restored.state, restored.best, restored.meta
+        log(f"resuming {out} after epoch {meta['epoch']}")
+    else:
+        _write_atomic(out / "config.json", cfg.to_json() + "\n")
+        info = {"split": vars(split), "members": _hparams_json(members), **(assets or {})}
+        _write_atomic(out / "assets.json", json.dumps(info, indent=2, default=str) + "\n")
+        state = init(members)
+        best = jax.tree.map(jnp.copy, state.params)
+        meta = {
+            "epoch": 0,
+            "best_val_mse": [float("inf")] * n_members,
+            "best_epoch": [0] * n_members,
+            "since_best": [0] * n_members,
+            "history": [],
+        }
+
+    windows_per_epoch = trainer.steps_per_epoch * cfg.train.batch_size * n_members
+    while meta["epoch"] < max_epochs and not all(s >= patience for s in meta["since_best"]):
+        t0 = time.perf_counter()
+        state, metrics = epoch_fn(state, members, data)
+        metrics = jax.device_get(metrics)  # the only host fetch of the epoch
+        rate = windows_per_epoch / (time.perf_counter() - t0)
+        meta["epoch"] += 1
+        epoch = meta["epoch"]
+        mse = np.asarray(metrics["val_mse"])
+        improved = np.zeros(n_members, bool)
+        for m in range(n_members):
+            if meta["since_best"][m] >= patience:
+                continue  # stopped: bookkeeping only, its best is kept
+            if mse[m] < meta["best_val_mse"][m]:
+                improved[m] = True
+                meta["best_val_mse"][m] = float(mse[m])
+                meta["best_epoch"][m] = epoch
+                meta["since_best"][m] = 0
+            else:
+                meta["since_best"][m] += 1
+            row = {k: float(np.asarray(metrics[k])[m]) for k in HISTORY_COLUMNS[2:-1]}
+            meta["history"].append({"epoch": epoch, "member": m, **row, "windows_per_s": rate})
+        best = keep_best(best, state.params, jnp.asarray(improved))
+        manager.save(
+            epoch,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state),
+                best=ocp.args.StandardSave(best),
+                meta=ocp.args.JsonSave(meta),
+            ),
+        )
+        manager.wait_until_finished()
+        _write_atomic(out / "history.csv", _history_csv(meta["history"]))
+        i = int(np.argmin(meta["best_val_mse"]))
+        log(
+            f"epoch {epoch:3d}/{max_epochs}  loss {float(np.mean(metrics['loss'])):.4f}  "
+            f"val_mse {float(np.min(mse)):.5f}  best {meta['best_val_mse'][i]:.5f} "
+            f"@{meta['best_epoch'][i]}  {rate:,.0f} windows/s"
+        )
+    manager.close()
+    return RunResult(
+        run_dir=out,
+        best_epoch=list(meta["best_epoch"]),
+        best_val_mse=list(meta["best_val_mse"]),
+        epochs_run=meta["epoch"],
+        history=meta["history"],
+    )
+
+
+def load_best_params(run_dir: Path, cfg: Config, n_members: int = 1):
+    """The `best` item of a run's latest checkpoint (inference parameters, stacked by member)."""
+    from vfjax.model import init_params
+
+    run_dir = Path(run_dir).absolute()
+    manager = ocp.CheckpointManager(run_dir / "checkpoints", item_names=("state", "best", "meta"))
+    one = jax.eval_shape(lambda k: init_params(cfg.model, k), jax.random.PRNGKey(0))
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_members, *x.shape), x.dtype), one)
+    restored = manager.restore(
+        manager.latest_step(), args=ocp.args.Composite(best=ocp.args.StandardRestore(abstract))
+    )
+    manager.close()
+    return restored.best

@@ -1,0 +1,38 @@
+"""The grouped balanced sampler (paper: training objective section), on the device.
+
+Each non-empty group of {expert-success, expert-fail, rollout-success, rollout-fail} gets the
+same share of the sampling mass, spread uniformly over its training rows; empty groups drop out.
+Takeover rows are then capped at `takeover_share` of the mass (the paper: about 20 %), the rest
+rescaled to fill it. Drawing a batch is a pure function of a key: a binary search of uniforms in
+the cumulative distribution, so a step samples with no host round trip.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from vfjax.data import GROUPS
+
+
+def row_probabilities(
+    group: jax.Array, is_train: jax.Array, takeover: jax.Array, takeover_share: jax.Array
+) -> jax.Array:
+    """Sampling probability of every row `[n]` (0 off the training set); sums to 1."""
+    onehot = (group[:, None] == jnp.arange(len(GROUPS))) & is_train[:, None]  # [n, G]
+    counts = onehot.sum(axis=0)
+    share = jnp.where(counts > 0, 1.0 / jnp.maximum((counts > 0).sum(), 1), 0.0)
+    p = (onehot * (share / jnp.maximum(counts, 1))).sum(axis=1)
+    # Cap the takeover rows' mass; below the cap it is left as the groups make it.
+    mass = jnp.sum(jnp.where(takeover, p, 0.0))
+    capped = jnp.minimum(mass, takeover_share)
+    scale_to = jnp.where(mass > 0, capped / jnp.maximum(mass, 1e-12), 1.0)
+    scale_rest = jnp.where(mass < 1, (1 - capped) / jnp.maximum(1 - mass, 1e-12), 1.0)
+    p = p * jnp.where(takeover, scale_to, scale_rest)
+    return p / jnp.sum(p)
+
+
+def sample_rows(key: jax.Array, cdf: jax.Array, batch_size: int) -> jax.Array:
+    """`batch_size` row indices drawn with replacement from the cumulative distribution `cdf`."""
+    u = jax.random.uniform(key, (batch_size,), maxval=cdf[-1])
+    return jnp.clip(jnp.searchsorted(cdf, u, side="right"), 0, cdf.shape[0] - 1)
