@@ -121,3 +121,21 @@ def test_time_feature_variants():
     horizon = time_features(t, 20.0, ModelConfig(time_features="horizon", nominal_horizon_s=40.0))
     np.testing.assert_allclose(horizon[:, 1], [0, 0.125, 0.25])
     assert time_features(t, 20.0, ModelConfig(time_features="seconds")).shape == (3, 1)
+
+
+def test_bf16_matmuls_stay_close_to_float32_with_float32_gradients():
+    cfg = tiny()
+    bf = ModelConfig(**{**cfg.__dict__, "matmul": "bfloat16"})
+    params = init_params(cfg, jax.random.key(0))
+    x = inputs(cfg, jax.random.key(4), batch=8)
+
+    def loss(params, c):
+        v_mc, v_bin = ValueFormer(c).apply({"params": params}, *x)
+        return jnp.mean(v_mc**2 + v_bin**2)
+
+    l32, g32 = jax.value_and_grad(loss)(params, cfg)
+    l16, g16 = jax.value_and_grad(loss)(params, bf)
+    assert float(l16) == pytest.approx(float(l32), rel=0.05)
+    for a, b in zip(jax.tree.leaves(g32), jax.tree.leaves(g16), strict=True):
+        assert b.dtype == jnp.float32
+        np.testing.assert_allclose(b, a, rtol=0.1, atol=0.05 * float(jnp.abs(a).max()) + 1e-6)

@@ -86,6 +86,9 @@ class ModelConfig:
     bin_dropout: float = 0.4  # on the path that feeds the V_bin head
     time_features: str = "paper"  # "paper" (seconds, fraction), "seconds", "horizon"
     nominal_horizon_s: float = 75.0  # the fraction's denominator for time_features="horizon"
+    # Dense layers' matmuls: "float32", or "bfloat16" inputs with float32 accumulation in the
+    # forward and backward passes (parameters and activations stay float32).
+    matmul: str = "float32"
 
     def __post_init__(self):
         for name in ("n_views", "view_dim", "state_dim", "d_model", "n_layers", "n_heads"):
@@ -102,6 +105,10 @@ class ModelConfig:
             f"model.time_features must be paper, seconds or horizon, got {self.time_features!r}",
         )
         _check(self.nominal_horizon_s > 0.0, "model.nominal_horizon_s must be > 0")
+        _check(
+            self.matmul in ("float32", "bfloat16"),
+            f"model.matmul must be float32 or bfloat16, got {self.matmul!r}",
+        )
 
 
 @dataclass(frozen=True)

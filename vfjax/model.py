@@ -13,11 +13,58 @@ Parameter names follow PyTorch's nn.TransformerEncoderLayer (fused `in_proj` q/k
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from vfjax.config import ModelConfig
+
+# torch's LayerNorm epsilon (flax defaults to 1e-6): the exported twin must compute the same.
+LayerNorm = functools.partial(nn.LayerNorm, epsilon=1e-5)
+
+
+@jax.custom_vjp
+def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """`x @ w` with bfloat16 inputs and float32 accumulation, forward and backward.
+
+    Plain `dtype=bfloat16` layers run bf16-in/bf16-out matmuls, which take a slow path on these
+    CPUs; bf16-in/f32-out ones use the AMX units. The custom gradient keeps the backward matmuls
+    on the same fast path (docs/benchmarks.md).
+    """
+    return _bf16_dot(x, w)
+
+
+def _bf16_dot(x, w):
+    bf = jnp.bfloat16
+    return jnp.matmul(x.astype(bf), w.astype(bf), preferred_element_type=jnp.float32)
+
+
+def _bf16_fwd(x, w):
+    return _bf16_dot(x, w), (x, w)
+
+
+def _bf16_bwd(res, g):
+    x, w = res
+    gx = _bf16_dot(g, w.T)
+    gw = _bf16_dot(x.reshape(-1, x.shape[-1]).T, g.reshape(-1, g.shape[-1]))
+    return gx.astype(x.dtype), gw.astype(w.dtype)
+
+
+bf16_matmul.defvjp(_bf16_fwd, _bf16_bwd)
+
+
+def _bf16_dot_general(x, w, dimension_numbers, precision=None, preferred_element_type=None):
+    # What nn.Dense asks for: contract x's last axis with the kernel's first, no batch axes.
+    assert dimension_numbers == (((x.ndim - 1,), (0,)), ((), ())), dimension_numbers
+    return bf16_matmul(x, w)
+
+
+def dense(cfg: ModelConfig, features: int, name: str) -> nn.Dense:
+    return nn.Dense(
+        features, name=name, dot_general=_bf16_dot_general if cfg.matmul == "bfloat16" else None
+    )
 
 
 def time_features(t_s: jax.Array, duration_s: jax.Array, cfg: ModelConfig) -> jax.Array:
@@ -51,67 +98,63 @@ def window_rows(row: jax.Array, first_row: jax.Array, seq_len: int) -> jax.Array
 
 
 class CausalSelfAttention(nn.Module):
-    d_model: int
-    n_heads: int
-    dropout: float
+    cfg: ModelConfig
 
     @nn.compact
     def __call__(self, x_BSD: jax.Array, train: bool) -> jax.Array:
+        c = self.cfg
         B, S, D = x_BSD.shape
-        H, K = self.n_heads, self.d_model // self.n_heads
-        qkv = nn.Dense(3 * D, name="in_proj")(x_BSD).reshape(B, S, 3, H, K)
+        H, K = c.n_heads, c.d_model // c.n_heads
+        qkv = dense(c, 3 * D, "in_proj")(x_BSD).reshape(B, S, 3, H, K)
         q_BSHK, k_BSHK, v_BSHK = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        logits_BHSS = jnp.einsum("bshk,bthk->bhst", q_BSHK, k_BSHK) / jnp.sqrt(K).astype(
-            x_BSD.dtype
-        )
+        logits_BHSS = jnp.einsum("bshk,bthk->bhst", q_BSHK, k_BSHK) / jnp.sqrt(jnp.float32(K))
         causal_SS = jnp.tril(jnp.ones((S, S), bool))  # query s attends to keys t <= s only
         logits_BHSS = jnp.where(causal_SS, logits_BHSS, jnp.finfo(logits_BHSS.dtype).min)
         attn_BHSS = jax.nn.softmax(logits_BHSS, axis=-1)
-        attn_BHSS = nn.Dropout(self.dropout)(attn_BHSS, deterministic=not train)
+        attn_BHSS = nn.Dropout(c.dropout)(attn_BHSS, deterministic=not train)
         out_BSHK = jnp.einsum("bhst,bthk->bshk", attn_BHSS, v_BSHK)
-        return nn.Dense(D, name="out_proj")(out_BSHK.reshape(B, S, D))
+        return dense(c, D, "out_proj")(out_BSHK.reshape(B, S, D))
 
 
 class EncoderLayer(nn.Module):
     """Pre-norm: x + drop(attn(norm1(x))), then x + drop(ffn(norm2(x))); GELU, FFN 4 x d_model."""
 
-    d_model: int
-    n_heads: int
-    dropout: float
+    cfg: ModelConfig
 
     @nn.compact
     def __call__(self, x_BSD: jax.Array, train: bool) -> jax.Array:
-        drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=not train)  # noqa: E731
-        h = CausalSelfAttention(self.d_model, self.n_heads, self.dropout, name="self_attn")(
-            nn.LayerNorm(name="norm1")(x_BSD), train
-        )
+        c = self.cfg
+        drop = lambda y: nn.Dropout(c.dropout)(y, deterministic=not train)  # noqa: E731
+        h = CausalSelfAttention(c, name="self_attn")(LayerNorm(name="norm1")(x_BSD), train)
         x_BSD = x_BSD + drop(h)
-        h = nn.Dense(4 * self.d_model, name="linear1")(nn.LayerNorm(name="norm2")(x_BSD))
-        h = nn.Dense(self.d_model, name="linear2")(drop(nn.gelu(h, approximate=False)))
+        h = dense(c, 4 * c.d_model, "linear1")(LayerNorm(name="norm2")(x_BSD))
+        h = dense(c, c.d_model, "linear2")(drop(nn.gelu(h, approximate=False)))
         return x_BSD + drop(h)
 
 
 class ValueHead(nn.Module):
     """`V_mc`: Linear-LayerNorm-GELU-Dropout twice, then Linear to one logit (256-512-256-1)."""
 
-    dropout: float
+    cfg: ModelConfig
 
     @nn.compact
     def __call__(self, h: jax.Array, train: bool) -> jax.Array:
         for i, width in enumerate((512, 256)):
-            h = nn.Dense(width, name=f"fc{i}")(h)
-            h = nn.gelu(nn.LayerNorm(name=f"norm{i}")(h), approximate=False)
-            h = nn.Dropout(self.dropout)(h, deterministic=not train)
-        return nn.Dense(1, name="out")(h)[..., 0]
+            h = dense(self.cfg, width, f"fc{i}")(h)
+            h = nn.gelu(LayerNorm(name=f"norm{i}")(h), approximate=False)
+            h = nn.Dropout(self.cfg.dropout)(h, deterministic=not train)
+        return dense(self.cfg, 1, "out")(h)[..., 0]
 
 
 class BinaryHead(nn.Module):
     """`V_bin`: 256-128-1 with GELU."""
 
+    cfg: ModelConfig
+
     @nn.compact
     def __call__(self, h: jax.Array) -> jax.Array:
-        h = nn.gelu(nn.Dense(128, name="fc0")(h), approximate=False)
-        return nn.Dense(1, name="out")(h)[..., 0]
+        h = nn.gelu(dense(self.cfg, 128, "fc0")(h), approximate=False)
+        return dense(self.cfg, 1, "out")(h)[..., 0]
 
 
 class ValueFormer(nn.Module):
@@ -141,19 +184,19 @@ class ValueFormer(nn.Module):
         if S > c.seq_len:
             raise ValueError(f"window of {S} samples is longer than seq_len {c.seq_len}")
         x_BSD = (
-            nn.Dense(c.d_model, name="vision_proj")(features_BSF)
-            + nn.Dense(c.d_model, name="state_proj")(state_BSQ)
-            + nn.Dense(c.d_model, name="time_proj")(time_BST)
+            dense(c, c.d_model, "vision_proj")(features_BSF)
+            + dense(c, c.d_model, "state_proj")(state_BSQ)
+            + dense(c, c.d_model, "time_proj")(time_BST)
         )
         pos_SD = self.param("pos_embed", nn.initializers.normal(0.02), (c.seq_len, c.d_model))
         x_BSD = x_BSD + pos_SD[:S]
         for i in range(c.n_layers):
-            x_BSD = EncoderLayer(c.d_model, c.n_heads, c.dropout, name=f"layers_{i}")(x_BSD, train)
+            x_BSD = EncoderLayer(c, name=f"layers_{i}")(x_BSD, train)
         h = x_BSD if all_positions else x_BSD[:, -1]
-        h = nn.LayerNorm(name="final_norm")(h)
-        v_mc = ValueHead(c.dropout, name="mc_head")(h, train)
+        h = LayerNorm(name="final_norm")(h)
+        v_mc = ValueHead(c, name="mc_head")(h, train)
         h_bin = nn.Dropout(c.bin_dropout)(h, deterministic=not train)
-        v_bin = BinaryHead(name="bin_head")(h_bin)
+        v_bin = BinaryHead(c, name="bin_head")(h_bin)
         return v_mc, v_bin
 
 

@@ -1,0 +1,235 @@
+"""Training throughput at the paper's main shapes: the jitted JAX epoch vs the PyTorch stack.
+
+In one process, on the same random corpus (20,000 rows of 6 x 1024 features, windows of 16,
+batch 256): the vfjax epoch program (sampling, gathering, model, loss and AdamW under one
+`lax.scan`) in float32 and with bf16 matmuls; the PyTorch twin (`features.model_torch`) with the
+same loss and AdamW, eager float32, eager bf16 autocast and, with --compile, `torch.compile`.
+Also: model FLOPs per window (XLA's cost analysis of one training step), the achieved FLOP/s
+against a jitted 4096^2 matmul measured here, and the share of the step spent sampling and
+gathering. Run: `python experiments/bench_train.py [--steps 8] [--compile]`.
+"""
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+
+from features.model_torch import ValueFormerTorch
+from vfjax.config import get_config, override
+from vfjax.data import Corpus, EpisodeRecord, build_train_data
+from vfjax.train import HParams, make_train
+
+ROWS, EP_LEN = 20_000, 160
+
+
+def corpus(cfg):
+    rng = np.random.default_rng(0)
+    n_ep = ROWS // EP_LEN
+    F = cfg.model.n_views * cfg.model.view_dim
+    records = tuple(
+        EpisodeRecord(e, "rollout", e * EP_LEN, EP_LEN, EP_LEN * 0.5) for e in range(n_ep)
+    )
+    t = np.tile(np.arange(EP_LEN) * 0.5, n_ep).astype(np.float32)
+    c = Corpus(
+        features=rng.normal(size=(ROWS, F)).astype(np.float32),
+        state=rng.normal(size=(ROWS, cfg.model.state_dim)).astype(np.float32),
+        timestamp=t,
+        takeover=np.zeros(ROWS, bool),
+        episodes=records,
+    )
+    from vfjax.annotations import EpisodeAnnotation
+
+    anns = {
+        e: EpisodeAnnotation(e, "failure", stages_done=2, t_fail=40.0) if e % 10 == 0
+        else EpisodeAnnotation(e, "success")
+        for e in range(n_ep)
+    }  # fmt: skip
+    return c, anns
+
+
+def bench_jax(cfg, steps, repeats=3):
+    c, anns = corpus(cfg)
+    # Train on just enough rows for `steps` steps; validate on one chunk (timed apart).
+    val = list(range(0, len(c.episodes), len(c.episodes) // 2))[:1]
+    data, _ = build_train_data(c, anns, cfg, n_stages=6, val_episodes=val)
+    n_train = steps * cfg.train.batch_size
+    trainer = make_train(cfg, data, n_train)
+    hp = jax.tree.map(lambda x: x[None], HParams.from_config(cfg))
+    init = jax.jit(jax.vmap(trainer.init))
+    epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
+    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, 0, None)))
+    state = init(hp)
+    t0 = time.perf_counter()
+    state, m = epoch(state, hp, data)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(evaluate(state.params, hp, data))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, m = epoch(state, hp, data)
+        jax.block_until_ready(m)
+        t1 = time.perf_counter()
+        jax.block_until_ready(evaluate(state.params, hp, data))
+        validation_s = time.perf_counter() - t1
+        times.append(t1 - t0 - validation_s)  # the epoch includes one validation pass
+    step_s = float(np.median(times)) / steps
+    return step_s, compile_s, data, trainer, hp
+
+
+def sampling_share(cfg, data, trainer, hp, steps):
+    """Time of the epoch's sampling + window gathering alone, per step."""
+    from vfjax.data import row_labels
+    from vfjax.model import window_rows
+    from vfjax.sampler import row_probabilities, sample_rows
+
+    B, S = cfg.train.batch_size, cfg.model.seq_len
+    hp1 = jax.tree.map(lambda x: x[0], hp)
+
+    @jax.jit
+    def gather_only(key):
+        labels = row_labels(data, hp1.labels)
+        cdf = jnp.cumsum(
+            row_probabilities(data.group, data.is_train, data.takeover, hp1.takeover_share)
+        )
+
+        def step(acc, k):
+            rows = sample_rows(k, cdf, B)
+            win = window_rows(rows, data.first_row[rows], S)
+            x = data.features[win].sum() + data.state[win].sum() + data.time[win].sum()
+            return acc + x + labels.v_mc[rows].sum(), None
+
+        return jax.lax.scan(step, 0.0, jax.random.split(key, steps))[0]
+
+    jax.block_until_ready(gather_only(jax.random.PRNGKey(0)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(gather_only(jax.random.PRNGKey(1)))
+    return (time.perf_counter() - t0) / steps
+
+
+def step_flops(cfg):
+    """XLA's FLOP count of one training step's model: forward and backward of the loss on a batch."""
+    from vfjax.losses import bin_loss, mc_loss
+    from vfjax.model import ValueFormer, init_params
+
+    m, B = cfg.model, cfg.train.batch_size
+    model = ValueFormer(m)
+    params = jax.eval_shape(lambda k: init_params(m, k), jax.random.PRNGKey(0))
+    x = (
+        jax.ShapeDtypeStruct((B, m.seq_len, m.n_views * m.view_dim), jnp.float32),
+        jax.ShapeDtypeStruct((B, m.seq_len, m.state_dim), jnp.float32),
+        jax.ShapeDtypeStruct((B, m.seq_len, 2), jnp.float32),
+    )
+    target = jax.ShapeDtypeStruct((B,), jnp.float32)
+
+    def loss(params, f, s, t, v, key):
+        v_mc, v_bin = model.apply({"params": params}, f, s, t, train=True, rngs={"dropout": key})
+        return mc_loss(v_mc, v, v, 1.0) + bin_loss(v_bin, v, v)
+
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    lowered = jax.jit(jax.value_and_grad(loss)).lower(params, *x, target, key)
+    cost = lowered.compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost["flops"])
+
+
+def matmul_peak(dtype_in, out=jnp.float32, n=4096):
+    a = jnp.ones((n, n), dtype_in)
+    f = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=out))
+    jax.block_until_ready(f(a, a))
+    t0 = time.perf_counter()
+    for _ in range(5):
+        jax.block_until_ready(f(a, a))
+    return 2 * n**3 * 5 / (time.perf_counter() - t0)
+
+
+def bench_torch(cfg, steps, mode):
+    torch.manual_seed(0)
+    m = cfg.model
+    model = ValueFormerTorch(vars(m) | {})
+    if mode == "compile":
+        model = torch.compile(model)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.05)
+    B, S, F = cfg.train.batch_size, m.seq_len, m.n_views * m.view_dim
+    feats = torch.randn(ROWS, F)
+    state, tfeat = torch.randn(ROWS, m.state_dim), torch.rand(ROWS, 2)
+    gen = torch.Generator().manual_seed(0)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+
+    def step():
+        rows = torch.randint(S, ROWS, (B,), generator=gen)
+        win = rows[:, None] + torch.arange(1 - S, 1)
+        v, vb = torch.rand(B), (torch.rand(B) > 0.05).float()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
+            v_mc, v_bin = model(feats[win], state[win], tfeat[win])
+        alpha = torch.clamp((vb == 0).sum() / (vb == 1).sum().clamp(min=1), 0.1, 10.0)
+        loss = bce(v_mc.float(), v) + bce(v_bin.float(), vb, pos_weight=alpha)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    model.train()
+    t0 = time.perf_counter()
+    step()
+    compile_s = time.perf_counter() - t0
+    step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return (time.perf_counter() - t0) / steps, compile_s
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument(
+        "--compile", action="store_true", help="also time torch.compile (slow cold start)"
+    )
+    args = ap.parse_args()
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    base = get_config("paper-main")
+    B = base.train.batch_size
+    print(f"devices: {jax.devices()}  torch threads: {torch.get_num_threads()}")
+    print(
+        f"shapes: batch {B}, seq_len {base.model.seq_len}, features {base.model.n_views} x {base.model.view_dim}"
+    )
+
+    results = {}
+    peak32 = matmul_peak(jnp.float32)
+    peak16 = matmul_peak(jnp.bfloat16)
+    print(
+        f"jitted 4096^2 matmul peak: float32 {peak32 / 1e9:.0f} GFLOP/s, bf16-in/f32-out {peak16 / 1e9:.0f} GFLOP/s"
+    )
+    for name, matmul in (("jax float32", "float32"), ("jax bf16 matmuls", "bfloat16")):
+        cfg = override(base, [f"model.matmul={matmul}"])
+        step_s, compile_s, data, trainer, hp = bench_jax(cfg, args.steps)
+        flops = step_flops(cfg)
+        gather_s = sampling_share(cfg, data, trainer, hp, args.steps)
+        peak = peak16 if matmul == "bfloat16" else peak32
+        results[name] = B / step_s
+        print(
+            f"{name:18s} {B / step_s:7.0f} windows/s  (compile {compile_s:.1f} s; "
+            f"{flops / B / 1e6:.0f} MFLOP/window; {flops / step_s / 1e9:.0f} GFLOP/s = "
+            f"{flops / step_s / peak:.0%} of peak; sampling+gather {gather_s / step_s:.1%} of the step)"
+        )
+        del data, trainer
+    for name, mode in (
+        ("torch eager f32", "eager"),
+        ("torch eager bf16", "bf16"),
+        ("torch.compile", "compile"),
+    ):
+        if mode == "compile" and not args.compile:
+            continue
+        step_s, compile_s = bench_torch(base, args.steps, mode)
+        results[name] = B / step_s
+        print(f"{name:18s} {B / step_s:7.0f} windows/s  (first step {compile_s:.1f} s)")
+    fastest_torch = max(v for k, v in results.items() if k.startswith("torch"))
+    fastest_jax = max(v for k, v in results.items() if k.startswith("jax"))
+    print(f"fastest JAX / fastest PyTorch: {fastest_jax / fastest_torch:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
