@@ -126,3 +126,14 @@ def test_losses_match_hand_computed_values():
     sp = np.log1p(np.exp(-1.0))
     np.testing.assert_allclose(losses.bin_loss(lb, vb, mask), (3 * sp / 3 + sp) / 4, rtol=1e-6)
     assert float(losses.pos_weight(jnp.ones(100), jnp.ones(100), (0.1, 10.0))) == pytest.approx(0.1)
+
+
+@pytest.mark.slow
+def test_bf16_matmuls_train_to_the_same_validation_error(toy, tmp_path):
+    data, split, n_train = toy
+    results = {}
+    for matmul in ("float32", "bfloat16"):
+        cfg = override(CFG, [f"model.matmul={matmul}"])
+        res = fit(cfg, data, split, n_train, members(0), tmp_path / matmul, log=lambda s: None)
+        results[matmul] = res.best_val_mse[0]
+    assert results["bfloat16"] == pytest.approx(results["float32"], rel=0.25, abs=2e-3)
