@@ -140,7 +140,7 @@ def annotations_check(
         Path | None,
         typer.Option(
             help="Directory of failures.csv, intervals.csv, severity.csv "
-            "[default: DATASET/annotations]."
+            "(default: DATASET/annotations)."
         ),
     ] = None,
     task: Annotated[
@@ -211,6 +211,99 @@ def annotations_check(
             " ..." if len(result.unknown) > 20 else ""
         )
         typer.echo(f"  outcome unknown, left out: {len(result.unknown)} episode(s): {shown}")
+
+
+# ----------------------------------------------------------------------------------- train
+
+
+@app.command("train")
+def train(
+    store: Annotated[
+        str, typer.Argument(help="Feature store written by `vf extract` (path or URL).")
+    ],
+    out: Annotated[
+        Path, typer.Option(help="Run directory to write (checkpoints, config, history).")
+    ],
+    config: Annotated[
+        str, typer.Option(help="Named configuration (`vf config list`).")
+    ] = "paper-main",
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a field: section.field=value (repeatable)."),
+    ] = None,
+    annotations: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Annotation directory of each source dataset, in the store's order "
+            "(default: each dataset's annotations/ folder)."
+        ),
+    ] = None,
+    task_file: Annotated[
+        Path | None,
+        typer.Option(help="Stage vocabulary as TOML (default: the config's data.task)."),
+    ] = None,
+    val_episode: Annotated[
+        list[int] | None,
+        typer.Option(help="Store episode to validate on, repeatable (default: a seeded split)."),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option(help="Continue the run in --out from its checkpoint.")
+    ] = False,
+    force: Annotated[
+        bool, typer.Option(help="Delete an existing run in --out and start over.")
+    ] = False,
+) -> None:
+    """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept."""
+    from vfjax.annotations import AnnotationError
+    from vfjax.config import get_config, override
+    from vfjax.data import build_train_data, describe, load_corpus, n_train_rows, store_annotations
+    from vfjax.run import RunExistsError, fit
+    from vfjax.store import StoreError, open_store
+    from vfjax.train import HParams, stack_members
+
+    try:
+        fs = open_store(store)
+        cfg = get_config(config)
+        # The store fixes the input widths; the configuration fixes everything else.
+        widths = [
+            f"model.n_views={fs.n_views}",
+            f"model.view_dim={fs.view_dim}",
+            f"model.state_dim={fs.meta['state_dim']}",
+        ]
+        cfg = override(cfg, widths + (set_ or []))
+        stages = _task(cfg.data.task, task_file)
+        anns, _ = store_annotations(fs, stages, annotations)  # unknown ones: in describe()
+        typer.echo(
+            f"store {store}: {fs.n_rows} rows, {fs.n_episodes} episodes; encoder: {fs.provenance()}"
+        )
+        corpus = load_corpus(fs)
+        data, split = build_train_data(
+            corpus, anns, cfg, stages.n_stages, val_episodes=val_episode or ()
+        )
+        typer.echo(f"config {cfg.name}: {describe(split)}")
+        result = fit(
+            cfg,
+            data,
+            split,
+            n_train_rows(data),
+            stack_members([HParams.from_config(cfg)]),
+            out,
+            resume=resume,
+            force=force,
+            assets={
+                "store": {"url": str(store), "meta": fs.meta},
+                "encoder": fs.provenance(),
+                "task": stages.name,
+            },
+        )
+    except AnnotationError as e:
+        _fail(f"{len(e.problems)} annotation problem(s):\n{e}")
+    except (StoreError, RunExistsError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(
+        f"best val MSE {result.best_val_mse[0]:.5f} at epoch {result.best_epoch[0]} of "
+        f"{result.epochs_run}; run in {result.run_dir}"
+    )
 
 
 # ------------------------------------------------------------------- the PyTorch-side steps

@@ -199,3 +199,70 @@ def describe(split: Split) -> str:
     return f"{len(split.train)} training episodes, {len(split.val)} validation episodes" + (
         f", {len(split.left_out)} left out (outcome unknown)" if split.left_out else ""
     )
+
+
+# ------------------------------------------------------------------- from a feature store
+
+
+def load_corpus(store) -> Corpus:
+    """A `vfjax.store.FeatureStore` read into host memory as a `Corpus`."""
+    arrays = store.load()
+    ep = store.episodes
+    records = tuple(
+        EpisodeRecord(
+            episode=int(ep["episode"][i]),
+            source=str(ep["source"][i]),
+            first_row=int(ep["first_row"][i]),
+            n_rows=int(ep["n_rows"][i]),
+            duration_s=float(ep["duration_s"][i]),
+        )
+        for i in range(store.n_episodes)
+    )
+    takeover = arrays.get("intervention", np.zeros(store.n_rows, np.uint8)).astype(bool)
+    return Corpus(
+        features=np.asarray(arrays["features"], np.float32),
+        state=np.asarray(arrays["state"], np.float32),
+        timestamp=np.asarray(arrays["timestamp"], np.float32),
+        takeover=takeover,
+        episodes=records,
+    )
+
+
+def store_annotations(store, task, annotation_dirs: Sequence | None = None):
+    """Each store episode's annotation, from the tables beside each source dataset.
+
+    `annotation_dirs[d]` is dataset d's annotation directory (default `ROOT/annotations`; a
+    missing directory means no tables, so outcomes come from the dataset and its source tag).
+    Returns `({store episode: EpisodeAnnotation}, [store episodes of unknown outcome])`; raises
+    `AnnotationError` naming file, line and problem for any bad row.
+    """
+    from pathlib import Path
+
+    from vfjax.annotations import EpisodeInfo, read_annotations
+
+    sources = store.meta["sources"]
+    if annotation_dirs is not None and len(annotation_dirs) != len(sources):
+        raise ValueError(
+            f"{len(annotation_dirs)} annotation directories for {len(sources)} source datasets"
+        )
+    ep = store.episodes
+    found, unknown = {}, []
+    for d, src in enumerate(sources):
+        directory = (
+            Path(annotation_dirs[d]) if annotation_dirs else Path(src["root"]) / "annotations"
+        )
+        rows = np.flatnonzero(ep["dataset"] == d)
+        infos = {
+            int(ep["episode_index"][i]): EpisodeInfo(
+                episode=int(ep["episode_index"][i]),
+                duration_s=float(ep["duration_s"][i]),
+                outcome=ep["outcome"][i],
+                source=str(ep["source"][i]),
+            )
+            for i in rows
+        }
+        to_store = {int(ep["episode_index"][i]): int(ep["episode"][i]) for i in rows}
+        result = read_annotations(directory, infos, task)
+        found.update({to_store[k]: a for k, a in result.episodes.items()})
+        unknown.extend(to_store[k] for k in result.unknown)
+    return found, sorted(unknown)
