@@ -306,6 +306,99 @@ def train(
     )
 
 
+def _named_sweep(name: str, sweep_file: Path | None):
+    """A sweep from experiments/sweeps.py (or a file of the user's with a SWEEPS dict)."""
+    import difflib
+    import importlib.util
+
+    path = sweep_file or Path(__file__).resolve().parents[1] / "experiments" / "sweeps.py"
+    if not path.is_file():
+        raise ValueError(f"{path}: no sweep file (pass --sweep-file)")
+    spec = importlib.util.spec_from_file_location("vf_sweeps", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    sweeps = module.SWEEPS
+    if name not in sweeps:
+        close = difflib.get_close_matches(name, sweeps, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"unknown sweep {name!r} in {path} (known: {', '.join(sweeps)}){hint}")
+    return sweeps[name]
+
+
+@app.command("sweep")
+def sweep(
+    store: Annotated[str, typer.Argument(help="Feature store written by `vf extract`.")],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Sweep directory (one run per group and chunk, results.csv, results.md)."
+        ),
+    ],
+    sweep_name: Annotated[
+        str,
+        typer.Option(
+            "--sweep", help="label-ablation, seq-len, seeds, hil-grid, or one of --sweep-file."
+        ),
+    ],
+    config: Annotated[
+        str | None, typer.Option(help="Base configuration (default: the sweep's own).")
+    ] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a field of the base config.")
+    ] = None,
+    sweep_file: Annotated[
+        Path | None, typer.Option(help="Python file with a SWEEPS dict of vfjax.sweep.Sweep.")
+    ] = None,
+    chunk: Annotated[int, typer.Option(help="At most this many members per program.")] = 16,
+    annotations: Annotated[
+        list[Path] | None,
+        typer.Option(help="Annotation directory of each source dataset, in the store's order."),
+    ] = None,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted sweep.")] = False,
+    force: Annotated[bool, typer.Option(help="Delete an existing sweep in --out first.")] = False,
+) -> None:
+    """Train a named grid of members, one vmapped program per static shape."""
+    from vfjax.annotations import AnnotationError
+    from vfjax.config import get_config, override
+    from vfjax.data import load_corpus, store_annotations
+    from vfjax.run import RunExistsError
+    from vfjax.store import StoreError, open_store
+    from vfjax.sweep import run_sweep
+
+    try:
+        spec = _named_sweep(sweep_name, sweep_file)
+        fs = open_store(store)
+        widths = [
+            f"model.n_views={fs.n_views}",
+            f"model.view_dim={fs.view_dim}",
+            f"model.state_dim={fs.meta['state_dim']}",
+        ]
+        cfg = override(get_config(config or spec.base), widths + (set_ or []))
+        stages = _task(cfg.data.task, None)
+        anns, _ = store_annotations(fs, stages, annotations)
+        if out.exists() and any(out.iterdir()) and not (resume or force):
+            raise RunExistsError(
+                f"{out} exists; pass --resume to continue it or --force to start over"
+            )
+        rows = run_sweep(
+            spec,
+            cfg,
+            load_corpus(fs),
+            anns,
+            stages.n_stages,
+            out,
+            chunk=chunk,
+            resume=resume,
+            force=force,
+            assets={"store": {"url": str(store)}, "encoder": fs.provenance()},
+        )
+    except AnnotationError as e:
+        _fail(f"{len(e.problems)} annotation problem(s):\n{e}")
+    except (StoreError, RunExistsError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")
+
+
 # ------------------------------------------------------------------- the PyTorch-side steps
 # Steps that need torch, lerobot or MuJoCo live in features/. Each such module defines
 # `register(app)`, adding its commands with typer signatures only; torch is imported inside the

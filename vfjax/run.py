@@ -51,6 +51,7 @@ class RunResult:
     best_val_mse: list[float]
     epochs_run: int
     history: list[dict[str, Any]]
+    n_compiles: int  # programs the epoch compiled to in this call (1: no retrace across epochs)
 
 
 def _hparams_json(hp: HParams) -> list[dict[str, Any]]:
@@ -100,6 +101,23 @@ def prepare_run_dir(out: Path, *, resume: bool, force: bool) -> bool:
     return False
 
 
+def member_sharding(n_members: int):
+    """(member-axis placement, replicated placement) over the devices, or None with one device.
+
+    On a multi-GPU machine the same sweep then runs its members in parallel without code
+    changes; with a member count the devices do not divide, everything stays on one device.
+    """
+    n_dev = jax.device_count()
+    if n_dev == 1 or n_members % n_dev:
+        return None
+    from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+    # Auto axes: XLA propagates the member sharding through gathers and the vmapped switch
+    # (jax 0.10's default, explicit axes, asks for an output sharding on every gather).
+    mesh = jax.make_mesh((n_dev,), ("members",), axis_types=(AxisType.Auto,))
+    return NamedSharding(mesh, PartitionSpec("members")), NamedSharding(mesh, PartitionSpec())
+
+
 def fit(
     cfg: Config,
     data: TrainData,
@@ -122,6 +140,10 @@ def fit(
     max_epochs = cfg.train.max_epochs if max_epochs is None else max_epochs
     patience = cfg.train.patience
 
+    sharding = member_sharding(n_members)
+    place = (lambda tree: tree) if sharding is None else (lambda t: jax.device_put(t, sharding[0]))
+    if sharding is not None:
+        members, data = place(members), jax.device_put(data, sharding[1])
     init = jax.jit(jax.vmap(trainer.init))
     epoch_fn = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
 
@@ -146,14 +168,14 @@ def fit(
                 meta=ocp.args.JsonRestore(),
             ),
         )
-        state, best, meta = restored.state, restored.best, restored.meta
+        state, best, meta = place(restored.state), place(restored.best), restored.meta
         log(f"resuming {out} after epoch {meta['epoch']}")
     else:
         _write_atomic(out / "config.json", cfg.to_json() + "\n")
         info = {"split": vars(split), "members": _hparams_json(members), **(assets or {})}
         _write_atomic(out / "assets.json", json.dumps(info, indent=2, default=str) + "\n")
-        state = init(members)
-        best = jax.tree.map(jnp.copy, state.params)
+        state = place(init(members))
+        best = place(jax.tree.map(jnp.copy, state.params))
         meta = {
             "epoch": 0,
             "best_val_mse": [float("inf")] * n_members,
@@ -208,6 +230,7 @@ def fit(
         best_val_mse=list(meta["best_val_mse"]),
         epochs_run=meta["epoch"],
         history=meta["history"],
+        n_compiles=epoch_fn._cache_size(),
     )
 
 

@@ -1,0 +1,126 @@
+"""Sweeps: one program for a grid, members equal to single runs, sharding over devices."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from toy import toy_corpus
+
+from vfjax.config import get_config, override
+from vfjax.data import build_train_data, n_train_rows
+from vfjax.labels import ABLATION_SHAPES
+from vfjax.run import fit
+from vfjax.sweep import Group, Sweep, member_hparams, run_sweep
+from vfjax.train import stack_members
+
+CFG = override(get_config("tiny"), ["train.max_epochs=3", "train.patience=3", "train.lr=0.001"])
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return toy_corpus(n_episodes=16)
+
+
+@pytest.mark.slow
+def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(toy, tmp_path):
+    corpus, anns = toy
+    sweep = Sweep(
+        "ablation",
+        "five shapes",
+        (Group("shapes", members=tuple({"shape": s} for s in ABLATION_SHAPES)),),
+    )
+    rows = run_sweep(sweep, CFG, corpus, anns, 4, tmp_path / "sweep", log=lambda s: None)
+    assert [r["shape"] for r in rows] == list(ABLATION_SHAPES)
+    assert (tmp_path / "sweep" / "results.csv").exists() and (
+        tmp_path / "sweep" / "results.md"
+    ).exists()
+    history = json.loads(json.dumps(rows))  # plain values only
+    assert all(r["best_epoch"] >= 1 for r in history)
+
+    data, split = build_train_data(corpus, anns, CFG, 4)
+    hps = [member_hparams(CFG, {"shape": s}) for s in ABLATION_SHAPES]
+    together = fit(
+        CFG,
+        data,
+        split,
+        n_train_rows(data),
+        stack_members(hps),
+        tmp_path / "all",
+        log=lambda s: None,
+    )
+    assert together.n_compiles == 1  # three epochs, five shapes, one compiled program
+    i = 2  # cliff
+    alone = fit(
+        CFG,
+        data,
+        split,
+        n_train_rows(data),
+        stack_members([hps[i]]),
+        tmp_path / "one",
+        log=lambda s: None,
+    )
+    got = [h["val_mse"] for h in together.history if h["member"] == i]
+    want = [h["val_mse"] for h in alone.history]
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+    assert rows[i]["best_val_mse"] == pytest.approx(together.best_val_mse[i], rel=1e-4)
+
+
+SHARDED = """
+import json, sys
+import jax
+sys.path.insert(0, {tests!r})
+from toy import toy_corpus
+from vfjax.config import get_config, override
+from vfjax.data import build_train_data, n_train_rows
+from vfjax.run import fit
+from vfjax.sweep import member_hparams
+from vfjax.train import stack_members
+cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+corpus, anns = toy_corpus(n_episodes=16)
+data, split = build_train_data(corpus, anns, cfg, 4)
+hps = stack_members([member_hparams(cfg, {{"seed": s}}) for s in (0, 1)])
+res = fit(cfg, data, split, n_train_rows(data), hps, {out!r}, log=lambda s: None)
+print(json.dumps({{"devices": jax.device_count(), "mse": res.best_val_mse}}))
+"""
+
+
+@pytest.mark.slow
+def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
+    )
+    code = SHARDED.format(tests=str(ROOT / "tests"), out=str(tmp_path / "sharded"))
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sharded = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert sharded["devices"] == 2
+    cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+    corpus, anns = toy
+    data, split = build_train_data(corpus, anns, cfg, 4)
+    hps = stack_members([member_hparams(cfg, {"seed": s}) for s in (0, 1)])
+    single = fit(cfg, data, split, n_train_rows(data), hps, tmp_path / "single", log=lambda s: None)
+    np.testing.assert_allclose(sharded["mse"], single.best_val_mse, rtol=1e-4)
+
+
+def test_named_sweeps_are_well_formed():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from sweeps import SWEEPS
+
+    assert {"label-ablation", "seq-len", "seeds", "hil-grid"} <= set(SWEEPS)
+    for sweep in SWEEPS.values():
+        for group in sweep.groups:
+            cfg = override(get_config(sweep.base), list(group.overrides))
+            for values in group.members:
+                member_hparams(cfg, values)
+    lengths = [
+        override(get_config("paper-main"), list(g.overrides)).model.seq_len
+        for g in SWEEPS["seq-len"].groups
+    ]
+    assert lengths == [8, 16, 32, 64]

@@ -1,0 +1,147 @@
+"""Sweeps: a grid of members trained as one vmapped XLA program per static shape.
+
+A `Sweep` is a list of `Group`s. A group fixes everything that decides shapes (its configuration
+overrides: model size, `seq_len`, batch) and lists members that differ only in `HParams` (seed,
+learning rate, weight decay, `w_fail`, `beta`, takeover share, and the label settings: shape
+index, `gamma`, ...). Each group trains with `vfjax.run.fit`, in chunks of at most `chunk`
+members (to fit memory), with the member axis sharded over the available devices. Named sweeps
+live in `experiments/sweeps.py`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from vfjax.config import Config, override
+from vfjax.data import build_train_data, n_train_rows
+from vfjax.labels import SHAPE_NAMES, LabelParams
+from vfjax.run import fit
+from vfjax.train import HParams, stack_members
+
+LABEL_FIELDS = (
+    "shape", "gamma", "rho", "lead_s", "ambiguous_s", "takeover_weight",
+    "takeover_severity", "dip_ramp_s", "use_intervals", "use_takeovers",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Group:
+    name: str
+    overrides: tuple[str, ...] = ()  # static: "section.field=value" for this group's program
+    members: tuple[dict[str, Any], ...] = ({},)  # traced: HParams fields and LABEL_FIELDS
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    description: str
+    groups: tuple[Group, ...]
+    base: str = "paper-main"  # configuration the overrides apply to
+    tags: dict[str, str] = field(default_factory=dict)
+
+
+def member_hparams(cfg: Config, values: dict[str, Any]) -> HParams:
+    """One member's HParams: the configuration's values with `values` replacing some."""
+    label_kw = {k: v for k, v in values.items() if k in LABEL_FIELDS}
+    other = {k: v for k, v in values.items() if k not in LABEL_FIELDS}
+    unknown = set(other) - {"seed", "lr", "weight_decay", "w_fail", "beta", "takeover_share"}
+    if unknown:
+        raise ValueError(f"unknown sweep value(s) {sorted(unknown)}")
+    lab = cfg.labels
+    base = {
+        "shape": lab.shape, "gamma": lab.gamma, "rho": lab.rho, "lead_s": lab.lead_s,
+        "ambiguous_s": lab.ambiguous_s, "takeover_weight": lab.takeover_weight,
+        "takeover_severity": lab.takeover_severity, "dip_ramp_s": lab.dip_ramp_s,
+        "use_intervals": lab.vbin_route == "intervals", "use_takeovers": lab.use_takeovers,
+    }  # fmt: skip
+    labels = LabelParams.create(**(base | label_kw))
+    return HParams.from_config(cfg, labels=labels, **other)
+
+
+def _chunks(n: int, chunk: int, n_devices: int) -> list[range]:
+    # Chunks divisible by the device count shard evenly; the last may be smaller.
+    size = max(n_devices, (chunk // n_devices) * n_devices) if chunk >= n_devices else chunk
+    return [range(i, min(i + size, n)) for i in range(0, n, size)]
+
+
+def run_sweep(
+    sweep: Sweep,
+    base_cfg: Config,
+    corpus,
+    annotations,
+    n_stages: int,
+    out: Path,
+    *,
+    chunk: int = 16,
+    resume: bool = False,
+    force: bool = False,
+    val_episodes=(),
+    assets: dict[str, Any] | None = None,
+    log: Callable[[str], None] = print,
+) -> list[dict[str, Any]]:
+    """Train every member of every group; returns (and writes) one results row per member."""
+    out = Path(out)
+    rows: list[dict[str, Any]] = []
+    n_devices = jax.device_count()
+    for group in sweep.groups:
+        cfg = override(base_cfg, list(group.overrides))
+        data, split = build_train_data(
+            corpus, annotations, cfg, n_stages, val_episodes=val_episodes
+        )
+        hps = [member_hparams(cfg, m) for m in group.members]
+        for c, idx in enumerate(_chunks(len(hps), chunk, n_devices)):
+            run_dir = out / group.name / f"chunk-{c}"
+            log(f"[{sweep.name}] group {group.name}: members {idx.start}..{idx.stop - 1}")
+            result = fit(
+                cfg, data, split, n_train_rows(data), stack_members([hps[i] for i in idx]), run_dir,
+                resume=resume and run_dir.exists(), force=force, assets=assets, log=log,
+            )  # fmt: skip
+            for j, i in enumerate(idx):
+                last = {h["epoch"]: h for h in result.history if h["member"] == j}
+                best = last.get(result.best_epoch[j], {})
+                values = group.members[i]
+                shape = values.get("shape", cfg.labels.shape)
+                rows.append({
+                    "group": group.name, "member": i, "run": str(run_dir), "slot": j,
+                    "seed": int(values.get("seed", cfg.train.seed)),
+                    "shape": shape if isinstance(shape, str) else SHAPE_NAMES[int(shape)],
+                    **{k: v for k, v in values.items() if k not in ("seed", "shape")},
+                    "overrides": " ".join(group.overrides),
+                    "best_epoch": result.best_epoch[j], "epochs_run": result.epochs_run,
+                    "best_val_mse": result.best_val_mse[j],
+                    **{k: best.get(k) for k in ("val_mae", "val_loss_mc", "val_loss_bin")},
+                })  # fmt: skip
+    _write_results(out, sweep, rows)
+    return rows
+
+
+def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]]) -> None:
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    (out / "results.csv").write_text(buf.getvalue())
+    shown = [c for c in columns if c not in ("run", "slot", "overrides")]
+    fmt = lambda v: f"{v:.5g}" if isinstance(v, float) else str(v)  # noqa: E731
+    lines = [f"# Sweep `{sweep.name}`", "", sweep.description, ""]
+    lines += ["| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in shown) + " |" for r in rows]
+    best = min(rows, key=lambda r: r["best_val_mse"])
+    lines += ["", f"Lowest validation MSE: group {best['group']}, member {best['member']} "
+              f"({best['best_val_mse']:.5g} at epoch {best['best_epoch']})."]  # fmt: skip
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    (out / "sweep.json").write_text(
+        json.dumps(
+            {"name": sweep.name, "groups": [vars(g) for g in sweep.groups]}, indent=2, default=str
+        )
+        + "\n"
+    )
