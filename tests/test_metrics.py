@@ -1,0 +1,76 @@
+"""The metrics against hand-computed cases."""
+
+import numpy as np
+import pytest
+
+from vfjax import metrics as M
+
+
+def test_value_metrics_by_hand():
+    out = M.value_metrics([0.5, 1.0, 0.0], [0.5, 0.8, 0.2], np.array([True, True, False]))
+    assert out["mse"] == pytest.approx(0.08 / 3)
+    assert out["mae"] == pytest.approx(0.4 / 3)
+    assert (out["mean_v_success"], out["mean_v_fail"], out["delta_v"]) == pytest.approx(
+        (0.75, 0.0, 0.75)
+    )
+
+
+def test_auroc_and_average_precision_on_the_textbook_case():
+    score, pos = np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1], bool)
+    assert M.auroc(score, pos) == pytest.approx(0.75)
+    # Ranked 0.8 (+), 0.4 (-), 0.35 (+), 0.1 (-): precision 1 at recall 1/2, 2/3 at recall 1.
+    assert M.average_precision(score, pos) == pytest.approx(0.5 * 1 + 0.5 * 2 / 3)
+    assert M.auroc([0.5, 0.5], np.array([False, True])) == 0.5
+    assert np.isnan(M.auroc([0.1, 0.2], np.array([True, True])))
+    fpr, tpr, _ = M.roc_curve(score, pos)
+    assert fpr[-1] == 1.0 and tpr[-1] == 1.0 and np.all(np.diff(fpr) >= 0)
+
+
+def test_threshold_at_a_matched_false_positive_rate():
+    neg = np.arange(100) / 100
+    t = M.threshold_at_fpr(np.r_[neg, 2.0], np.r_[np.zeros(100, bool), True], 0.05)
+    assert t == pytest.approx(0.95)
+    assert np.mean(neg >= t) == pytest.approx(0.05)
+    ties = M.threshold_at_fpr(np.r_[np.zeros(90), np.ones(10)], np.zeros(100, bool), 0.05)
+    assert np.mean(np.r_[np.zeros(90), np.ones(10)] >= ties) <= 0.05
+
+
+def test_sustained_alerts_and_onset_lead():
+    assert M.sustained_alerts([0, 1, 0, 1, 1, 1, 0], 2).tolist() == [0, 0, 0, 0, 1, 1, 0]
+    t = np.arange(20) * 0.5
+    p = (t >= 4.0).astype(float)
+    (hit,) = M.onset_detection(t, p, [5.0], 0.5, min_samples=2)
+    assert hit == {"onset": 5.0, "lead_s": 0.5, "before": True}  # sustained from 4.5 s
+    (late,) = M.onset_detection(t, (t >= 6.0).astype(float), [5.0], 0.5, min_samples=2)
+    assert late["lead_s"] == -1.5 and not late["before"]
+    (miss,) = M.onset_detection(t, np.zeros(20), [5.0], 0.5)
+    assert np.isnan(miss["lead_s"]) and not miss["before"]
+
+
+def test_false_alarms_per_minute():
+    t = np.arange(240) * 0.5  # two minutes
+    p = np.zeros(240)
+    p[[10, 11, 50, 51, 52, 100]] = 1.0  # two sustained alarms and one blip
+    alarms, minutes = M.false_alarms_per_minute(t, p, np.ones(240, bool), 0.5, min_samples=2)
+    assert (alarms, minutes) == (2, 2.0)
+
+
+def test_value_order_correlation():
+    assert M.value_order_correlation(np.linspace(0.2, 1, 30)) == pytest.approx(1.0)
+    assert M.value_order_correlation(np.linspace(1, 0.2, 30)) == pytest.approx(-1.0)
+    assert np.isnan(M.value_order_correlation(np.ones(5)))
+
+
+def test_conformal_threshold_covers_fresh_negatives():
+    rng = np.random.default_rng(0)
+    t = M.conformal_threshold(rng.uniform(size=999), alpha=0.05)
+    fresh = rng.uniform(size=100_000)
+    assert np.mean(fresh >= t) == pytest.approx(0.05, abs=0.01)
+    assert M.conformal_threshold(np.arange(10.0), alpha=0.05) == np.inf  # too few to promise 5 %
+
+
+def test_bootstrap_ci_is_seeded_and_brackets_the_estimate():
+    per_episode = list(np.random.default_rng(1).normal(0.5, 0.1, size=40))
+    est, lo, hi = M.bootstrap_ci(per_episode, np.mean, n_boot=500)
+    assert lo < est < hi and hi - lo < 0.1
+    assert M.bootstrap_ci(per_episode, np.mean, n_boot=500) == (est, lo, hi)
