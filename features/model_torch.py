@@ -52,9 +52,14 @@ class ValueFormerTorch(nn.Module):
         self.pos_embed = nn.Parameter(torch.zeros(c["seq_len"], d))
         self.layers = nn.ModuleList(
             nn.TransformerEncoderLayer(
-                d, c["n_heads"], 4 * d, c["dropout"], activation="gelu",
-                batch_first=True, norm_first=True,
-            )  # fmt: skip
+                d,
+                c["n_heads"],
+                4 * d,
+                c["dropout"],
+                activation="gelu",
+                batch_first=True,
+                norm_first=True,
+            )
             for _ in range(c["n_layers"])
         )
         self.final_norm = nn.LayerNorm(d)

@@ -1,0 +1,448 @@
+"""The extraction driver: LeRobot episodes -> sampled frames -> views -> DINOv3 CLS -> store.
+
+`extract` plans the whole job first (every dataset's metadata and parquet, the stride points of
+every episode, the cameras' video files), so that bad input is reported before any encoding.
+Then, episode by episode in plan order, a background thread decodes the next episode's videos
+while the device encodes the current one in batches, and `StoreWriter` appends its rows and
+marks it done. A rerun with the same arguments resumes after the last finished episode.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from features.dinov3 import ViewEncoder
+from features.lerobot_io import (
+    STATE_KEY,
+    TOLERANCE_S,
+    DatasetError,
+    EpisodeError,
+    EpisodeRef,
+    FrameTables,
+    LocalDataset,
+    fingerprint,
+    open_dataset,
+    sample_indices,
+)
+from features.store_writer import AlreadyComplete, ArrayDef, StoreWriter
+from features.video import VideoMismatch, decode_episode
+from features.views import ViewSet
+from vfjax.store import (
+    FEATURE_DTYPES,
+    FEATURES_CHUNK_ROWS,
+    FORMAT,
+    FORMAT_VERSION,
+    ROW_ARRAYS,
+    ROW_CHUNK_ROWS,
+    SOURCE_TAGS,
+    StoreError,
+    encoder_provenance,
+)
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    root: Path
+    source: str = "expert"
+
+    @classmethod
+    def parse(cls, text: str) -> DatasetSpec:
+        """`PATH` or `PATH=SOURCE`, SOURCE one of expert, rollout, hil (default expert)."""
+        path, sep, tag = text.rpartition("=")
+        if sep and tag in SOURCE_TAGS:
+            return cls(Path(path), tag)
+        if sep and "/" not in tag:
+            raise ValueError(f"{text!r}: source tag {tag!r} is not one of {', '.join(SOURCE_TAGS)}")
+        return cls(Path(text))
+
+
+@dataclass(frozen=True)
+class Options:
+    stride_s: float = 0.5  # seconds between samples (the paper: 15 frames at 30 fps)
+    batch_size: int = 16  # samples per forward pass (each contributes one image per view)
+    features_dtype: str = "float16"  # storage dtype of the features array
+    skip_bad_episodes: bool = False  # skip (and report) episodes with bad videos or frames
+    force: bool = False  # overwrite a complete store or restart an unfinished one
+    progress: bool = True  # a progress bar on stderr
+    prefetch: int | None = None  # episodes decoded ahead of the encoder; None: 1 on CUDA, 0 on CPU
+    tolerance_s: float = TOLERANCE_S
+
+    def __post_init__(self):
+        if not self.stride_s > 0:
+            raise ValueError(f"stride_s must be > 0, got {self.stride_s}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch size must be >= 1, got {self.batch_size}")
+        if self.features_dtype not in FEATURE_DTYPES:
+            raise ValueError(
+                f"features dtype must be one of {FEATURE_DTYPES}, got {self.features_dtype!r}"
+            )
+
+
+@dataclass(frozen=True)
+class PlannedEpisode:
+    ordinal: int  # position in the plan, the journal's key
+    dataset: int  # index into the plan's datasets
+    ref: EpisodeRef
+    samples: np.ndarray | None  # frame indices to encode; None when the plan found a problem
+    problem: EpisodeError | None = None
+
+
+@dataclass
+class Report:
+    url: str
+    meta: dict
+    resumed: int = 0  # episodes a previous run had finished
+    already_complete: bool = False
+    lines: list[str] = field(default_factory=list)
+
+
+def plan(
+    specs: list[DatasetSpec], views: ViewSet, options: Options
+) -> tuple[list[LocalDataset], list[PlannedEpisode]]:
+    """Open every dataset and find every episode's stride points; raise on bad input.
+
+    Episode-level problems are raised too, unless options.skip_bad_episodes, in which case
+    they are kept on the planned episode to be reported as skipped.
+    """
+    roots = [s.root.expanduser().resolve() for s in specs]
+    for root in roots:
+        if roots.count(root) > 1:
+            raise DatasetError(root, "listed twice")
+    datasets = [open_dataset(root) for root in roots]
+    for ds in datasets:
+        ds.check_cameras(views.cameras)
+        if options.stride_s < 1 / ds.fps - 1e-9:
+            raise DatasetError(
+                ds.root,
+                f"stride {options.stride_s} s is shorter than a frame ({1 / ds.fps:.4f} s at {ds.fps:g} fps)",
+            )
+        if ds.state_dim != datasets[0].state_dim:
+            raise DatasetError(
+                ds.root,
+                f"{STATE_KEY} has {ds.state_dim} dims, but {datasets[0].root} has {datasets[0].state_dim}; "
+                "one store holds one robot",
+            )
+    planned = []
+    for d, ds in enumerate(datasets):
+        tables = FrameTables(ds)
+        for ref in ds.episodes:
+            samples, problem = None, None
+            try:
+                samples = _stride_points(ds, tables, ref, views, options)
+            except EpisodeError as e:
+                if not options.skip_bad_episodes:
+                    raise
+                problem = e
+            planned.append(PlannedEpisode(len(planned), d, ref, samples, problem))
+    return datasets, planned
+
+
+def _stride_points(
+    ds: LocalDataset, tables: FrameTables, ref: EpisodeRef, views: ViewSet, options: Options
+) -> np.ndarray:
+    cols = tables.read(ref)
+    try:
+        samples = sample_indices(cols["timestamp"], options.stride_s, ds.fps)
+    except ValueError as e:
+        raise EpisodeError(ds.root, str(e), ref.episode_index) from None
+    for camera in views.cameras:
+        segment = ref.videos.get(camera)
+        if segment is None:
+            raise EpisodeError(
+                ds.root,
+                "the episode metadata has no video of this camera",
+                ref.episode_index,
+                camera,
+            )
+        if not segment.path.is_file():
+            raise EpisodeError(
+                ds.root,
+                f"video file {segment.path.relative_to(ds.root)} is missing",
+                ref.episode_index,
+                camera,
+            )
+    return samples
+
+
+def _header(
+    datasets: list[LocalDataset],
+    specs: list[DatasetSpec],
+    views: ViewSet,
+    encoder: ViewEncoder,
+    options: Options,
+) -> dict:
+    """The settings that define the store; a resumed run must match them exactly.
+
+    --skip-bad-episodes is not among them: it changes no finished episode, so a run stopped by a
+    bad episode can be resumed with it.
+    """
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "stride_s": options.stride_s,
+        "features_dtype": options.features_dtype,
+        "encoder": encoder.info.to_json(),
+        "views": views.to_json(),
+        "n_views": len(views.views),
+        "view_dim": encoder.model.config.hidden_size,
+        "state_key": STATE_KEY,
+        "state_dim": datasets[0].state_dim,
+        "sources": [
+            {
+                "root": str(ds.root),
+                "codebase_version": ds.version,
+                "fingerprint": fingerprint(ds.root),
+                "source": spec.source,
+                "fps": ds.fps,
+                "robot_type": ds.robot_type,
+                "takeover_key": ds.takeover_key,
+                "n_episodes": len(ds.episodes),
+            }
+            for ds, spec in zip(datasets, specs, strict=True)
+        ],
+    }
+
+
+def _arrays(
+    datasets: list[LocalDataset], encoder: ViewEncoder, options: Options
+) -> dict[str, ArrayDef]:
+    arrays = {"features": ArrayDef(options.features_dtype, encoder.dim, FEATURES_CHUNK_ROWS)}
+    for name, dtype in ROW_ARRAYS.items():
+        if name == "intervention" and not any(ds.takeover_key for ds in datasets):
+            continue
+        arrays[name] = ArrayDef(
+            dtype, datasets[0].state_dim if name == "state" else None, ROW_CHUNK_ROWS
+        )
+    return arrays
+
+
+@dataclass(frozen=True)
+class _Decoded:
+    cols: dict[str, np.ndarray]
+    frames: dict[str, np.ndarray]  # camera -> uint8 [k, H, W, 3] at the stride points
+
+
+def _decode(
+    ds: LocalDataset, tables: FrameTables, p: PlannedEpisode, views: ViewSet, options: Options
+) -> _Decoded:
+    cols = tables.read(p.ref)
+    frames = {}
+    for camera in views.cameras:
+        try:
+            frames[camera] = decode_episode(
+                p.ref.videos[camera], cols["timestamp"], p.samples, ds.fps, options.tolerance_s
+            )
+        except VideoMismatch as e:
+            raise EpisodeError(ds.root, str(e), p.ref.episode_index, camera) from None
+    return _Decoded(cols, frames)
+
+
+def _encode(
+    encoder: ViewEncoder, frames: dict[str, np.ndarray], batch_size: int, dtype: torch.dtype
+) -> torch.Tensor:
+    """Every sample's features, on the device, in the storage dtype."""
+    n = len(next(iter(frames.values())))
+    out = []
+    for b in range(0, n, batch_size):
+        batch = {
+            c: torch.from_numpy(f[b : b + batch_size]).to(encoder.device, non_blocking=True)
+            for c, f in frames.items()
+        }
+        out.append(encoder.encode(batch).to(dtype))
+    return torch.cat(out)
+
+
+def _rows(
+    p: PlannedEpisode, decoded: _Decoded, features: np.ndarray, episode: int, arrays: dict
+) -> dict[str, np.ndarray]:
+    cols, keep = decoded.cols, p.samples
+    ts = cols["timestamp"]
+    span = ts[-1] - ts[0]
+    rows = {
+        "features": features,
+        "state": cols["state"][keep],
+        "episode": np.full(len(keep), episode, np.int32),
+        "index": cols["index"][keep].astype(np.int64),
+        "frame_index": keep.astype(np.int32),
+        "timestamp": ts[keep].astype(np.float32),
+        "time_frac": ((ts[keep] - ts[0]) / span if span > 0 else np.zeros(len(keep))).astype(
+            np.float32
+        ),
+    }
+    if "intervention" in arrays:
+        takeover = cols.get("takeover")
+        rows["intervention"] = (
+            takeover[keep] if takeover is not None else np.zeros(len(keep), bool)
+        ).astype(np.uint8)
+    return rows
+
+
+def _record(
+    ds: LocalDataset, spec: DatasetSpec, p: PlannedEpisode, cols: dict[str, np.ndarray]
+) -> dict:
+    outcome = p.ref.outcome
+    if outcome is None and "success" in cols:
+        outcome = "success" if cols["success"].any() else "failure"
+    return {
+        "dataset": p.dataset,
+        "episode_index": p.ref.episode_index,
+        "source": spec.source,
+        "n_frames": p.ref.length,
+        "fps": ds.fps,
+        "duration_s": p.ref.length / ds.fps,
+        "task": "; ".join(p.ref.tasks),
+        "outcome": outcome,
+        "has_intervention": ds.takeover_key is not None,
+    }
+
+
+def _skip_record(p: PlannedEpisode, e: EpisodeError) -> dict:
+    return {
+        "dataset": p.dataset,
+        "root": str(e.root),
+        "episode_index": p.ref.episode_index,
+        "camera": e.camera,
+        "reason": e.problem,
+    }
+
+
+def _decoded(
+    todo: list[PlannedEpisode],
+    datasets: list[LocalDataset],
+    views: ViewSet,
+    options: Options,
+    prefetch: int,
+) -> Iterator[tuple[PlannedEpisode, _Decoded | EpisodeError]]:
+    """Each planned episode with its decoded frames (or its problem), in plan order.
+
+    With prefetch > 0 a background thread decodes that many episodes ahead (PyAV releases the
+    GIL), overlapping the decode with the device's encoding. On the CPU the two would share the
+    same cores, and the encoder's OpenMP threads slow down several-fold beside a running
+    decoder, so there the default is to decode in line.
+    """
+    tables = [FrameTables(ds) for ds in datasets]
+
+    def load(p: PlannedEpisode) -> _Decoded | EpisodeError:
+        if p.problem:
+            return p.problem
+        try:
+            return _decode(datasets[p.dataset], tables[p.dataset], p, views, options)
+        except EpisodeError as e:
+            return e
+
+    if prefetch == 0:
+        for p in todo:
+            yield p, load(p)
+        return
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode")
+    try:
+        pending = deque(pool.submit(load, p) for p in todo[:prefetch])
+        for k, p in enumerate(todo):
+            result = pending.popleft().result()
+            if k + prefetch < len(todo):
+                pending.append(pool.submit(load, todo[k + prefetch]))
+            yield p, result
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def extract(
+    url: str, specs: list[DatasetSpec], views: ViewSet, encoder: ViewEncoder, options: Options
+) -> Report:
+    """Write (or finish) the feature store at url; see the module docstring."""
+    datasets, planned = plan(specs, views, options)
+    header = _header(datasets, specs, views, encoder, options)
+    arrays = _arrays(datasets, encoder, options)
+    capacity = sum(len(p.samples) for p in planned if p.samples is not None)
+    try:
+        writer = StoreWriter(url, header, arrays, capacity, options.force)
+    except AlreadyComplete:
+        from vfjax.store import open_store
+
+        report = Report(url, open_store(url).meta, already_complete=True)
+        report.lines = [
+            f"{url} is already complete with these settings; nothing to do",
+            *_summary(report.meta),
+        ]
+        return report
+    resumed = len(writer.markers)
+    todo = planned[resumed:]
+    dtype = getattr(torch, options.features_dtype)
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=writer.next_row + sum(len(p.samples) for p in todo if p.samples is not None),
+        initial=writer.next_row,
+        unit="sample",
+        disable=not options.progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    prefetch = (
+        options.prefetch if options.prefetch is not None else int(encoder.device.type != "cpu")
+    )
+    episodes = _decoded(todo, datasets, views, options, prefetch)
+    try:
+        for p, decoded in episodes:
+            ds, spec = datasets[p.dataset], specs[p.dataset]
+            if isinstance(decoded, EpisodeError):
+                if not options.skip_bad_episodes:
+                    raise decoded
+                writer.skip_episode(p.ordinal, _skip_record(p, decoded))
+                continue
+            bar.set_postfix_str(f"{ds.root.name} episode {p.ref.episode_index}", refresh=False)
+            features = _encode(encoder, decoded.frames, options.batch_size, dtype)
+            if not torch.isfinite(features).all():
+                raise DatasetError(
+                    ds.root,
+                    f"the encoder gave non-finite features (overflow in {options.features_dtype}?)",
+                    p.ref.episode_index,
+                )
+            rows = _rows(p, decoded, features.cpu().numpy(), writer.next_episode, arrays)
+            writer.write_episode(p.ordinal, rows, _record(ds, spec, p, decoded.cols))
+            bar.update(len(p.samples))
+    finally:
+        episodes.close()
+        bar.close()
+    if writer.next_row == 0:
+        raise StoreError(f"{url}: every episode was skipped; nothing to write")
+    meta = writer.finalize()
+    report = Report(url, meta, resumed=resumed)
+    report.lines = [f"wrote {url}", *_summary(meta)]
+    if resumed:
+        report.lines.insert(1, f"  resumed: {resumed} episodes were finished by an earlier run")
+    return report
+
+
+def _summary(meta: dict) -> list[str]:
+    """The report of a store: what it holds, the encoder that made it, what was skipped."""
+    eps = meta["episodes"]
+    lines = [
+        f"  {meta['n_rows']} rows (one every {meta['stride_s']} s), {len(eps['episode'])} episodes; "
+        f"{meta['n_views']} views x {meta['view_dim']} = {meta['n_views'] * meta['view_dim']} "
+        f"features ({meta['features_dtype']})",
+    ]
+    for d, src in enumerate(meta["sources"]):
+        n_rows = sum(n for ds, n in zip(eps["dataset"], eps["n_rows"], strict=True) if ds == d)
+        n_eps = sum(ds == d for ds in eps["dataset"])
+        lines.append(
+            f"  {src['source']:8s} {src['root']} ({src['codebase_version']}): {n_eps} episodes, {n_rows} rows"
+        )
+    lines.append(f"  encoder: {encoder_provenance(meta['encoder'])}")
+    if meta["skipped"]:
+        lines.append(f"  skipped {len(meta['skipped'])} episodes:")
+        lines += [
+            f"    dataset {s['root']}, episode {s['episode_index']}"
+            + (f", camera {s['camera']}" if s["camera"] else "")
+            + f": {s['reason']}"
+            for s in meta["skipped"]
+        ]
+    return lines

@@ -1,0 +1,213 @@
+"""`vf extract` and `vf views`: the feature-store commands (typer signatures only at top level).
+
+torch, transformers and lerobot are imported inside the commands, so `vf --help` stays fast and
+works on a JAX-only install.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+def _offline() -> None:
+    # Weights and datasets come from local paths only: never let a library reach for a hub.
+    for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "HF_DATASETS_OFFLINE"):
+        os.environ.setdefault(name, "1")
+
+
+def extract(
+    datasets: Annotated[
+        list[str],
+        typer.Argument(
+            help="Local LeRobot dataset roots (v2.0, v2.1, v3.0), each optionally tagged "
+            "PATH=expert, PATH=rollout or PATH=hil (untagged: expert).",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[
+        str,
+        typer.Option(
+            help="The store to write: a directory, or a URL tensorstore writes (gs://..., s3://...)."
+        ),
+    ],
+    views: Annotated[
+        Path | None,
+        typer.Option(help="Views file (TOML); default: the six ALOHA views (`vf views show`)."),
+    ] = None,
+    weights: Annotated[
+        Path | None,
+        typer.Option(
+            help="DINOv3 weights: a Hugging Face model folder, or Meta's torch.hub .pth file."
+        ),
+    ] = None,
+    random_init: Annotated[
+        bool,
+        typer.Option(
+            help="Use a random-initialised encoder instead of weights (tests, demos, speed); the store says so."
+        ),
+    ] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the random-initialised encoder.")] = 0,
+    size: Annotated[
+        str,
+        typer.Option(
+            help="DINOv3 size for a .pth file or --random-init: vit-s16, vit-b16 or vit-l16."
+        ),
+    ] = "vit-l16",
+    resolution: Annotated[
+        int,
+        typer.Option(
+            help="Input size in px, a multiple of 16 (the paper's 518 is 512 exactly for patch 16)."
+        ),
+    ] = 512,
+    stride_s: Annotated[
+        float,
+        typer.Option(help="Seconds between samples (the paper: 0.5, every 15th frame at 30 fps)."),
+    ] = 0.5,
+    batch_size: Annotated[
+        int, typer.Option(help="Samples per forward pass; each contributes one image per view.")
+    ] = 16,
+    bf16: Annotated[
+        bool,
+        typer.Option(help="Encode under bfloat16 autocast (faster; changes features slightly)."),
+    ] = False,
+    tf32: Annotated[
+        bool, typer.Option(help="Allow TF32 matmuls on CUDA (ignored on the CPU).")
+    ] = True,
+    device: Annotated[
+        str | None, typer.Option(help="Torch device (default: cuda if available, else cpu).")
+    ] = None,
+    features_dtype: Annotated[
+        str, typer.Option(help="Storage dtype of the features: float16 or float32.")
+    ] = "float16",
+    skip_bad_episodes: Annotated[
+        bool,
+        typer.Option(
+            help="Skip episodes with bad or missing videos or frames, and list them in the report."
+        ),
+    ] = False,
+    force: Annotated[
+        bool, typer.Option(help="Overwrite a complete store, or restart an unfinished one.")
+    ] = False,
+) -> None:
+    """Encode every stride_s-th second of each episode through a frozen DINOv3 into a feature store.
+
+    An interrupted run resumes where it stopped when run again with the same arguments.
+    """
+    _offline()
+    from features.dinov3 import SIZES, ViewEncoder, check_resolution, load_model, pick_device
+    from features.extract import DatasetSpec, Options
+    from features.extract import extract as run_extract
+    from features.views import load_views
+
+    if size not in SIZES:
+        _fail(f"--size must be one of {', '.join(SIZES)}, got {size!r}")
+    if weights is None and not random_init:
+        _fail(
+            "no encoder weights: pass --weights (a DINOv3 Hugging Face folder or Meta's .pth), or "
+            "--random-init for a random-initialised encoder (features then carry no meaning)"
+        )
+    if weights is not None and random_init:
+        _fail("--weights and --random-init are exclusive")
+    try:
+        check_resolution(resolution)
+        specs = [DatasetSpec.parse(d) for d in datasets]
+        options = Options(
+            stride_s=stride_s,
+            batch_size=batch_size,
+            features_dtype=features_dtype,
+            skip_bad_episodes=skip_bad_episodes,
+            force=force,
+        )
+        view_set = load_views(views)
+        model, info = load_model(weights, size=size, random_init=random_init, seed=seed)
+        encoder = ViewEncoder(
+            model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32
+        )
+        report = run_extract(out, specs, view_set, encoder, options)
+    except ValueError as e:  # DatasetError, StoreError and bad settings are all ValueErrors
+        _fail(str(e))
+    typer.echo("\n".join(report.lines))
+
+
+def views_show(
+    views: Annotated[
+        Path | None, typer.Option(help="Views file (TOML); default: the six ALOHA views.")
+    ] = None,
+) -> None:
+    """Print a views file (the default ALOHA layout unless --views): a start for your own."""
+    from features.views import load_views
+
+    try:
+        typer.echo(load_views(views).to_toml(), nl=False)
+    except ValueError as e:
+        _fail(str(e))
+
+
+def views_draw(
+    dataset: Annotated[
+        Path, typer.Argument(help="A local LeRobot dataset root.", show_default=False)
+    ],
+    out: Annotated[Path, typer.Option(help="PNG file to write.")],
+    views: Annotated[
+        Path | None, typer.Option(help="Views file (TOML); default: the six ALOHA views.")
+    ] = None,
+    episode: Annotated[int, typer.Option(help="Episode index to take the frame from.")] = 0,
+    time_s: Annotated[
+        float, typer.Option(help="Time in the episode, in seconds, of the frame.")
+    ] = 0.0,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing file.")] = False,
+) -> None:
+    """Draw every view's crop box on a frame of each camera, so you can set the boxes."""
+    _offline()
+    if out.exists() and not force:
+        _fail(f"{out} exists; pass --force to overwrite it")
+    import numpy as np
+
+    from features.lerobot_io import TOLERANCE_S, DatasetError, FrameTables, open_dataset
+    from features.video import VideoMismatch, decode_episode
+    from features.views import draw_views, load_views
+
+    try:
+        view_set = load_views(views)
+        ds = open_dataset(dataset)
+        ds.check_cameras(view_set.cameras)
+        refs = {e.episode_index: e for e in ds.episodes}
+        if episode not in refs:
+            raise DatasetError(ds.root, f"no episode {episode} (it has {len(refs)})", episode)
+        ref = refs[episode]
+        ts = FrameTables(ds).read(ref)["timestamp"]
+        keep = np.array([int(np.argmin(np.abs(ts - time_s)))])
+        frames = {}
+        for camera in view_set.cameras:
+            if camera not in ref.videos:
+                raise DatasetError(ds.root, "no video of this camera", episode, camera)
+            try:
+                frames[camera] = decode_episode(ref.videos[camera], ts, keep, ds.fps, TOLERANCE_S)[
+                    0
+                ]
+            except VideoMismatch as e:
+                raise DatasetError(ds.root, str(e), episode, camera) from None
+        draw_views(frames, view_set, out)
+    except ValueError as e:
+        _fail(str(e))
+    typer.echo(f"wrote {out} ({len(view_set.views)} views over {len(view_set.cameras)} cameras)")
+
+
+def register(app: typer.Typer) -> None:
+    """Add `extract` and `views` to the `vf` app."""
+    app.command("extract")(extract)
+    views_app = typer.Typer(
+        help="Views: the cameras and ROI crop boxes that become CLS tokens.", no_args_is_help=True
+    )
+    views_app.command("show")(views_show)
+    views_app.command("draw")(views_draw)
+    app.add_typer(views_app, name="views")

@@ -1,0 +1,195 @@
+"""`vf extract` and `vf views` as a user runs them, including a real kill and resume."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("torch")
+pytestmark = pytest.mark.torch
+
+import tiny_lerobot as tiny  # noqa: E402
+
+from features.views import ALOHA_VIEWS, load_views  # noqa: E402
+from vfjax.cli import app  # noqa: E402
+from vfjax.store import EPISODE_MARKERS, IncompleteStoreError, open_store  # noqa: E402
+
+runner = CliRunner()
+G1 = "datasets/g1_pick_bottle_v21"
+VIEWS_TOML = """
+[[views]]
+name = "cam_high"
+camera = "observation.images.cam_high"
+
+[[views]]
+name = "cam_high_roi"
+camera = "observation.images.cam_high"
+box = [0.3, 0.2, 0.7, 0.8]
+"""
+FAST = ["--random-init", "--size", "vit-s16", "--resolution", "32", "--batch-size", "8"]
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture
+def views_file(tmp_path):
+    path = tmp_path / "views.toml"
+    path.write_text(VIEWS_TOML)
+    return path
+
+
+def test_extract_refuses_to_run_without_weights(shared_dir, tmp_path, views_file):
+    res = run("extract", shared_dir / G1, "--out", tmp_path / "s", "--views", views_file)
+    assert res.exit_code == 2 and "error: no encoder weights: pass --weights" in res.stderr
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--resolution", "518"], "resolution 518 px is not a multiple of DINOv3's 16-px patch"),
+        (["--size", "vit-h16"], "--size must be one of vit-s16, vit-b16, vit-l16"),
+        (["--weights", "/no/such.pth"], "--weights and --random-init are exclusive"),
+    ],
+)
+def test_extract_bad_settings(shared_dir, tmp_path, views_file, args, message):
+    res = run(
+        "extract", shared_dir / G1, "--out", tmp_path / "s", "--views", views_file, *FAST, *args
+    )
+    assert res.exit_code == 2 and message in res.stderr
+
+
+def test_extract_names_the_dataset_and_camera(shared_dir, tmp_path):
+    res = run(
+        "extract", shared_dir / G1, "--out", tmp_path / "s", *FAST
+    )  # default: the ALOHA views
+    assert res.exit_code == 2
+    assert (
+        f"error: dataset {shared_dir / G1}, camera observation.images.cam_left_wrist: the views use"
+        in res.stderr
+    )
+    res = run("extract", tmp_path / "nowhere=rollout", "--out", tmp_path / "s", *FAST)
+    assert res.exit_code == 2 and "nowhere: no such directory" in res.stderr
+    res = run("extract", f"{tmp_path}=robot", "--out", tmp_path / "s", *FAST)
+    assert (
+        res.exit_code == 2 and "source tag 'robot' is not one of expert, rollout, hil" in res.stderr
+    )
+
+
+def test_views_show_prints_a_file_that_reads_back(tmp_path):
+    res = run("views", "show")
+    assert res.exit_code == 0
+    path = tmp_path / "aloha.toml"
+    path.write_text(res.stdout)
+    assert load_views(path).views == ALOHA_VIEWS.views
+
+
+def test_views_draw_renders_the_boxes(shared_dir, tmp_path, views_file):
+    from PIL import Image
+
+    out = tmp_path / "views.png"
+    res = run(
+        "views",
+        "draw",
+        shared_dir / G1,
+        "--out",
+        out,
+        "--views",
+        views_file,
+        "--episode",
+        "3",
+        "--time-s",
+        "2",
+    )
+    assert res.exit_code == 0, res.output
+    image = np.asarray(Image.open(out).convert("RGB"))
+    assert image.shape == (480, 640, 3)
+    # The ROI's outline (the second view's colour) runs along its left edge at x = 0.3 * 640.
+    assert np.all(image[150:350, 193] == (60, 180, 75))
+    assert (
+        run("views", "draw", shared_dir / G1, "--out", out).exit_code == 2
+    )  # exists: needs --force
+    res = run("views", "draw", shared_dir / G1, "--out", out, "--force")
+    assert res.exit_code == 2 and "camera observation.images.cam_left_wrist" in res.stderr
+
+
+def test_rerun_of_a_complete_store(tmp_path, views_file):
+    dataset = tiny.write_v2(tmp_path / "ds", lengths=(20, 35))
+    store = tmp_path / "s"
+    args = [
+        "extract",
+        f"{dataset}=rollout",
+        "--out",
+        store,
+        "--views",
+        views_file,
+        *FAST,
+        "--stride-s",
+        "1",
+    ]
+    first = run(*args)
+    assert first.exit_code == 0, first.output
+    assert (
+        "RANDOM-INITIALISED" in first.stdout
+        and "rollout" in first.stdout
+        and "2 episodes" in first.stdout
+    )
+    again = run(*args)
+    assert (
+        again.exit_code == 0
+        and "already complete" in again.stdout
+        and "RANDOM-INITIALISED" in again.stdout
+    )
+    other = run(*args[:-1], "0.5")
+    assert (
+        other.exit_code == 2
+        and "complete feature store made with other settings (stride_s)" in other.stderr
+    )
+    assert run(*args[:-1], "0.5", "--force").exit_code == 0
+    assert open_store(store).stride_s == 0.5 and open_store(store).n_rows == 4 + 7
+
+
+def _markers(store):
+    folder = store / EPISODE_MARKERS
+    return len(list(folder.glob("*.json"))) if folder.is_dir() else 0
+
+
+@pytest.mark.slow
+def test_killed_extraction_resumes_to_the_same_store(shared_dir, tmp_path, views_file, vf_exe):
+    args = [str(shared_dir / G1), "--views", str(views_file), *FAST]
+    whole = tmp_path / "whole"
+    assert run("extract", *args, "--out", whole).exit_code == 0
+
+    killed = tmp_path / "killed"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    cmd = [vf_exe, "extract", *args, "--out", str(killed)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while _markers(killed) < 3 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, "the extraction finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    done = _markers(killed)
+    assert 3 <= done < 12
+    with pytest.raises(IncompleteStoreError):
+        open_store(killed)
+
+    resumed = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resumed: {done} episodes were finished by an earlier run" in resumed.stdout
+    a, b = open_store(killed), open_store(whole)
+    strip = lambda meta: {k: v for k, v in meta.items() if k != "created"}  # noqa: E731
+    assert json.dumps(strip(a.meta), sort_keys=True) == json.dumps(strip(b.meta), sort_keys=True)
+    for name, value in b.load().items():
+        np.testing.assert_array_equal(a.read(name), value, err_msg=name)
