@@ -1,0 +1,81 @@
+"""`vf extract` then `vf train` on the real v2.1 dataset: the job's middle, end to end."""
+
+import csv
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from vfjax.cli import app
+
+G1 = "datasets/g1_pick_bottle_v21"
+VIEWS = """
+[[views]]
+name = "cam_high"
+camera = "observation.images.cam_high"
+
+[[views]]
+name = "cam_high_roi"
+camera = "observation.images.cam_high"
+box = [0.3, 0.2, 0.7, 0.8]
+"""
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def store(shared_dir, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("store")
+    (tmp / "views.toml").write_text(VIEWS)
+    res = run(
+        "extract", shared_dir / G1, "--out", tmp / "store", "--views", tmp / "views.toml",
+        "--random-init", "--size", "vit-s16", "--resolution", "32", "--batch-size", "16",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    return tmp / "store"
+
+
+@pytest.mark.slow
+def test_train_on_an_extracted_store_learns_and_keeps_its_best(store, tmp_path):
+    ann = tmp_path / "annotations"
+    ann.mkdir()
+    (ann / "failures.csv").write_text(
+        "episode,t_fail,stages_done,reason\n3,6.0,2,dropped the bottle\n7,4.0,1,missed the grasp\n"
+    )
+    args = [
+        "train", store, "--out", tmp_path / "run", "--config", "tiny", "--annotations", ann,
+        "--set", "train.max_epochs=6", "--set", "train.lr=0.002", "--set", "data.task=insertion",
+        "--set", "train.patience=6",
+    ]  # fmt: skip
+    res = run(*args)
+    assert res.exit_code == 0, res.output
+    assert "RANDOM-INITIALISED" in res.output  # the report repeats which encoder made the store
+    assert "best val MSE" in res.output
+    rows = list(csv.DictReader((tmp_path / "run" / "history.csv").open()))
+    assert len(rows) == 6
+    losses = [float(r["loss"]) for r in rows]
+    mse = [float(r["val_mse"]) for r in rows]
+    assert losses[-1] < losses[0] and min(mse) < mse[0]
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["model"]["n_views"] == 2 and config["model"]["view_dim"] == 384
+    assets = json.loads((tmp_path / "run" / "assets.json").read_text())
+    assert assets["store"]["meta"]["encoder"]["random_init"] is True
+    # An existing run is never overwritten; --resume on a finished run has nothing left to do.
+    res = run(*args)
+    assert res.exit_code == 2 and "--resume" in res.output
+    res = run(*args, "--resume")
+    assert res.exit_code == 0 and "resuming" in res.output
+    assert len(list(csv.DictReader((tmp_path / "run" / "history.csv").open()))) == 6
+
+
+def test_train_names_a_bad_annotation_row(store, tmp_path):
+    ann = tmp_path / "annotations"
+    ann.mkdir()
+    (ann / "failures.csv").write_text("episode,t_fail,stages_done,reason\n3,999,2,dropped\n")
+    res = run("train", store, "--out", tmp_path / "run", "--config", "tiny", "--annotations", ann)
+    assert res.exit_code == 2
+    assert "failures.csv:2: episode 3: t_fail 999.0 s is outside the episode" in res.output
+    assert not (tmp_path / "run").exists()
