@@ -4,21 +4,12 @@ import csv
 import json
 
 import pytest
+from test_extract_cli import VIEWS_TOML as VIEWS
 from typer.testing import CliRunner
 
 from vfjax.cli import app
 
 G1 = "datasets/g1_pick_bottle_v21"
-VIEWS = """
-[[views]]
-name = "cam_high"
-camera = "observation.images.cam_high"
-
-[[views]]
-name = "cam_high_roi"
-camera = "observation.images.cam_high"
-box = [0.3, 0.2, 0.7, 0.8]
-"""
 runner = CliRunner()
 
 

@@ -55,9 +55,12 @@ class LabelConfig:
         _check(0.0 <= self.takeover_severity <= 1.0, "labels.takeover_severity must be in [0, 1]")
         _check(self.dip_ramp_s >= 0.0, "labels.dip_ramp_s must be >= 0")
 
-    def params(self) -> LabelParams:
-        """The traced form of these settings, for `vfjax.labels.episode_labels`."""
-        return LabelParams.create(
+    def params(self, **overrides) -> LabelParams:
+        """The traced form of these settings, for `vfjax.labels.episode_labels`.
+
+        `overrides` replace `LabelParams.create` arguments (a sweep member's label values).
+        """
+        values = dict(
             shape=self.shape,
             gamma=self.gamma,
             rho=self.rho,
@@ -69,6 +72,7 @@ class LabelConfig:
             use_intervals=self.vbin_route == "intervals",
             use_takeovers=self.use_takeovers,
         )
+        return LabelParams.create(**(values | overrides))
 
 
 @dataclass(frozen=True)

@@ -11,10 +11,11 @@ live in `experiments/sweeps.py`.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +27,7 @@ from vfjax.labels import SHAPE_NAMES, LabelParams
 from vfjax.run import fit
 from vfjax.train import HParams, stack_members
 
-LABEL_FIELDS = (
-    "shape", "gamma", "rho", "lead_s", "ambiguous_s", "takeover_weight",
-    "takeover_severity", "dip_ramp_s", "use_intervals", "use_takeovers",
-)  # fmt: skip
+LABEL_FIELDS = tuple(f.name for f in dataclasses.fields(LabelParams))
 
 
 @dataclass(frozen=True)
@@ -45,7 +43,6 @@ class Sweep:
     description: str
     groups: tuple[Group, ...]
     base: str = "paper-main"  # configuration the overrides apply to
-    tags: dict[str, str] = field(default_factory=dict)
 
 
 def member_hparams(cfg: Config, values: dict[str, Any]) -> HParams:
@@ -55,14 +52,7 @@ def member_hparams(cfg: Config, values: dict[str, Any]) -> HParams:
     unknown = set(other) - {"seed", "lr", "weight_decay", "w_fail", "beta", "takeover_share"}
     if unknown:
         raise ValueError(f"unknown sweep value(s) {sorted(unknown)}")
-    lab = cfg.labels
-    base = {
-        "shape": lab.shape, "gamma": lab.gamma, "rho": lab.rho, "lead_s": lab.lead_s,
-        "ambiguous_s": lab.ambiguous_s, "takeover_weight": lab.takeover_weight,
-        "takeover_severity": lab.takeover_severity, "dip_ramp_s": lab.dip_ramp_s,
-        "use_intervals": lab.vbin_route == "intervals", "use_takeovers": lab.use_takeovers,
-    }  # fmt: skip
-    labels = LabelParams.create(**(base | label_kw))
+    labels = cfg.labels.params(**label_kw)
     return HParams.from_config(cfg, labels=labels, **other)
 
 
