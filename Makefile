@@ -10,6 +10,8 @@ export TRANSFORMERS_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 export WANDB_MODE := disabled
 export MPLBACKEND := Agg
+# Headless MuJoCo rendering on the CPU (Mesa's EGL); mujoco reads it at its first import.
+export MUJOCO_GL ?= egl
 
 .PHONY: setup setup-jax test test-fast lint format demo bench clean
 

@@ -1,0 +1,111 @@
+"""`vf sim`: generate a simulated ALOHA benchmark dataset (typer signatures only at top level).
+
+MuJoCo, lerobot and torch are imported inside the command, so `vf --help` stays fast and works on
+an install without the sim extra.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+TASKS = ("transfer-cube", "insertion")
+DEFAULT_MIX = "expert=2,clean=2,retry=2,collapse=2,stuck=1,takeover=2"
+FPS_CHOICES = (1, 2, 5, 10, 25, 50)  # the 50 Hz control rate divided by a whole number
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+def sim(
+    task: Annotated[str, typer.Option(help="The ALOHA task: transfer-cube or insertion.")],
+    out: Annotated[Path, typer.Option(help="The LeRobot dataset directory to write.")],
+    episodes: Annotated[int, typer.Option(help="Number of episodes.")] = 40,
+    seed: Annotated[
+        int, typer.Option(help="Seed of the whole set: object poses, kinds, perturbations.")
+    ] = 0,
+    mix: Annotated[
+        str,
+        typer.Option(
+            help="Weights of the episode kinds, kind=weight,... over expert, clean, retry, "
+            "collapse, stuck and takeover (left out: 0)."
+        ),
+    ] = DEFAULT_MIX,
+    fps: Annotated[
+        int,
+        typer.Option(
+            help="Dataset frame rate; physics and control run at 50 Hz. 1, 2, 5, 10, 25 or 50."
+        ),
+    ] = 10,
+    height: Annotated[int, typer.Option(help="Camera image height in px (at most 480).")] = 240,
+    width: Annotated[int, typer.Option(help="Camera image width in px (at most 640).")] = 320,
+    max_s: Annotated[
+        float,
+        typer.Option(help="Time limit of an episode in seconds (a stuck one runs this long)."),
+    ] = 36.0,
+    vcodec: Annotated[
+        str, typer.Option(help="Video codec of lerobot's encoder: libsvtav1 (its default) or h264.")
+    ] = "libsvtav1",
+    force: Annotated[bool, typer.Option(help="Replace an existing dataset at --out.")] = False,
+) -> None:
+    """Simulate ALOHA episodes with real failures, retries and takeovers, and write a LeRobot
+    v3.0 dataset with its ground-truth annotations (docs/sim.md)."""
+    for name in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE"):
+        os.environ.setdefault(name, "1")  # nothing is fetched from a hub, ever
+    os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner, per episode and camera
+    if task not in TASKS:
+        _fail(f"--task must be one of {', '.join(TASKS)}, not {task!r}")
+    if episodes < 1:
+        _fail(f"--episodes must be >= 1, got {episodes}")
+    if fps not in FPS_CHOICES:
+        _fail(f"--fps must divide the 50 Hz control rate: one of {FPS_CHOICES}, got {fps}")
+    if not (16 <= height <= 480 and 16 <= width <= 640):
+        _fail(f"--height/--width must be within 16..480 and 16..640, got {height}x{width}")
+    if not 25.0 <= max_s <= 120.0:  # the clean scripts take up to 24.5 s
+        _fail(f"--max-s must be within 25 to 120 s, got {max_s}")
+    if vcodec not in ("libsvtav1", "h264"):
+        _fail(f"--vcodec must be libsvtav1 or h264, not {vcodec!r}")
+
+    import datasets
+
+    from features.sim import generate
+
+    datasets.disable_progress_bars()  # one per saved episode; the episode lines say enough
+
+    try:
+        kinds_mix = generate.parse_mix(mix)
+        generate.prepare_out(out, force)
+    except (ValueError, FileExistsError) as e:
+        _fail(str(e))
+
+    t0 = time.perf_counter()
+
+    def progress(done: int, total: int, line: str) -> None:
+        typer.echo(f"[{done:>{len(str(total))}}/{total}] {line}", err=True)
+
+    rep = generate.generate(
+        task=task,
+        out=out,
+        episodes=episodes,
+        seed=seed,
+        mix=kinds_mix,
+        fps=fps,
+        camera_hw=(height, width),
+        max_s=max_s,
+        vcodec=vcodec,
+        progress=progress,
+    )
+    typer.echo(generate.report_line(rep))
+    typer.echo(f"wrote {out} in {time.perf_counter() - t0:.0f} s", err=True)
+    sys.stdout.flush()
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sim")(sim)
