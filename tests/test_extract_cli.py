@@ -72,8 +72,8 @@ def test_extract_names_the_dataset_and_camera(shared_dir, tmp_path):
     )  # default: the ALOHA views
     assert res.exit_code == 2
     assert (
-        f"error: dataset {shared_dir / G1}, camera observation.images.cam_left_wrist: the views use"
-        in res.stderr
+        f"error: dataset {(shared_dir / G1).resolve()}, camera observation.images.cam_left_wrist: "
+        "the views use" in res.stderr
     )
     res = run("extract", tmp_path / "nowhere=rollout", "--out", tmp_path / "s", *FAST)
     assert res.exit_code == 2 and "nowhere: no such directory" in res.stderr
