@@ -70,3 +70,29 @@ def test_train_names_a_bad_annotation_row(store, tmp_path):
     assert res.exit_code == 2
     assert "failures.csv:2: episode 3: t_fail 999.0 s is outside the episode" in res.output
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_sweep_of_the_five_label_shapes_writes_its_results_table(store, tmp_path):
+    ann = tmp_path / "annotations"
+    ann.mkdir()
+    (ann / "failures.csv").write_text("episode,t_fail,stages_done,reason\n3,6.0,2,dropped\n")
+    res = run(
+        "sweep", store, "--out", tmp_path / "sweep", "--sweep", "label-ablation", "--config", "tiny",
+        "--annotations", ann, "--set", "train.max_epochs=2", "--set", "data.task=insertion",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    rows = list(csv.DictReader((tmp_path / "sweep" / "results.csv").open()))
+    assert [r["shape"] for r in rows] == [
+        "mc-smooth",
+        "outcome-scaled",
+        "cliff",
+        "c-linear",
+        "c-late",
+    ]
+    assert all(int(r["best_epoch"]) >= 1 for r in rows)
+    assert "Lowest validation MSE" in (tmp_path / "sweep" / "results.md").read_text()
+    res = run(
+        "sweep", store, "--out", tmp_path / "sweep", "--sweep", "label-ablaton", "--config", "tiny"
+    )
+    assert res.exit_code == 2 and "did you mean 'label-ablation'" in res.output

@@ -216,6 +216,28 @@ def annotations_check(
 # ----------------------------------------------------------------------------------- train
 
 
+def _store_inputs(store, config, set_, task_file, annotations):
+    """(store, config, task stages, annotations) for training on a feature store.
+
+    The store fixes the input widths; the configuration fixes everything else. Episodes of
+    unknown outcome get no annotation and are reported by `vfjax.data.describe`.
+    """
+    from vfjax.config import get_config, override
+    from vfjax.data import store_annotations
+    from vfjax.store import open_store
+
+    fs = open_store(store)
+    widths = [
+        f"model.n_views={fs.n_views}",
+        f"model.view_dim={fs.view_dim}",
+        f"model.state_dim={fs.meta['state_dim']}",
+    ]
+    cfg = override(get_config(config), widths + (set_ or []))
+    stages = _task(cfg.data.task, task_file)
+    anns, _ = store_annotations(fs, stages, annotations)
+    return fs, cfg, stages, anns
+
+
 @app.command("train")
 def train(
     store: Annotated[
@@ -255,24 +277,13 @@ def train(
 ) -> None:
     """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept."""
     from vfjax.annotations import AnnotationError
-    from vfjax.config import get_config, override
-    from vfjax.data import build_train_data, describe, load_corpus, n_train_rows, store_annotations
+    from vfjax.data import build_train_data, describe, load_corpus, n_train_rows
     from vfjax.run import RunExistsError, fit
-    from vfjax.store import StoreError, open_store
+    from vfjax.store import StoreError
     from vfjax.train import HParams, stack_members
 
     try:
-        fs = open_store(store)
-        cfg = get_config(config)
-        # The store fixes the input widths; the configuration fixes everything else.
-        widths = [
-            f"model.n_views={fs.n_views}",
-            f"model.view_dim={fs.view_dim}",
-            f"model.state_dim={fs.meta['state_dim']}",
-        ]
-        cfg = override(cfg, widths + (set_ or []))
-        stages = _task(cfg.data.task, task_file)
-        anns, _ = store_annotations(fs, stages, annotations)  # unknown ones: in describe()
+        fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
         typer.echo(
             f"store {store}: {fs.n_rows} rows, {fs.n_episodes} episodes; encoder: {fs.provenance()}"
         )
@@ -359,23 +370,14 @@ def sweep(
 ) -> None:
     """Train a named grid of members, one vmapped program per static shape."""
     from vfjax.annotations import AnnotationError
-    from vfjax.config import get_config, override
-    from vfjax.data import load_corpus, store_annotations
+    from vfjax.data import load_corpus
     from vfjax.run import RunExistsError
-    from vfjax.store import StoreError, open_store
+    from vfjax.store import StoreError
     from vfjax.sweep import run_sweep
 
     try:
         spec = _named_sweep(sweep_name, sweep_file)
-        fs = open_store(store)
-        widths = [
-            f"model.n_views={fs.n_views}",
-            f"model.view_dim={fs.view_dim}",
-            f"model.state_dim={fs.meta['state_dim']}",
-        ]
-        cfg = override(get_config(config or spec.base), widths + (set_ or []))
-        stages = _task(cfg.data.task, None)
-        anns, _ = store_annotations(fs, stages, annotations)
+        fs, cfg, stages, anns = _store_inputs(store, config or spec.base, set_, None, annotations)
         if out.exists() and any(out.iterdir()) and not (resume or force):
             raise RunExistsError(
                 f"{out} exists; pass --resume to continue it or --force to start over"
