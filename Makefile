@@ -50,8 +50,12 @@ format: setup
 demo: setup
 	@echo "vf demo is not built yet (issue 10: the main job on a fresh machine)."; exit 1
 
+# Each script prints its figures (ratios against a baseline in the same run); docs/benchmarks.md.
 bench: setup
 	$(BIN)/python experiments/bench_labels.py
+	$(BIN)/python experiments/bench_extract.py
+	$(BIN)/python experiments/bench_train.py --steps 4
+	$(BIN)/python experiments/bench_sweep.py --members 5 --steps 3
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
