@@ -185,6 +185,7 @@ def fit(
         }
 
     windows_per_epoch = trainer.steps_per_epoch * cfg.train.batch_size * n_members
+    first = True
     while meta["epoch"] < max_epochs and not all(s >= patience for s in meta["since_best"]):
         t0 = time.perf_counter()
         state, metrics = epoch_fn(state, members, data)
@@ -222,7 +223,9 @@ def fit(
             f"epoch {epoch:3d}/{max_epochs}  loss {float(np.mean(metrics['loss'])):.4f}  "
             f"val_mse {float(np.min(mse)):.5f}  best {meta['best_val_mse'][i]:.5f} "
             f"@{meta['best_epoch'][i]}  {rate:,.0f} windows/s"
+            + ("  (this epoch includes compiling)" if first else "")
         )
+        first = False
     manager.close()
     return RunResult(
         run_dir=out,
