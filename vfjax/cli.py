@@ -401,11 +401,17 @@ def sweep(
     typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")
 
 
-# ------------------------------------------------------------------- the PyTorch-side steps
+# ------------------------------------------------------------------- commands kept in modules
 # Steps that need torch, lerobot or MuJoCo live in features/. Each such module defines
 # `register(app)`, adding its commands with typer signatures only; torch is imported inside the
 # command when it runs, so `vf --help` and the JAX-side commands work without the torch extra.
-FEATURE_COMMANDS = ("features.extract_cli", "features.sim_cli")
+# Larger JAX-side steps register the same way, to keep this file about the core commands.
+FEATURE_COMMANDS = (
+    "vfjax.weights_cli",
+    "features.extract_cli",
+    "features.sim_cli",
+    "features.serve_cli",
+)
 
 
 def _register_feature_commands() -> None:
