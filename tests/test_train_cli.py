@@ -3,6 +3,7 @@
 import csv
 import json
 
+import pyarrow.parquet as pq
 import pytest
 from test_extract_cli import VIEWS_TOML as VIEWS
 from typer.testing import CliRunner
@@ -60,6 +61,18 @@ def test_train_on_an_extracted_store_learns_and_keeps_its_best(store, tmp_path):
     res = run(*args, "--resume")
     assert res.exit_code == 0 and "resuming" in res.output
     assert len(list(csv.DictReader((tmp_path / "run" / "history.csv").open()))) == 6
+    # vf eval finds the store and the annotations through the run, and writes every artefact.
+    res = run("eval", tmp_path / "run", "--n-boot", "20")
+    assert res.exit_code == 0, res.output
+    assert "random-initialised" in res.output and "report:" in res.output
+    out = tmp_path / "run" / "eval"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["value"]["mse"] == pytest.approx(min(mse), rel=1e-4)
+    assert metrics["encoder"].startswith("dinov3-vit-s16 RANDOM-INITIALISED")
+    table = pq.read_table(out / "predictions.parquet")
+    assert table.num_rows == json.loads((store / "meta.json").read_text())["n_rows"]
+    assert "The encoder was random-initialised" in (out / "report.md").read_text()
+    assert all((out / f"{p}.png").stat().st_size > 0 for p in ("overlays", "signatures", "pr_roc"))
 
 
 def test_train_names_a_bad_annotation_row(store, tmp_path):
@@ -92,6 +105,13 @@ def test_sweep_of_the_five_label_shapes_writes_its_results_table(store, tmp_path
     ]
     assert all(int(r["best_epoch"]) >= 1 for r in rows)
     assert "Lowest validation MSE" in (tmp_path / "sweep" / "results.md").read_text()
+    # vf eval on the sweep: each run's report, then one table of the five members.
+    res = run("eval", tmp_path / "sweep", "--n-boot", "0")
+    assert res.exit_code == 0, res.output
+    evaluated = list(csv.DictReader((tmp_path / "sweep" / "eval" / "results.csv").open()))
+    assert [r["shape"] for r in evaluated] == [r["shape"] for r in rows]
+    assert (tmp_path / "sweep" / "eval" / "sweep.png").stat().st_size > 0
+    assert (tmp_path / "sweep" / "shapes" / "chunk-0" / "eval" / "report.md").is_file()
     res = run(
         "sweep", store, "--out", tmp_path / "sweep", "--sweep", "label-ablaton", "--config", "tiny"
     )

@@ -49,3 +49,65 @@ def toy_corpus(n_episodes=24, n_views=2, view_dim=32, state_dim=14, n_stages=4, 
         episodes=tuple(records),
     )
     return corpus, anns
+
+
+def toy_store(url, corpus, *, fps=30.0, stride_s=0.5, encoder=None):
+    """Write `corpus` as a real feature store (features.store_writer: tensorstore, no torch)."""
+    from features.store_writer import ArrayDef, StoreWriter
+    from vfjax import store as S
+
+    n_views = 2
+    width = corpus.features.shape[1]
+    arrays = {
+        "features": ArrayDef("float32", width, 64),
+        "state": ArrayDef("float32", corpus.state.shape[1], 256),
+        "episode": ArrayDef("int32", None, 256),
+        "index": ArrayDef("int64", None, 256),
+        "frame_index": ArrayDef("int32", None, 256),
+        "timestamp": ArrayDef("float32", None, 256),
+        "time_frac": ArrayDef("float32", None, 256),
+        "intervention": ArrayDef("uint8", None, 256),
+    }
+    plan = {
+        "format": S.FORMAT,
+        "format_version": S.FORMAT_VERSION,
+        "stride_s": stride_s,
+        "features_dtype": "float32",
+        "n_views": n_views,
+        "view_dim": width // n_views,
+        "views": [{"name": f"v{i}", "camera": f"observation.images.v{i}"} for i in range(2)],
+        "state_key": "observation.state",
+        "state_dim": corpus.state.shape[1],
+        "sources": [{"root": str(url) + "-dataset", "source": "rollout", "episodes": None}],
+        "encoder": encoder
+        or {"name": "toy", "resolution": 32, "compute_dtype": "float32", "random_init": True,
+            "seed": 0},
+    }  # fmt: skip
+    w = StoreWriter(str(url), plan, arrays, len(corpus.features), False)
+    step = round(stride_s * fps)
+    index0 = 0
+    for ordinal, ep in enumerate(corpus.episodes):
+        sl = slice(ep.first_row, ep.first_row + ep.n_rows)
+        t = corpus.timestamp[sl]
+        frames = np.arange(ep.n_rows) * step
+        w.write_episode(
+            ordinal,
+            {
+                "features": corpus.features[sl],
+                "state": corpus.state[sl],
+                "episode": np.full(ep.n_rows, ordinal, np.int32),
+                "index": index0 + frames,
+                "frame_index": frames.astype(np.int32),
+                "timestamp": t,
+                "time_frac": t / max(t[-1], 1e-6),
+                "intervention": corpus.takeover[sl].astype(np.uint8),
+            },
+            {
+                "dataset": 0, "episode_index": ep.episode, "source": ep.source,
+                "n_frames": int(frames[-1]) + 1, "fps": fps, "duration_s": ep.duration_s,
+                "task": "toy", "outcome": None, "has_intervention": True,
+            },
+        )  # fmt: skip
+        index0 += int(frames[-1]) + 1
+    w.finalize()
+    return S.open_store(str(url))

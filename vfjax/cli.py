@@ -305,6 +305,7 @@ def train(
                 "store": {"url": str(store), "meta": fs.meta},
                 "encoder": fs.provenance(),
                 "task": stages.name,
+                "annotations": [str(a) for a in annotations] if annotations else None,
             },
         )
     except AnnotationError as e:
@@ -392,13 +393,91 @@ def sweep(
             chunk=chunk,
             resume=resume,
             force=force,
-            assets={"store": {"url": str(store)}, "encoder": fs.provenance()},
+            assets={
+                "store": {"url": str(store), "meta": fs.meta},
+                "encoder": fs.provenance(),
+                "task": stages.name,
+                "annotations": [str(a) for a in annotations] if annotations else None,
+            },
         )
     except AnnotationError as e:
         _fail(f"{len(e.problems)} annotation problem(s):\n{e}")
     except (StoreError, RunExistsError, ValueError) as e:
         _fail(str(e))
     typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")
+
+
+# ------------------------------------------------------------------------------------ eval
+
+
+@app.command("eval")
+def eval_(
+    run: Annotated[
+        Path, typer.Argument(help="Run directory of `vf train`, or a sweep of `vf sweep`.")
+    ],
+    store: Annotated[
+        str | None,
+        typer.Option(help="Feature store to evaluate on (default: the one the run trained on)."),
+    ] = None,
+    annotations: Annotated[
+        list[Path] | None,
+        typer.Option(help="Annotation directory of each source dataset (default: the run's)."),
+    ] = None,
+    task_file: Annotated[
+        Path | None, typer.Option(help="Stage vocabulary as TOML (default: the run's task).")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="Output directory (default: RUN/eval).")] = None,
+    fpr: Annotated[
+        float, typer.Option(help="Per-frame false-positive rate of the alert threshold.")
+    ] = 0.05,
+    sustain: Annotated[
+        int, typer.Option(help="Samples in a row above the threshold that make an alert.")
+    ] = 2,
+    window: Annotated[
+        float, typer.Option(help="Seconds either side of an onset in which an alert counts.")
+    ] = 10.0,
+    n_boot: Annotated[
+        int, typer.Option(help="Bootstrap resamples over episodes for the intervals (0: none).")
+    ] = 1000,
+) -> None:
+    """Evaluate a run: metrics.json, predictions.parquet and report.md with its figures."""
+    from vfjax.annotations import AnnotationError
+    from vfjax.evaluate import evaluate_run, evaluate_sweep, is_sweep
+    from vfjax.store import StoreError
+
+    if not 0.0 < fpr < 1.0:
+        _fail(f"--fpr must be in (0, 1), got {fpr}")
+    if sustain < 1:
+        _fail(f"--sustain must be >= 1, got {sustain}")
+    kwargs = dict(
+        store_url=store, annotation_dirs=annotations, task_file=task_file, fpr=fpr,
+        sustain=sustain, window_s=window,
+    )  # fmt: skip
+    try:
+        if is_sweep(run):
+            if out is not None:
+                raise ValueError("--out is for a single run; a sweep writes SWEEP/eval/")
+            rows, report = evaluate_sweep(run, n_boot=min(n_boot, 200), **kwargs)
+            typer.echo(f"{len(rows)} rows; report in {report}")
+            return
+        m, report = evaluate_run(run, out=out, n_boot=n_boot, **kwargs)
+    except AnnotationError as e:
+        _fail(f"{len(e.problems)} annotation problem(s):\n{e}")
+    except (StoreError, ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    v, d = m["value"], m["detection"]
+    if m["random_init_encoder"]:
+        typer.secho("note: the encoder was random-initialised (see the report)", fg="yellow")
+
+    def f(x, spec=".4g"):
+        return "n/a" if x is None else format(x, spec)
+
+    typer.echo(
+        f"val MSE {f(v['mse'])}  MAE {f(v['mae'])}  Delta V {f(v['delta_v'], '.3f')}  "
+        f"AUROC {f(d['auroc'], '.3f')}  AP {f(d['average_precision'], '.3f')}  "
+        f"alert threshold {f(d['threshold'], '.3f')}"
+    )
+    typer.echo(f"report: {report}")
 
 
 # ------------------------------------------------------------------- commands kept in modules

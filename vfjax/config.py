@@ -173,6 +173,22 @@ class Config:
         return json.dumps(self.to_dict(), indent=2)
 
 
+def config_from_dict(d: dict[str, Any]) -> Config:
+    """The inverse of `Config.to_dict` (a run's `config.json`); validates like any config."""
+    sections = {"labels": LabelConfig, "model": ModelConfig, "train": TrainConfig, "data": DataConfig}
+    fields = {}
+    for name, kind in sections.items():
+        raw = dict(d.get(name, {}))
+        known = {f.name for f in dataclasses.fields(kind)}
+        unknown = sorted(set(raw) - known)
+        _check(not unknown, f"config section {name!r} has unknown field(s) {unknown}")
+        for f in dataclasses.fields(kind):  # JSON turns tuples into lists
+            if isinstance(raw.get(f.name), list):
+                raw[f.name] = tuple(raw[f.name])
+        fields[name] = kind(**raw)
+    return Config(name=d["name"], description=d.get("description", ""), **fields)
+
+
 def override(cfg: Config, assignments: list[str]) -> Config:
     """Apply `section.field=value` assignments (values parsed to the field's type)."""
     for assignment in assignments:

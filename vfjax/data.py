@@ -204,9 +204,10 @@ def describe(split: Split) -> str:
 # ------------------------------------------------------------------- from a feature store
 
 
-def load_corpus(store) -> Corpus:
-    """A `vfjax.store.FeatureStore` read into host memory as a `Corpus`."""
-    arrays = store.load()
+def load_corpus(store, arrays: dict[str, np.ndarray] | None = None) -> Corpus:
+    """A `vfjax.store.FeatureStore` read into host memory as a `Corpus` (`arrays`: the store's
+    arrays when the caller has loaded them already)."""
+    arrays = store.load() if arrays is None else arrays
     ep = store.episodes
     records = tuple(
         EpisodeRecord(

@@ -1,0 +1,171 @@
+"""Evaluation: the report's figures on a hand-made trace, and predictions of a trained run."""
+
+import json
+
+import matplotlib.image
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from toy import toy_corpus, toy_store
+
+from vfjax.config import get_config, override
+from vfjax.data import build_train_data, n_train_rows
+from vfjax.evaluate import (
+    PREDICTION_COLUMNS,
+    EpisodeInfo,
+    Predictions,
+    evaluate,
+    load_run,
+    mistake_segments,
+    predict,
+    write_predictions,
+)
+from vfjax.report import write_report
+from vfjax.run import fit
+from vfjax.train import HParams, stack_members
+
+RANDOM = "toy RANDOM-INITIALISED (seed 0, no pretrained weights: features carry no visual meaning)"
+
+
+def hand_made():
+    """Two validation episodes of 10 samples (0.5 s apart), values chosen to compute by hand.
+
+    A: a clean success; p_fail 0.1 with one single-sample blip to 0.6.
+    B: a failure after one stage with a mistake from 2.0 s: p_fail rises to 0.7 and 0.8 at
+       1.0 s and 1.5 s (before the onset), then 0.9 except one 0.5.
+    """
+    t = np.tile(np.arange(10) * 0.5, 2)
+    label_a = np.linspace(0.1, 1.0, 10)
+    p_a = np.array([0.1, 0.1, 0.1, 0.6, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1])
+    p_b = np.array([0.1, 0.2, 0.7, 0.8, 0.9, 0.9, 0.9, 0.9, 0.5, 0.9])
+    label_bin = np.r_[np.ones(10), (np.arange(10) * 0.5 < 2.0).astype(float)]
+    v_mc = np.r_[label_a + 0.1, np.full(10, 0.2)]
+    cols = {
+        "episode": np.repeat([0, 1], 10), "dataset": np.zeros(20, int),
+        "episode_index": np.repeat([0, 1], 10), "index": np.arange(20) * 15,
+        "frame_index": np.tile(np.arange(10) * 15, 2), "timestamp": t,
+        "source": np.array(["rollout"] * 20), "split": np.array(["val"] * 20),
+        "takeover": np.zeros(20, bool), "v_mc": v_mc, "p_fail": np.r_[p_a, p_b],
+        "v_bin": 1 - np.r_[p_a, p_b], "label_mc": np.r_[label_a, np.full(10, 0.2)],
+        "label_bin": label_bin, "weight_mc": np.ones(20), "mask_bin": np.ones(20),
+    }  # fmt: skip
+    episodes = [
+        EpisodeInfo(0, "rollout", "success", "val", 0, 10, 5.0),
+        EpisodeInfo(1, "rollout", "failure", "val", 10, 10, 5.0, stages_done=1,
+                    segments=[(2.0, 5.0)]),
+    ]  # fmt: skip
+    return Predictions(cols, v_mc[None], np.r_[p_a, p_b][None], episodes, RANDOM, 0.5)
+
+
+def test_every_figure_on_a_hand_made_trace():
+    m = evaluate(hand_made(), fpr=0.2, sustain=2, n_boot=0)
+    v, d = m["value"], m["detection"]
+    assert v["mse"] == pytest.approx(10 * 0.01 / 20)
+    assert v["mae"] == pytest.approx(0.05)
+    assert v["mean_v_fail"] == pytest.approx(0.2)
+    assert v["delta_v"] == pytest.approx(np.mean(np.linspace(0.1, 1.0, 10) + 0.1) - 0.2)
+    assert v["voc_median"] == pytest.approx(1.0)
+    # 14 negatives (0.1 x 10, 0.2, 0.6, 0.7, 0.8), 6 positives (0.9 x 5, 0.5).
+    assert d["frames"] == 20 and d["positive_frames"] == 6
+    assert d["auroc"] == pytest.approx(81 / 84)
+    assert d["average_precision"] == pytest.approx(5 / 6 + (1 / 6) * (6 / 9))
+    # At most floor(0.2 * 14) = 2 negatives may alert: the threshold is the second largest, 0.7.
+    assert d["threshold"] == pytest.approx(0.7)
+    assert d["fpr_at_threshold"] == pytest.approx(2 / 14)
+    assert d["tpr_at_threshold"] == pytest.approx(5 / 6)
+    # B's alert is sustained (two samples in a row) at 1.5 s: 0.5 s before the 2.0 s onset.
+    assert d["onsets"] == 1 and d["detected_before_share"] == 1.0
+    assert d["median_lead_s"] == pytest.approx(0.5)
+    # A's single blip never alerts; B's run starts on a good frame (1.5 s): one false alarm in
+    # 14 good samples of 0.5 s.
+    assert d["false_alarms"] == 1
+    assert d["false_alarms_per_minute"] == pytest.approx(1 / (14 * 0.5 / 60))
+    el = m["episode_level"]
+    assert el["failed_flagged_share"] == 1.0 and el["mean_detection_time_frac"] == 1.5 / 5.0
+    assert el["clean_success_flagged_share"] == 0.0
+    assert m["signatures"]["clean-success"]["episode"] == 0
+    assert m["signatures"]["early-collapse"]["episode"] == 1
+    assert m["signatures"]["success-with-retry"] is None
+    assert m["alert"]["threshold"] == pytest.approx(0.7) and m["alert"]["rule"] == "matched-fpr"
+    json.dumps(m, allow_nan=False)  # JSON-clean: no NaN anywhere
+
+
+def test_a_sustained_alert_needs_the_configured_run_of_samples():
+    # With sustain=3 B's alert completes at 2.0 s (0.7, 0.8, 0.9): at the onset, not before.
+    d = evaluate(hand_made(), fpr=0.2, sustain=3, n_boot=0)["detection"]
+    assert d["detected_before_share"] == 0.0 and d["median_lead_s"] == 0.0
+    d = evaluate(hand_made(), fpr=0.2, sustain=1, n_boot=0)["detection"]
+    assert d["median_lead_s"] == pytest.approx(1.0)
+
+
+def test_bootstrap_intervals_bracket_the_estimate():
+    ci = evaluate(hand_made(), fpr=0.2, n_boot=200)["ci"]
+    for name in ("mse", "mae", "auroc"):
+        assert ci[name]["low"] <= ci[name]["estimate"] <= ci[name]["high"], name
+
+
+def test_mistake_events_merge_an_interval_and_its_takeover():
+    from vfjax.annotations import EpisodeAnnotation, Interval
+
+    cfg = get_config("paper-hil")
+    t = np.arange(20) * 0.5
+    flag = (t >= 5.0) & (t < 7.0)
+    ann = EpisodeAnnotation(0, "success", intervals=(Interval(3.0, 6.0),))
+    assert mistake_segments(ann, t, flag, cfg, 10.0) == [(3.0, 7.0)]
+    ann = EpisodeAnnotation(0, "failure", stages_done=1, t_fail=8.0)
+    assert mistake_segments(ann, t, np.zeros(20, bool), cfg, 10.0) == [(8.0, 10.0)]
+
+
+CFG = override(get_config("tiny"), ["train.max_epochs=3", "train.patience=3", "train.lr=0.002"])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    corpus, anns = toy_corpus()
+    fs = toy_store(tmp / "store", corpus)
+    data, split = build_train_data(corpus, anns, CFG, n_stages=4)
+    members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
+    result = fit(
+        CFG, data, split, n_train_rows(data), members, tmp / "run",
+        assets={"store": {"url": str(tmp / "store")}, "encoder": fs.provenance()},
+        log=lambda s: None,
+    )  # fmt: skip
+    run = load_run(tmp / "run")
+    return run, fs, anns, result, tmp
+
+
+def test_predictions_of_a_run_reproduce_its_validation_error(trained):
+    run, fs, anns, result, _ = trained
+    pred = predict(run, fs, anns, 4)
+    m = evaluate(pred, n_boot=0)
+    # Each member's best checkpoint, scored on the validation rows, gives back the validation
+    # MSE its training history recorded: the same windows, labels and parameters.
+    for k in range(2):
+        assert m["members"][k]["mse"] == pytest.approx(result.best_val_mse[k], rel=1e-4)
+    np.testing.assert_allclose(pred.columns["v_mc"], pred.member_v_mc.mean(0))
+    np.testing.assert_allclose(pred.columns["p_fail"], pred.member_p_fail.mean(0))
+    assert set(pred.columns["split"]) == {"train", "val"}
+    assert m["n_members"] == 2 and m["episodes"]["evaluated"] == len(run.assets["split"]["val"])
+
+
+def test_predictions_and_report_are_written_and_name_the_encoder(trained):
+    run, fs, anns, _, tmp = trained
+    pred = predict(run, fs, anns, 4)
+    m = evaluate(pred, n_boot=50)
+    write_predictions(pred, tmp / "out" / "predictions.parquet")
+    table = pq.read_table(tmp / "out" / "predictions.parquet")
+    assert set(PREDICTION_COLUMNS) | {"v_mc_m0", "p_fail_m1"} <= set(table.column_names)
+    assert table.num_rows == fs.n_rows
+    keys = list(zip(table["episode"].to_pylist(), table["frame_index"].to_pylist(), strict=True))
+    assert keys == sorted(keys)
+    report = write_report(tmp / "out", pred, m, run_dir=run.run_dir).read_text()
+    assert "Encoder: toy RANDOM-INITIALISED" in report
+    assert "The encoder was random-initialised" in report
+    for png in ("overlays", "signatures", "pr_roc", "training"):
+        assert f"({png}.png)" in report
+        assert matplotlib.image.imread(tmp / "out" / f"{png}.png").ndim == 3
+    pred.encoder = "dinov3-vit-l16 weights /models/vitl16 (sha256 0123456789ab...), 224 px"
+    m = evaluate(pred, n_boot=0)
+    report = write_report(tmp / "real", pred, m, run_dir=run.run_dir).read_text()
+    assert "random-initialised" not in report and "Encoder: dinov3-vit-l16 weights" in report

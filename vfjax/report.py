@@ -1,0 +1,342 @@
+"""The evaluation report: `RUN/eval/report.md` and its figures (matplotlib, Agg).
+
+Written for a person deciding whether to trust the critic, who has not read the code: every
+figure has a sentence saying what to look for, every number its definition and its confidence
+interval, and the first lines name the encoder (loudly when it was random-initialised).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from vfjax import metrics as M
+from vfjax.evaluate import SIGNATURES, EpisodeInfo, Predictions
+
+GREEN, ORANGE = "#2ca02c", "#ff7f0e"
+
+
+def _fmt(x: Any, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}" if abs(x) < 1e-2 and x != 0 else f"{x:.{digits}f}"
+    return str(x)
+
+
+def _ci(metrics: dict, name: str, value: Any) -> str:
+    c = metrics.get("ci", {}).get(name)
+    if not c or c.get("low") is None:
+        return _fmt(value)
+    return f"{_fmt(value)} [{_fmt(c['low'])}, {_fmt(c['high'])}]"
+
+
+def _episode_panel(ax, pred: Predictions, ep: EpisodeInfo, threshold: float | None, title=None):
+    cols = pred.columns
+    sl = ep.rows
+    t = cols["timestamp"][sl]
+    for s, e in ep.segments:
+        ax.axvspan(s, e, color="red", alpha=0.12, lw=0)
+    flag = cols["takeover"][sl]
+    if flag.any():
+        ax.fill_between(t, 0, 1, where=flag, color="tab:blue", alpha=0.12, step="post", lw=0)
+    if np.isfinite(cols["label_mc"][sl]).any():
+        ax.plot(t, cols["label_mc"][sl], "k--", lw=1, label="V_mc label")
+    ax.plot(t, cols["v_mc"][sl], color=GREEN, lw=1.6, label="V_mc")
+    ax.plot(t, cols["p_fail"][sl], color=ORANGE, lw=1.2, label="p_fail")
+    if threshold is not None and math.isfinite(threshold):
+        ax.axhline(threshold, color=ORANGE, ls=":", lw=1)
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_title(
+        title or f"episode {ep.episode} ({ep.source}, {ep.outcome or 'unknown'})", fontsize=9
+    )
+    ax.tick_params(labelsize=7)
+
+
+def plot_overlays(pred: Predictions, episodes: list[EpisodeInfo], threshold, out: Path, max_n=12):
+    eps = episodes[:max_n]
+    n_cols = min(4, max(1, len(eps)))
+    n_rows = -(-len(eps) // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(4 * n_cols, 2.6 * n_rows), squeeze=False)
+    for ax in axes.flat[len(eps) :]:
+        ax.axis("off")
+    for ax, ep in zip(axes.flat, eps, strict=False):
+        _episode_panel(ax, pred, ep, threshold)
+    axes.flat[0].legend(fontsize=7, loc="upper left")
+    fig.supxlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
+def plot_signatures(pred: Predictions, metrics: dict, threshold, out: Path) -> None:
+    by_id = {e.episode: e for e in pred.episodes}
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
+    for ax, name in zip(axes, SIGNATURES, strict=True):
+        sig = metrics["signatures"].get(name)
+        if sig is None:
+            ax.text(0.5, 0.5, f"{name}:\nnone in this split", ha="center", va="center")
+            ax.axis("off")
+            continue
+        ep = by_id[sig["episode"]]
+        _episode_panel(ax, pred, ep, threshold, title=f"{name} (episode {ep.episode})")
+    axes[0].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
+def _pr_curve(score, positive):
+    order = np.argsort(-score, kind="mergesort")
+    y = positive[order]
+    tp = np.cumsum(y)
+    precision = tp / np.arange(1, len(y) + 1)
+    recall = tp / max(1, y.sum())
+    return np.r_[0.0, recall], np.r_[1.0, precision]
+
+
+def plot_pr_roc(pred: Predictions, metrics: dict, out: Path) -> None:
+    cols = pred.columns
+    rows = np.zeros(len(cols["v_mc"]), bool)
+    for e in pred.episodes:
+        if e.split == metrics["split"] and e.outcome is not None:
+            rows[e.rows] = True
+    scored = rows & (cols["mask_bin"] > 0)
+    s, y = cols["p_fail"][scored], cols["label_bin"][scored] < 0.5
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.8))
+    det = metrics["detection"]
+    if y.any() and (~y).any():
+        r, p = _pr_curve(s, y)
+        a.plot(r, p, color=ORANGE)
+        fpr, tpr, _ = M.roc_curve(s, y)
+        b.plot(fpr, tpr, color=ORANGE)
+        if det["threshold"] is not None:
+            b.plot([det["fpr_at_threshold"]], [det["tpr_at_threshold"]], "ko")
+            b.annotate(
+                f"  alert threshold {det['threshold']:.3f}",
+                (det["fpr_at_threshold"], det["tpr_at_threshold"]),
+                fontsize=8,
+            )
+        a.axhline(y.mean(), color="grey", ls=":", lw=1)
+    b.plot([0, 1], [0, 1], color="grey", ls=":", lw=1)
+    a.set(xlabel="recall", ylabel="precision", title=f"PR (AP {_fmt(det['average_precision'])})")
+    b.set(xlabel="false-positive rate", ylabel="true-positive rate",
+          title=f"ROC (AUROC {_fmt(det['auroc'])})")  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
+def read_history(path: Path) -> list[dict[str, float]]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def plot_training(history: list[dict[str, float]], out: Path) -> None:
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    for m in sorted({int(h["member"]) for h in history}):
+        hs = [h for h in history if int(h["member"]) == m]
+        ep = [h["epoch"] for h in hs]
+        a.plot(ep, [h["loss"] for h in hs], lw=1, label=f"member {m}")
+        b.plot(ep, [h["val_mse"] for h in hs], lw=1)
+    a.set(xlabel="epoch", ylabel="training loss", title="training loss (V_mc BCE + beta V_bin)")
+    b.set(xlabel="epoch", ylabel="validation MSE", title="validation MSE of V_mc", yscale="log")
+    if len(a.lines) <= 10:
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
+def write_report(
+    out_dir: Path,
+    pred: Predictions,
+    metrics: dict[str, Any],
+    *,
+    run_dir: Path,
+    title: str = "ValueFormer evaluation",
+) -> Path:
+    """`out_dir/report.md` with its PNGs; returns the report's path."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    thr = metrics["alert"]["threshold"]
+    split_eps = [e for e in pred.episodes if e.split == metrics["split"] and e.outcome is not None]
+    # Overlays: failures and mistakes first, they are what a reader checks.
+    ordered = sorted(
+        split_eps, key=lambda e: (e.outcome == "success" and not e.segments, e.episode)
+    )
+    plot_overlays(pred, ordered, thr, out_dir / "overlays.png")
+    plot_signatures(pred, metrics, thr, out_dir / "signatures.png")
+    plot_pr_roc(pred, metrics, out_dir / "pr_roc.png")
+    history = read_history(run_dir / "history.csv")
+    if history:
+        plot_training(history, out_dir / "training.png")
+
+    v, d, el, cf = (
+        metrics["value"],
+        metrics["detection"],
+        metrics["episode_level"],
+        metrics["conformal"],
+    )
+    n = metrics["episodes"]
+    lines = [f"# {title}", "", f"Run: `{run_dir}`", ""]
+    if metrics["random_init_encoder"]:
+        lines += [
+            "> **The encoder was random-initialised.** Its features carry no visual meaning, so "
+            "these numbers say that the pipeline works end to end, not how well ValueFormer "
+            "judges real camera images. Extract with real DINOv3 weights for meaningful figures.",
+            "",
+        ]
+    lines += [
+        f"Encoder: {metrics['encoder']}", "",
+        f"Evaluated on the **{metrics['split']}** split: {n['evaluated']} episodes "
+        f"({n['success']} successes, {n['failure']} failures, {n['rollout']} policy rollouts, "
+        f"{n['with_mistakes']} with a mistake segment), never seen in training. Members: "
+        f"{metrics['n_members']}" + (" (the ensemble averages their probabilities)."
+                                     if metrics["n_members"] > 1 else "."),
+        "", "Brackets are 95 % bootstrap intervals over episodes "
+        f"({metrics['n_boot']} resamples): with few episodes they are wide, and they say so.", "",
+        "## Progress: the smooth head V_mc", "",
+        "| figure | value | what it means |", "|---|---|---|",
+        f"| validation MSE | {_ci(metrics, 'mse', v['mse'])} | mean squared error of V_mc against "
+        "the stage-aware label, per frame |",
+        f"| validation MAE | {_ci(metrics, 'mae', v['mae'])} | mean absolute error, per frame |",
+        f"| rollout MAE | {_fmt(v['rollout_mae'])} | the same on the {v['rollout_episodes']} "
+        "policy-rollout episodes only |",
+        f"| mean V on success | {_fmt(v['mean_v_success'])} | average V_mc over frames of "
+        "successful episodes |",
+        f"| mean V on failure | {_fmt(v['mean_v_fail'])} | the same on failed episodes |",
+        f"| separation Delta V | {_ci(metrics, 'delta_v', v['delta_v'])} | success minus "
+        "failure; MC-smooth keeps partial credit, so it is not the larger the better |",
+        f"| value-order correlation | {_fmt(v['voc_median'])} | median Spearman correlation of "
+        "V_mc with time on successes (1: it only rises) |",
+        "", "## Mistakes: the sharp head p_fail = 1 - V_bin", "",
+        "| figure | value | what it means |", "|---|---|---|",
+        f"| AUROC | {_ci(metrics, 'auroc', d['auroc'])} | per frame, mistake frames positive "
+        f"({d['positive_frames']} of {d['frames']} scored frames; ignore-masked frames left out) |",
+        f"| average precision | {_ci(metrics, 'average_precision', d['average_precision'])} | "
+        "area under the PR curve; chance is the positive share |",
+        f"| alert threshold | {_fmt(d['threshold'])} | p_fail at which {d['fpr_target']:.0%} of "
+        f"good frames alert (measured: {_fmt(d['fpr_at_threshold'])}); the server's default |",
+        f"| recall at the threshold | {_fmt(d['tpr_at_threshold'])} | share of mistake frames "
+        "above it |",
+        f"| flagged before onset | {_ci(metrics, 'detected_before', d['detected_before_share'])} "
+        f"| share of the {d['onsets']} mistake onsets (an interval's start, a takeover's start) "
+        f"with a sustained alert ({d['sustain_samples']} samples in a row) before them, within "
+        f"{d['window_s']:.0f} s |",
+        f"| flagged at all | {_fmt(d['detected_share'])} | the same, within {d['window_s']:.0f} s "
+        "either side |",
+        f"| median lead | {_fmt(d['median_lead_s'])} s | onset time minus the first sustained "
+        "alert (positive: the alert came first) |",
+        f"| false alarms per minute | {_fmt(d['false_alarms_per_minute'])} | sustained alerts "
+        f"starting on good frames ({d['false_alarms']} in {_fmt(d['negative_minutes'])} min) |",
+        f"| failed episodes flagged | {_fmt(el['failed_flagged_share'])} | episode level (as "
+        f"SAFE reports it), of {el['failed_episodes']}; first alert at "
+        f"{_fmt(el['mean_detection_time_frac'])} of the episode on average |",
+        f"| clean successes flagged | {_fmt(el['clean_success_flagged_share'])} | of "
+        f"{el['clean_successes']}: episode-level false alarms |",
+        f"| conformal threshold | {_fmt(cf['threshold'])} | split-conformal at alpha "
+        f"{cf['alpha']}: calibrated on half the episodes it gave a false-positive rate of "
+        f"{_fmt(cf.get('holdout_fpr'))} on the other half |",
+        "", "## The four rollout signatures", "",
+        "The paper's four canonical curves, one median episode of each kind from this split "
+        "(chosen by its annotations, not by how well it was predicted). Green: V_mc; dashed: "
+        "its label; orange: p_fail and the alert threshold; red bands: mistake segments; blue: "
+        "operator takeovers.", "", "![signatures](signatures.png)", "",
+        "| signature | rule | episodes | shown |", "|---|---|---|---|",
+    ]  # fmt: skip
+    for name in SIGNATURES:
+        sig = metrics["signatures"].get(name)
+        from vfjax.evaluate import SIGNATURE_RULES
+
+        lines.append(
+            f"| {name} | {SIGNATURE_RULES[name]} | {sig['count'] if sig else 0} | "
+            f"{sig['episode'] if sig else 'none'} |"
+        )
+    lines += [
+        "", "## Every evaluated episode", "",
+        "Failures and episodes with mistakes first (at most 12).", "", "![overlays](overlays.png)",
+        "", "## Detection curves", "", "![pr and roc](pr_roc.png)", "",
+    ]  # fmt: skip
+    if history:
+        lines += ["## Training", "", "![training](training.png)", ""]
+    if metrics["n_members"] > 1:
+        lines += [
+            "## Members",
+            "",
+            "| member | MSE | MAE | Delta V | AUROC | AP |",
+            "|---|---|---|---|---|---|",
+        ]
+        for m in metrics["members"]:
+            lines.append(
+                f"| {m['member']} | {_fmt(m['mse'])} | {_fmt(m['mae'])} | {_fmt(m['delta_v'])} | "
+                f"{_fmt(m['auroc'])} | {_fmt(m['average_precision'])} |"
+            )
+        lines.append("")
+    lines += [
+        "Files: `metrics.json` (every figure above), `predictions.parquet` (per sample: episode, "
+        "frame, time, v_mc, p_fail, labels, mask).",
+    ]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def write_sweep_report(out_dir: Path, sweep_dir: Path, rows: list[dict[str, Any]]) -> Path:
+    """SWEEP/eval/: results.csv and report.md with the per-member table and the sweep scatter
+    (validation MSE of V_mc against average precision of p_fail, one colour per group)."""
+    import json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    with (out_dir / "results.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    groups = list(dict.fromkeys(r["group"] for r in rows))
+    for g in groups:
+        rs = [r for r in rows if r["group"] == g and not r["ensemble_of_run"]]
+        ax.scatter([r["mse"] for r in rs], [r["average_precision"] or np.nan for r in rs],
+                   label=g, s=28)  # fmt: skip
+        es = [r for r in rows if r["group"] == g and r["ensemble_of_run"]]
+        if es:
+            ax.scatter([r["mse"] for r in es], [r["average_precision"] or np.nan for r in es],
+                       marker="*", s=120, edgecolor="k", label=f"{g} (ensemble)")  # fmt: skip
+    ax.set(xlabel="validation MSE of V_mc (lower is better)",
+           ylabel="average precision of p_fail (higher is better)", title="sweep members")  # fmt: skip
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_dir / "sweep.png", dpi=90)
+    plt.close(fig)
+    spec = json.loads((sweep_dir / "sweep.json").read_text())
+    shown = ["group", "member", "shape", "seed", "best_epoch", "val_mse_own_target", "mse",
+             "mae", "delta_v", "auroc", "average_precision"]  # fmt: skip
+    lines = [
+        f"# Sweep `{spec['name']}`: evaluation", "",
+        "Every member evaluated on its run's validation episodes against the configuration's "
+        "own labels (for a label-shape ablation: the MC-smooth target, as the paper's Table III "
+        "does); `val_mse_own_target` is the best validation MSE on the member's own target, "
+        "the checkpoint criterion. Each run's full report is in `RUN/eval/report.md`.", "",
+        "![sweep](sweep.png)", "",
+        "| " + " | ".join(shown) + " |", "|" + "---|" * len(shown),
+    ]  # fmt: skip
+    for r in rows:
+        lines.append("| " + " | ".join(_fmt(r.get(c, "")) if r.get(c) not in ("", None) else ""
+                                        for c in shown) + " |")  # fmt: skip
+    lines += ["", "Per-run reports:", ""]
+    for run in dict.fromkeys(r["run"] for r in rows):
+        rel = Path(run).relative_to(sweep_dir)
+        lines.append(f"- [{rel}](../{rel}/eval/report.md)")
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
