@@ -98,6 +98,14 @@ def test_a_sustained_alert_needs_the_configured_run_of_samples():
     assert d["median_lead_s"] == pytest.approx(1.0)
 
 
+def test_a_takeover_counts_as_caught_when_an_alert_precedes_it():
+    pred = hand_made()
+    pred.episodes[1].takeover_starts = [2.5]  # the operator reacts 0.5 s after the mistake
+    d = evaluate(pred, fpr=0.2, sustain=2, n_boot=0)["detection"]
+    assert d["takeovers"] == 1 and d["detected_before_takeover_share"] == 1.0
+    assert d["median_takeover_lead_s"] == pytest.approx(1.0)
+
+
 def test_bootstrap_intervals_bracket_the_estimate():
     ci = evaluate(hand_made(), fpr=0.2, n_boot=200)["ci"]
     for name in ("mse", "mae", "auroc"):

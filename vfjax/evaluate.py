@@ -97,6 +97,7 @@ class EpisodeInfo:
     duration_s: float
     stages_done: int | None = None
     segments: list[tuple[float, float]] = field(default_factory=list)  # mistake segments, s
+    takeover_starts: list[float] = field(default_factory=list)  # operator takeovers, s
 
     @property
     def rows(self) -> slice:
@@ -191,11 +192,19 @@ def predict(
     *,
     chunk: int = 256,
     params=None,
+    live_time: bool = False,
 ) -> Predictions:
     """Score every row of `store` with every member of `run` (`params`: the stacked best
-    parameters, restored from the run when not given)."""
+    parameters, restored from the run when not given).
+
+    `live_time`: compute the paper's fraction-of-episode time feature as a live robot would
+    have to, with the nominal horizon (`model.nominal_horizon_s`) in place of the episode's
+    unknown length; how much that costs is the time-feature experiment's question.
+    """
+    from vfjax.annotations import takeover_segments
     from vfjax.data import build_train_data, load_corpus
     from vfjax.labels import Labels
+    from vfjax.model import time_features
     from vfjax.run import load_best_params
 
     cfg = run.cfg
@@ -204,6 +213,9 @@ def predict(
     split = run.assets.get("split", {})
     val_ids = [e for e in split.get("val", []) if e in annotations]
     data, data_split = build_train_data(corpus, annotations, cfg, n_stages, val_episodes=val_ids)
+    if live_time and cfg.model.time_features == "paper":
+        horizon = np.full(len(corpus.timestamp), cfg.model.nominal_horizon_s, np.float32)
+        data = data.replace(time=time_features(corpus.timestamp, horizon, cfg.model))
     if params is None:
         params = load_best_params(run.run_dir, cfg, run.n_members)
     n = len(corpus.features)
@@ -237,6 +249,12 @@ def predict(
             if ann is not None
             else []
         )
+        takeovers = (
+            [s for s, _ in takeover_segments(corpus.takeover[sl], corpus.timestamp[sl],
+                                             float(rec.duration_s))]
+            if corpus.takeover[sl].any()
+            else []
+        )  # fmt: skip
         episodes.append(
             EpisodeInfo(
                 episode=rec.episode,
@@ -248,6 +266,7 @@ def predict(
                 duration_s=rec.duration_s,
                 stages_done=ann.stages_done if ann is not None else None,
                 segments=segments,
+                takeover_starts=takeovers,
             )
         )
 
@@ -283,6 +302,14 @@ def predict(
         encoder=store.provenance(),
         sample_dt=stride,
     )
+
+
+def members_subset(pred: Predictions, members: Sequence[int]) -> Predictions:
+    """The predictions of an ensemble of some members only (means recomputed)."""
+    idx = list(members)
+    v_mc, p_fail = pred.member_v_mc[idx], pred.member_p_fail[idx]
+    cols = dict(pred.columns, v_mc=v_mc.mean(0), p_fail=p_fail.mean(0), v_bin=1 - p_fail.mean(0))
+    return Predictions(cols, v_mc, p_fail, pred.episodes, pred.encoder, pred.sample_dt)
 
 
 def write_predictions(pred: Predictions, path: Path) -> None:
@@ -395,6 +422,15 @@ def evaluate(
     onsets = _onsets(eps, cols, p_fail, threshold, sustain, window_s)
     leads = [o["lead_s"] for o in onsets if np.isfinite(o["lead_s"])]
     alarms, minutes = _false_alarms(eps, cols, p_fail, threshold, sustain)
+    # The paper's Table IV: was the takeover itself (the operator's reaction) preceded by an alert?
+    takeovers = []
+    for e in eps:
+        if e.takeover_starts:
+            takeovers += M.onset_detection(
+                cols["timestamp"][e.rows], p_fail[e.rows], e.takeover_starts, threshold,
+                min_samples=sustain, window_s=window_s,
+            )  # fmt: skip
+    t_leads = [o["lead_s"] for o in takeovers if np.isfinite(o["lead_s"])]
     detection = {
         "frames": int(scored.sum()),
         "positive_frames": int(y.sum()),
@@ -410,6 +446,11 @@ def evaluate(
         ),
         "detected_share": float(len(leads) / len(onsets)) if onsets else math.nan,
         "median_lead_s": float(np.median(leads)) if leads else math.nan,
+        "takeovers": len(takeovers),
+        "detected_before_takeover_share": (
+            float(np.mean([o["before"] for o in takeovers])) if takeovers else math.nan
+        ),
+        "median_takeover_lead_s": float(np.median(t_leads)) if t_leads else math.nan,
         "false_alarms": alarms,
         "negative_minutes": minutes,
         "false_alarms_per_minute": alarms / minutes if minutes > 0 else math.nan,
@@ -465,8 +506,11 @@ def evaluate(
     for m in range(len(pred.member_v_mc)):
         vm = _value(cols, rows, success, pred.member_v_mc[m])
         pm = pred.member_p_fail[m]
+        rm = _value(cols, rollout, success, pred.member_v_mc[m])
         members.append({
             "member": m, "mse": vm["mse"], "mae": vm["mae"], "delta_v": vm["delta_v"],
+            "mean_v_success": vm["mean_v_success"], "mean_v_fail": vm["mean_v_fail"],
+            "rollout_mae": rm["mae"],
             "auroc": M.auroc(pm[scored], y) if len(s) else math.nan,
             "average_precision": M.average_precision(pm[scored], y) if len(s) else math.nan,
         })  # fmt: skip

@@ -1,0 +1,160 @@
+"""`vf weights`: per-frame policy-training weights from a run's predictions (docs/weights.md).
+
+Only typer at the top level; numpy and pyarrow are imported when the command runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+def weights(
+    run: Annotated[
+        Path,
+        typer.Argument(
+            help="Run directory evaluated by `vf eval` (reads RUN/eval/predictions.parquet), "
+            "or a predictions parquet itself."
+        ),
+    ],
+    dataset: Annotated[
+        Path, typer.Option(help="The LeRobot dataset (v2.0, v2.1, v3.0) to weight, every frame.")
+    ],
+    scheme: Annotated[
+        str, typer.Option(help="Weight scheme: iwr, vf-mask, soft or awr (the paper's Table V).")
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(help="Sidecar parquet to write; its summary goes to FILE.summary.json."),
+    ],
+    dataset_index: Annotated[
+        int | None,
+        typer.Option(
+            help="Which of the store's datasets DATASET is (its source order); default: the only "
+            "one in the predictions, or the one the run's store header names."
+        ),
+    ] = None,
+    takeover_weight: Annotated[
+        float, typer.Option(help="Weight of human-takeover frames, every scheme.")
+    ] = 9.0,
+    threshold: Annotated[
+        float, typer.Option(help="vf-mask: weight 0 where V_bin is below this.")
+    ] = 0.5,
+    soft_floor: Annotated[
+        float, typer.Option(help="soft: weight = floor + (1 - floor) V_bin.")
+    ] = 0.1,
+    horizon: Annotated[
+        int, typer.Option(help="awr: advantage lookahead H_A in dataset frames.")
+    ] = 50,
+    beta: Annotated[float, typer.Option(help="awr: temperature beta_awr of exp(A / beta).")] = 0.3,
+    w_min: Annotated[float, typer.Option(help="awr: lower clip of the weight.")] = 0.1,
+    w_max: Annotated[float, typer.Option(help="awr: upper clip of the weight.")] = 9.0,
+    all_episodes: Annotated[
+        bool,
+        typer.Option(
+            help="Apply the critic weight to autonomous frames of every episode, not only of "
+            "takeover episodes (the paper leaves takeover-free episodes at 1)."
+        ),
+    ] = False,
+    fill: Annotated[
+        bool,
+        typer.Option(
+            help="Give dataset episodes the predictions lack the critic-free IWR weight "
+            "(1, or the takeover weight on takeover frames) instead of failing."
+        ),
+    ] = False,
+    plot_episode: Annotated[
+        int | None,
+        typer.Option(help="Also draw the schemes on this episode_index (FILE.episode_E.png)."),
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing sidecar.")] = False,
+) -> None:
+    """Write per-frame training weights for every frame of DATASET, keyed like LeRobot's frame
+    tables (index, episode_index, frame_index), with v_mc, p_fail, advantage and weight."""
+    from vfjax import weights as W
+
+    try:
+        params = W.WeightParams(
+            scheme=scheme,
+            takeover_weight=takeover_weight,
+            threshold=threshold,
+            soft_floor=soft_floor,
+            horizon=horizon,
+            beta=beta,
+            w_min=w_min,
+            w_max=w_max,
+            all_episodes=all_episodes,
+        )
+    except ValueError as e:
+        _fail(f"--{str(e).replace('_', '-')}")
+    if out.suffix != ".parquet":
+        _fail(f"--out {out}: the sidecar is a parquet file; name it FILE.parquet")
+    summary_file = W.summary_path(out)
+    for path in (out, summary_file):
+        if path.exists() and not force:
+            _fail(f"{path} exists; pass --force to overwrite it")
+    if run.is_file():
+        predictions, run_dir = run, None
+    else:
+        predictions, run_dir = run / "eval" / "predictions.parquet", run
+    try:
+        preds = W.read_predictions(predictions)
+        frames = W.read_frame_table(dataset)
+        ids = sorted(set(preds["dataset"].tolist()))
+        if dataset_index is None:
+            dataset_index = W.resolve_dataset(preds, dataset, run_dir)
+        elif dataset_index not in ids:
+            raise W.WeightsError(
+                f"{predictions}: no rows of --dataset-index {dataset_index} "
+                f"(it holds {', '.join(map(str, ids))})"
+            )
+        joined = W.join(frames, preds, dataset_index, str(predictions))
+        sidecar = W.build_sidecar(joined, params, fill=fill)
+    except W.WeightsError as e:
+        _fail(str(e))
+    sidecar.summary["predictions"] = str(predictions)
+    sidecar.summary["dataset"] = str(dataset)
+    sidecar.summary["dataset_index"] = int(dataset_index)
+    if frames["takeover_key"] is None:
+        typer.secho(
+            f"warning: dataset {dataset} has no takeover flag (intervention / is_intervention): "
+            "every episode is takeover-free and every weight is 1",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
+    png = None
+    if plot_episode is not None:
+        sel = frames["episode_index"] == plot_episode
+        if not sel.any():
+            _fail(f"--plot-episode {plot_episode}: dataset {dataset} has no such episode_index")
+        if not joined.covered[sel].all():
+            _fail(f"--plot-episode {plot_episode}: the predictions lack this episode")
+        png = out.with_name(f"{out.stem}.episode_{plot_episode}.png")
+        if png.exists() and not force:
+            _fail(f"{png} exists; pass --force to overwrite it")
+        W.plot_schemes(
+            png,
+            frames["takeover"][sel],
+            joined.v_mc[sel],
+            joined.v_bin[sel],
+            params,
+            fps=float(frames["fps"]),
+            title=f"{dataset.name} episode {plot_episode}: per-frame weights (shaded: takeover)",
+        )
+    W.write_sidecar(sidecar, out)
+    typer.echo(W.format_summary(sidecar.summary))
+    typer.echo(f"wrote {out} ({len(sidecar.table)} frames) and {summary_file}")
+    if png is not None:
+        typer.echo(f"wrote {png}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add `weights` to the `vf` app."""
+    app.command("weights")(weights)
