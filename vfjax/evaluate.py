@@ -669,8 +669,7 @@ def evaluate_sweep(sweep_dir: Path, *, n_boot: int = 200, **kwargs) -> tuple[lis
                 "shape": res.get("shape", ""), "seed": hp.get("seed"),
                 "best_epoch": res.get("best_epoch"),
                 "val_mse_own_target": float(res["best_val_mse"]) if res else None,
-                "mse": m["mse"], "mae": m["mae"], "delta_v": m["delta_v"],
-                "auroc": m["auroc"], "average_precision": m["average_precision"],
+                **{k: v for k, v in m.items() if k != "member"},
                 "ensemble_of_run": False,
             })  # fmt: skip
         hps = metrics["members_hparams"]
@@ -682,6 +681,8 @@ def evaluate_sweep(sweep_dir: Path, *, n_boot: int = 200, **kwargs) -> tuple[lis
                 "group": group, "run": str(run_dir), "slot": "ensemble", "member": "ensemble",
                 "shape": "", "seed": "all", "best_epoch": "", "val_mse_own_target": "",
                 "mse": v["mse"], "mae": v["mae"], "delta_v": v["delta_v"],
+                "mean_v_success": v["mean_v_success"], "mean_v_fail": v["mean_v_fail"],
+                "rollout_mae": v["rollout_mae"],
                 "auroc": d["auroc"], "average_precision": d["average_precision"],
                 "ensemble_of_run": True,
             })  # fmt: skip

@@ -1,0 +1,91 @@
+"""What the paper-experiment scripts share: inputs from a store, tables, the report file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from vfjax.config import get_config, override
+
+
+def parser(doc: str, default_config: str = "sim-aloha") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--store", required=True, help="feature store (vf extract of vf sim data)")
+    p.add_argument("--out", required=True, type=Path, help="experiment directory (replaced)")
+    p.add_argument("--config", default=default_config, help="base configuration")
+    p.add_argument(
+        "--set", dest="set_", action="append", default=[], help="section.field=value override"
+    )
+    p.add_argument("--epochs", type=int, default=20, help="train.max_epochs for every run")
+    p.add_argument("--n-boot", type=int, default=500, help="bootstrap resamples in evaluation")
+    p.add_argument("--annotations", nargs="*", type=Path, help="annotation dir per dataset")
+    return p
+
+
+def inputs(args):
+    """(store, config, stages, annotations) as `vf train` builds them."""
+    from vfjax.data import store_annotations
+    from vfjax.stages import get_task
+    from vfjax.store import open_store
+
+    fs = open_store(args.store)
+    widths = [
+        f"model.n_views={fs.n_views}",
+        f"model.view_dim={fs.view_dim}",
+        f"model.state_dim={fs.meta['state_dim']}",
+    ]
+    base = get_config(args.config)
+    # A shorter budget than the paper's 100 epochs scales the warm-up with it (5 of 100).
+    warmup = max(1, round(base.train.warmup_epochs * args.epochs / base.train.max_epochs))
+    budget = [
+        f"train.warmup_epochs={min(warmup, args.epochs - 1)}",
+        f"train.max_epochs={args.epochs}",
+    ]
+    if args.epochs > base.train.warmup_epochs:
+        budget.reverse()
+    cfg = override(base, widths + budget + args.set_)
+    stages = get_task(cfg.data.task)
+    anns, _ = store_annotations(fs, stages, args.annotations)
+    return fs, cfg, stages, anns
+
+
+def fresh(out: Path) -> Path:
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    return out
+
+
+def fmt(x: Any, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    if isinstance(x, float):
+        return f"{x:.2e}" if 0 < abs(x) < 1e-2 else f"{x:.{digits}f}"
+    return str(x)
+
+
+def table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(c) for c in r) + " |" for r in rows]
+    return lines
+
+
+def write_report(out: Path, title: str, command: str, body: list[str], meta: dict) -> Path:
+    lines = [f"# {title}", "", "Command:", "", "```bash", command, "```", "", *body, ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    (out / "summary.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    return path
+
+
+class Clock:
+    def __init__(self):
+        self.t0 = time.perf_counter()
+
+    def __str__(self):
+        return f"{time.perf_counter() - self.t0:.0f} s"
