@@ -47,8 +47,11 @@ format: setup
 	$(BIN)/ruff check --fix vfjax features experiments tests
 	$(BIN)/ruff format vfjax features experiments tests
 
+# The main job end to end on data the project makes itself; DEMO_ARGS="--weights DIR" for real
+# DINOv3 weights (or set VF_DINOV3_WEIGHTS). An interrupted demo continues where it stopped.
+DEMO_ARGS ?=
 demo: setup
-	@echo "vf demo is not built yet (issue 10: the main job on a fresh machine)."; exit 1
+	$(BIN)/vf demo --out demo $(DEMO_ARGS)
 
 # Each script prints its figures (ratios against a baseline in the same run); docs/benchmarks.md.
 bench: setup

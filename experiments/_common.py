@@ -24,7 +24,43 @@ def parser(doc: str, default_config: str = "sim-aloha") -> argparse.ArgumentPars
     p.add_argument("--epochs", type=int, default=20, help="train.max_epochs for every run")
     p.add_argument("--n-boot", type=int, default=500, help="bootstrap resamples in evaluation")
     p.add_argument("--annotations", nargs="*", type=Path, help="annotation dir per dataset")
+    p.add_argument(
+        "--val-fraction", type=float, default=0.3,
+        help="held-out share of each episode kind (vf sim's episodes.csv), seeded",
+    )  # fmt: skip
     return p
+
+
+def stratified_val(fs, anns, fraction: float, seed: int = 0) -> list[int]:
+    """Validation episodes: `fraction` of each episode kind (vf sim's `episodes.csv`: clean,
+    retry, collapse, stuck, takeover, expert), so the held-out set has every kind; without
+    that table, of each outcome. Store episode ids, sorted."""
+    import csv
+
+    import numpy as np
+
+    ep = fs.episodes
+    kinds = {}
+    for d, src in enumerate(fs.meta["sources"]):
+        table = Path(src["root"]) / "annotations" / "episodes.csv"
+        if table.is_file():
+            with table.open() as f:
+                for row in csv.DictReader(f):
+                    kinds[(d, int(row["episode"]))] = row["kind"]
+    by_kind: dict[str, list[int]] = {}
+    for i in range(fs.n_episodes):
+        e = int(ep["episode"][i])
+        if e not in anns:
+            continue
+        key = kinds.get((int(ep["dataset"][i]), int(ep["episode_index"][i])), anns[e].outcome)
+        by_kind.setdefault(key, []).append(e)
+    rng = np.random.default_rng(seed)
+    val = []
+    for key in sorted(by_kind):
+        ids = by_kind[key]
+        k = max(1, round(fraction * len(ids))) if len(ids) >= 2 else 0
+        val += [int(x) for x in rng.permutation(ids)[:k]]
+    return sorted(val)
 
 
 def inputs(args):

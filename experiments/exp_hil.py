@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Clock, fresh, inputs, parser, table, write_report
+from _common import Clock, fresh, inputs, parser, stratified_val, table, write_report
 
 from vfjax.data import load_corpus, store_annotations
 from vfjax.evaluate import evaluate, evaluate_sweep, load_run, members_subset, predict, run_inputs
@@ -97,8 +97,9 @@ def main(argv=None):
             for n in args.seq_lens
         ),
     )
+    val = stratified_val(fs, manual, args.val_fraction)
     run_sweep(
-        spec, cfg, load_corpus(fs), manual, stages.n_stages, out / "sweep",
+        spec, cfg, load_corpus(fs), manual, stages.n_stages, out / "sweep", val_episodes=val,
         assets={"store": {"url": str(args.store)}, "encoder": fs.provenance(),
                 "task": stages.name, "annotations": [str(d) for d in full_dirs]},
     )  # fmt: skip

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Clock, fmt, fresh, inputs, parser, table, write_report
+from _common import Clock, fmt, fresh, inputs, parser, stratified_val, table, write_report
 from sweeps import SWEEPS
 
 from vfjax.data import load_corpus
@@ -38,8 +38,9 @@ def main(argv=None):
     out = fresh(args.out)
     fs, cfg, stages, anns = inputs(args)
     spec = SWEEPS["label-ablation"]
+    val = stratified_val(fs, anns, args.val_fraction)
     trained = run_sweep(
-        spec, cfg, load_corpus(fs), anns, stages.n_stages, out / "sweep",
+        spec, cfg, load_corpus(fs), anns, stages.n_stages, out / "sweep", val_episodes=val,
         assets={"store": {"url": str(args.store)}, "encoder": fs.provenance(),
                 "task": stages.name,
                 "annotations": [str(a) for a in args.annotations] if args.annotations else None},

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Clock, fresh, inputs, parser, table, write_report
+from _common import Clock, fresh, inputs, parser, stratified_val, table, write_report
 
 from vfjax.config import override
 from vfjax.data import build_train_data, load_corpus, n_train_rows
@@ -41,11 +41,12 @@ def main(argv=None):
     assets = {"store": {"url": str(args.store)}, "encoder": fs.provenance(), "task": stages.name,
               "annotations": [str(a) for a in args.annotations] if args.annotations else None}  # fmt: skip
     rows, results = [], {}
+    val = stratified_val(fs, anns, args.val_fraction)
     for choice in ("paper", "horizon", "seconds"):
         c = override(
             cfg, [f"model.time_features={choice}", f"model.nominal_horizon_s={args.horizon}"]
         )
-        data, split = build_train_data(corpus, anns, c, stages.n_stages)
+        data, split = build_train_data(corpus, anns, c, stages.n_stages, val_episodes=val)
         fit(c, data, split, n_train_rows(data), stack_members([HParams.from_config(c)]),
             out / choice, assets=assets)  # fmt: skip
         run = load_run(out / choice)

@@ -480,6 +480,75 @@ def eval_(
     typer.echo(f"report: {report}")
 
 
+# ------------------------------------------------------------------------------------ demo
+
+
+@app.command("demo")
+def demo(
+    out: Annotated[Path, typer.Option(help="Directory for every artefact of the job.")] = Path(
+        "demo"
+    ),
+    episodes: Annotated[int, typer.Option(help="Simulated episodes to make.")] = 24,
+    epochs: Annotated[int, typer.Option(help="Training epochs (at most; early stopping).")] = 15,
+    weights: Annotated[
+        Path | None,
+        typer.Option(
+            help="Real DINOv3 weights (Hugging Face folder or Meta's .pth); default: "
+            "$VF_DINOV3_WEIGHTS, else a random-initialised encoder (the demo says so)."
+        ),
+    ] = None,
+    dinov3_size: Annotated[
+        str, typer.Option(help="DINOv3 size: vit-s16, vit-b16 or vit-l16.")
+    ] = "vit-s16",
+    resolution: Annotated[int, typer.Option(help="Encoder input size in px.")] = 32,
+    force: Annotated[bool, typer.Option(help="Delete --out first and start over.")] = False,
+) -> None:
+    """The whole job on data the project makes itself: simulate, extract, train, evaluate,
+    weight, export, serve and replay; ends with DIR/report.md."""
+    from vfjax.demo import Demo, DemoError, DemoSize, run_demo, weights_from_env
+
+    if episodes < 8:
+        _fail(f"--episodes must be >= 8 (train and validation need several), got {episodes}")
+    w = weights_from_env(weights)
+    if w is not None and not w.exists():
+        _fail(f"DINOv3 weights {w} do not exist")
+    if w is None:
+        typer.secho(
+            "note: no DINOv3 weights given (--weights or $VF_DINOV3_WEIGHTS): using a "
+            "random-initialised encoder; the report says so.",
+            fg="yellow",
+        )
+    size = DemoSize(episodes=episodes, epochs=epochs, resolution=resolution)
+    try:
+        report = run_demo(Demo(out, size, weights=w, dinov3_size=dinov3_size), force=force)
+    except DemoError as e:
+        _fail(str(e))
+    import json
+
+    summary = json.loads((report.parent / "summary.json").read_text())
+    v, d = summary["value"], summary["detection"]
+
+    def f(x, spec=".3f"):
+        return "n/a" if x is None else format(x, spec)
+
+    typer.echo("")
+    typer.echo(f"encoder: {summary['encoder']}")
+    typer.echo(f"V_mc: val MSE {f(v['mse'], '.4g')}, MAE {f(v['mae'])}, Delta V {f(v['delta_v'])}")
+    typer.echo(
+        f"p_fail: AUROC {f(d['auroc'])}, AP {f(d['average_precision'])}, alert threshold "
+        f"{f(d['threshold'])} (matched {d['fpr_target']:.0%} FPR)"
+    )
+    typer.echo(f"signatures found: {', '.join(summary['signatures']) or 'none'}")
+    for scheme, s in summary["weights"].items():
+        if s:
+            typer.echo(
+                f"weights {scheme}: p_eff {f(s.get('p_eff'))}, masked share "
+                f"{f(s.get('masked_share'))}, median autonomous weight "
+                f"{f((s.get('autonomous_weight') or {}).get('median'))}"
+            )
+    typer.echo(f"done in {summary['total_s'] / 60:.1f} min; report: {report}")
+
+
 # ------------------------------------------------------------------- commands kept in modules
 # Steps that need torch, lerobot or MuJoCo live in features/. Each such module defines
 # `register(app)`, adding its commands with typer signatures only; torch is imported inside the

@@ -1,0 +1,202 @@
+"""Per-tick latency of the live critic: the rows of the paper's serving table, and load.
+
+One tick is the full serving step: six views (the ALOHA layout: three cameras and a gripper ROI
+of each) cropped, resized and encoded by DINOv3, then the ValueFormer head over a full 16-sample
+window. Rows, each timed over --ticks ticks after --warmup:
+
+  per-view batch-1, float32, host copies   the original stack: one forward pass per view, each
+                                           CLS copied to the host, concatenated there
+  batched x6 on device, float32            one forward pass of all views, features stay put
+  batched x6 on device, TF32               (CUDA only)
+  batched x6 on device, bf16 autocast
+  server, K sessions at 2 Hz               the real websocket server on loopback, K client
+                                           threads each ticking at --rate-hz; client round trip
+
+Also the largest change of the features and of V_mc / p_fail against the per-view float32 path.
+The model is the paper's architecture with random weights (timings do not depend on them); the
+encoder is random-initialised. On a CPU use a small DINOv3 (the default: ViT-S/16 at 112 px); the
+ratios are what carry to a GPU. Run:
+
+    python experiments/bench_serve.py [--size vit-s16] [--resolution 112] [--sessions 4]
+"""
+
+import argparse
+import json
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from features.dinov3 import ViewEncoder, load_model, pick_device
+from features.model_torch import ValueFormerTorch
+from features.serve import Critic, CriticServer, ServeOptions
+from features.views import ALOHA_VIEWS
+from vfjax.client import CriticClient
+from vfjax.config import get_config, override
+from vfjax.export import CONFIG_FILE, FORMAT, FORMAT_VERSION, WEIGHTS_FILE, write_safetensors
+
+p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+p.add_argument("--size", default="vit-s16")
+p.add_argument("--resolution", type=int, default=112)
+p.add_argument("--image", default="240x320", help="camera image HxW")
+p.add_argument("--ticks", type=int, default=20)
+p.add_argument("--warmup", type=int, default=3)
+p.add_argument("--sessions", type=int, default=4, help="K concurrent sessions for the load row")
+p.add_argument("--rate-hz", type=float, default=2.0)
+p.add_argument("--device", default=None)
+args = p.parse_args()
+
+dev = pick_device(args.device)
+H, W = (int(x) for x in args.image.split("x"))
+rng = np.random.default_rng(0)
+cams = ALOHA_VIEWS.cameras
+frames_np = [{c: rng.integers(0, 256, (H, W, 3), np.uint8) for c in cams} for _ in range(4)]
+model, info = load_model(None, size=args.size, random_init=True, seed=0)
+d = model.config.hidden_size
+cfg = override(get_config("paper-main"), [f"model.view_dim={d}"]).model
+head = ValueFormerTorch(vars(cfg)).to(dev).eval()
+S = cfg.seq_len
+state = torch.zeros(1, S, cfg.state_dim, device=dev)
+times = torch.zeros(1, S, 2, device=dev)
+history = torch.zeros(1, S - 1, cfg.n_views * d, device=dev)
+
+
+def encoder(bf16=False, tf32=False):
+    return ViewEncoder(model, dict(info), ALOHA_VIEWS, args.resolution, dev, bf16=bf16, tf32=tf32)
+
+
+def sync():
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+
+
+@torch.inference_mode()
+def run_head(feats):
+    v_mc, v_bin = head(torch.cat([history, feats[None, None]], 1), state, times)
+    return torch.sigmoid(v_mc).item(), 1 - torch.sigmoid(v_bin).item()
+
+
+@torch.inference_mode()
+def per_view_tick(enc, frames):
+    host = []
+    for j, v in enumerate(enc.views.views):
+        x = torch.from_numpy(frames[v.camera])[None].to(dev)
+        host.append(enc.embed(enc.preprocess(j, x)).cpu().numpy())  # one host copy per view
+    feats = torch.from_numpy(np.concatenate(host, axis=1)[0]).to(dev)
+    return feats, run_head(feats)
+
+
+@torch.inference_mode()
+def batched_tick(enc, frames):
+    batch = {c: torch.from_numpy(f)[None].to(dev, non_blocking=True) for c, f in frames.items()}
+    feats = enc.encode(batch)[0]
+    return feats, run_head(feats)
+
+
+def set_tf32(on):
+    if dev.type == "cuda":  # a process-wide switch: set before each tick of a variant
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = on
+
+
+def stats(ms):
+    return f"{ms.mean():8.1f} {np.percentile(ms, 50):8.1f} {np.percentile(ms, 90):8.1f}"
+
+
+# The variants run interleaved, one tick of each in turn, so that whatever else the machine is
+# doing at a moment slows all of them alike (these CPUs are shared).
+variants = [
+    ("per-view batch-1, float32, host copies", per_view_tick, encoder(), False),
+    ("batched x6 on device, float32", batched_tick, encoder(), False),
+    ("batched x6 on device, TF32", batched_tick, encoder(tf32=True), True),
+    ("batched x6 on device, bf16 autocast", batched_tick, encoder(bf16=True), False),
+]
+if dev.type != "cuda":
+    variants[2] = (variants[2][0], None, None, None)
+times_ms = {v[0]: [] for v in variants}
+outs = {}
+for k in range(args.warmup + args.ticks):
+    for name, fn, enc, tf32 in variants:
+        if fn is None:
+            continue
+        set_tf32(tf32)
+        sync()
+        t0 = time.perf_counter()
+        outs[name] = fn(enc, frames_np[k % len(frames_np)])
+        sync()
+        if k >= args.warmup:
+            times_ms[name].append(1e3 * (time.perf_counter() - t0))
+set_tf32(False)
+ref_name = variants[0][0]
+ref_ms, (ref_f, ref_v) = np.array(times_ms[ref_name]), outs[ref_name]
+rows = [
+    (name, np.array(times_ms[name]), *outs[name]) if fn else (name, None, None, None)
+    for name, fn, _, _ in variants
+]
+
+# The load row: the real server, an export of the same model, K clients at rate_hz each.
+tmp = Path(tempfile.mkdtemp())
+meta_enc = {**info, "resolution": args.resolution, "patch_size": 16, "compute_dtype": "float32"}
+(tmp / CONFIG_FILE).write_text(json.dumps({
+    "format": FORMAT, "format_version": FORMAT_VERSION, "model": vars(cfg),
+    "time_features": cfg.time_features, "nominal_horizon_s": cfg.nominal_horizon_s,
+    "stride_s": 1 / args.rate_hz, "state_dim": cfg.state_dim, "state_key": "observation.state",
+    "views": ALOHA_VIEWS.to_json(), "cameras": list(cams), "view_dim": d, "encoder": meta_enc,
+    "encoder_provenance": "random-initialised (benchmark)", "ensemble": False, "members": [0],
+    "alert": {"threshold": 0.5, "threshold_source": "default"},
+}))  # fmt: skip
+write_safetensors(tmp / WEIGHTS_FILE, {k: v.cpu().numpy() for k, v in head.state_dict().items()})
+server = CriticServer(Critic(tmp, encoder(tf32=True), ServeOptions()), "127.0.0.1", 0)
+set_tf32(True)  # the server's default on CUDA
+port = server.start_in_thread()
+round_trip, server_ms, overruns = [], [], [0]
+period = 1 / args.rate_hz
+
+
+def session(i):
+    with CriticClient(f"ws://127.0.0.1:{port}") as c:
+        start = time.perf_counter() + i * period / args.sessions  # staggered like real clients
+        for k in range(args.warmup + args.ticks):
+            delay = start + k * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                overruns[0] += 1
+            t0 = time.perf_counter()
+            f = frames_np[k % len(frames_np)]
+            a = c.infer(f, np.zeros(cfg.state_dim, np.float32), k * period)
+            if k >= args.warmup:
+                round_trip.append(1e3 * (time.perf_counter() - t0))
+                server_ms.append(a["timing_ms"]["total"])
+
+
+threads = [threading.Thread(target=session, args=(i,)) for i in range(args.sessions)]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join()
+server.stop()
+
+print(
+    f"DINOv3 {args.size} (random init) at {args.resolution} px, 6 views of {H}x{W} images, "
+    f"head {cfg.n_layers} layers d={cfg.d_model} window {S}; device {dev}, "
+    f"torch threads {torch.get_num_threads()}; {args.ticks} ticks after {args.warmup} warm-up"
+)
+print(f"{'row':56s} {'mean ms':>8s} {'p50':>8s} {'p90':>8s} {'x (p50)':>8s}  max|dF|  max|dV|")
+for name, ms, f, val in rows:
+    if ms is None:
+        print(f"{name:56s} {'n/a (CUDA only)':>26s}")
+        continue
+    df = float((f.float().cpu() - ref_f.float().cpu()).abs().max())
+    dv = max(abs(a - b) for a, b in zip(val, ref_v, strict=True))
+    print(f"{name:56s} {stats(ms)} {np.median(ref_ms) / np.median(ms):7.2f}x  {df:.1e}  {dv:.1e}")
+rt, sv = np.array(round_trip), np.array(server_ms)
+label = f"server, {args.sessions} sessions at {args.rate_hz:g} Hz: round trip"
+print(f"{label:56s} {stats(rt)} {np.median(ref_ms) / np.median(rt):7.2f}x")
+print(f"{'  of which the server tick':56s} {stats(sv)}")
+busy = sv.sum() / 1e3 / (args.ticks * period)
+print(
+    f"  duty {100 * busy:.0f}% of one {period * 1e3:.0f} ms period; ticks sent late: {overruns[0]}"
+)

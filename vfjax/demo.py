@@ -1,0 +1,307 @@
+"""`vf demo`: the whole job on data the project makes itself, one `vf` command per step.
+
+Each step runs the same command a user would run on their own dataset (the demo prints it), in
+a subprocess, with its output in `DIR/logs/STEP.log`:
+
+    sim      vf sim       a simulated ALOHA transfer-cube dataset with failures, retries, takeovers
+    extract  vf extract   DINOv3 features of six views every 0.5 s into a feature store
+    train    vf train     the dual-head critic
+    eval     vf eval      metrics, predictions, report with figures
+    weights  vf weights   per-frame policy-training weights (vf-mask and awr)
+    export   vf export    safetensors for the PyTorch serving path
+    serve    vf serve     the live critic server (background), checked with GET /healthz
+    replay   vf replay    one held-out episode streamed through the server at its real rate
+
+A step whose outputs already exist is skipped, so an interrupted demo continues where it stopped
+(`--force` starts over). `DIR/report.md` collects the results and links the step reports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+WEIGHTS_ENV = "VF_DINOV3_WEIGHTS"
+
+
+@dataclass
+class DemoSize:
+    episodes: int = 24
+    height: int = 120
+    width: int = 160
+    resolution: int = 32
+    epochs: int = 15
+    n_boot: int = 500
+
+
+@dataclass
+class Step:
+    name: str
+    args: list[str]
+    done: Path | None = None  # set by Demo.run: logs/STEP.done, written once the step succeeded
+    seconds: float | None = None
+    skipped: bool = False
+
+
+@dataclass
+class Demo:
+    out: Path
+    size: DemoSize = field(default_factory=DemoSize)
+    weights: Path | None = None  # real DINOv3 weights; None: random-initialised ViT-S/16
+    dinov3_size: str = "vit-s16"
+    log: Any = print
+    steps: list[Step] = field(default_factory=list)
+
+    @property
+    def vf(self) -> list[str]:
+        exe = shutil.which("vf", path=str(Path(sys.executable).parent)) or shutil.which("vf")
+        return [exe] if exe else [sys.executable, "-m", "vfjax.cli"]
+
+    def run(self, step: Step, restart: list[str] | None = None) -> None:
+        """Run a step unless it finished before; `restart` is added to the arguments when an
+        unfinished earlier attempt left outputs behind (--resume or --force)."""
+        self.steps.append(step)
+        logs = self.out / "logs"
+        step.done = logs / f"{step.name}.done"
+        if restart and not step.done.exists():
+            step.args = [*step.args, *restart]
+        shown = "vf " + " ".join(_quote(a) for a in step.args)
+        if step.done.exists():
+            step.skipped = True
+            self.log(f"[{step.name}] done before, skipped: {shown}")
+            return
+        self.log(f"[{step.name}] {shown}")
+        logs.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        with (logs / f"{step.name}.log").open("w") as f:
+            proc = subprocess.run([*self.vf, *step.args], stdout=f, stderr=subprocess.STDOUT)
+        step.seconds = time.perf_counter() - t0
+        if proc.returncode != 0:
+            tail = (logs / f"{step.name}.log").read_text()[-2000:]
+            raise DemoError(
+                f"step {step.name} failed (exit {proc.returncode}); its log is "
+                f"{logs / (step.name + '.log')}:\n{tail}"
+            )
+        step.done.write_text(f"{step.seconds:.1f}\n")
+        self.log(f"[{step.name}] {step.seconds:.0f} s")
+
+
+class DemoError(RuntimeError):
+    pass
+
+
+def _quote(a: str) -> str:
+    return f"'{a}'" if any(c in a for c in " ;&|") else a
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_healthy(url: str, proc: subprocess.Popen, timeout_s: float, log_path: Path) -> None:
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < timeout_s:
+        if proc.poll() is not None:
+            raise DemoError(f"the server exited ({proc.returncode}); see {log_path}")
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.5)
+    raise DemoError(f"the server did not answer {url} within {timeout_s:.0f} s; see {log_path}")
+
+
+def pick_replay_episode(metrics: dict) -> int | None:
+    """A held-out episode to replay: the success-with-retry one if there is one (the most
+    telling trace), else any signature's."""
+    sigs = metrics.get("signatures", {})
+    for name in ("success-with-retry", "early-collapse", "clean-success", "stuck-scratching"):
+        if sigs.get(name):
+            return int(sigs[name]["episode"])
+    return None
+
+
+def run_demo(demo: Demo, force: bool = False) -> Path:
+    out = demo.out.absolute()
+    demo.out = out
+    if force and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = demo.size
+    dataset, store, run_dir = out / "dataset", out / "store", out / "run"
+    t_start = time.perf_counter()
+    demo.run(Step("sim", ["sim", "--task", "transfer-cube", "--out", str(dataset),
+                          "--episodes", str(s.episodes), "--height", str(s.height),
+                          "--width", str(s.width)]),
+             restart=["--force"] if dataset.exists() else None)  # fmt: skip
+    enc = (
+        ["--weights", str(demo.weights), "--size", demo.dinov3_size]
+        if demo.weights
+        else ["--random-init", "--size", demo.dinov3_size]
+    )
+    demo.run(Step("extract", ["extract", f"{dataset}=rollout", "--out", str(store), *enc,
+                              "--resolution", str(s.resolution)]))  # fmt: skip
+    view_dim = json.loads((store / "meta.json").read_text())["view_dim"]
+    demo.run(Step("train", ["train", str(store), "--out", str(run_dir), "--config", "sim-aloha",
+                            "--set", f"model.view_dim={view_dim}",
+                            "--set", f"train.max_epochs={s.epochs}",
+                            "--set", "train.warmup_epochs=1", "--set", "train.patience=6"]),
+             restart=(["--resume"] if (run_dir / "checkpoints").is_dir() else ["--force"])
+             if run_dir.exists() else None)  # fmt: skip
+    demo.run(Step("eval", ["eval", str(run_dir), "--n-boot", str(s.n_boot)]))
+    metrics = json.loads((run_dir / "eval" / "metrics.json").read_text())
+    episode = pick_replay_episode(metrics)
+    store_meta = json.loads((store / "meta.json").read_text())
+    ep_table = store_meta["episodes"]
+    dataset_episode = (
+        int(ep_table["episode_index"][ep_table["episode"].index(episode)])
+        if episode is not None
+        else 0
+    )
+    for scheme in ("vf-mask", "awr"):
+        demo.run(Step(f"weights-{scheme}", ["weights", str(run_dir), "--dataset", str(dataset),
+                                            "--scheme", scheme,
+                                            "--out", str(out / f"weights-{scheme}.parquet"),
+                                            "--plot-episode", str(_takeover_episode(dataset)),
+                                            "--force"]))  # fmt: skip
+    demo.run(Step("export", ["export", str(run_dir), "--out", str(out / "export"), "--force"]))
+
+    replay_dir = out / "replay"
+    if not (out / "logs" / "replay.done").exists():
+        port = _free_port()
+        serve = ["serve", str(out / "export"), "--host", "127.0.0.1", "--port", str(port)]
+        if demo.weights:
+            serve += ["--weights", str(demo.weights)]
+        log_path = out / "logs" / "serve.log"
+        demo.log("[serve] vf " + " ".join(serve) + "   (in the background)")
+        t0 = time.perf_counter()
+        with log_path.open("w") as f:
+            proc = subprocess.Popen([*demo.vf, *serve], stdout=f, stderr=subprocess.STDOUT)
+        try:
+            _wait_healthy(f"http://127.0.0.1:{port}/healthz", proc, 180, log_path)
+            demo.steps.append(Step("serve", serve, log_path, time.perf_counter() - t0))
+            demo.run(Step("replay", ["replay", str(dataset), "--episode", str(dataset_episode),
+                                     "--out", str(replay_dir), "--force",
+                                     "--server", f"ws://127.0.0.1:{port}"]))  # fmt: skip
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    total = time.perf_counter() - t_start
+    return write_demo_report(demo, metrics, episode, dataset_episode, total)
+
+
+def _takeover_episode(dataset: Path) -> int:
+    """The first episode of the simulated set with a takeover (for the weights figure)."""
+    import csv
+
+    with (dataset / "annotations" / "episodes.csv").open() as f:
+        for row in csv.DictReader(f):
+            if row["source"] == "hil":
+                return int(row["episode"])
+    return 0
+
+
+def _weights_summary(path: Path) -> dict | None:
+    p = path.with_name(path.stem + ".summary.json")
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def write_demo_report(demo: Demo, metrics: dict, episode, dataset_episode, total_s) -> Path:
+    from vfjax.report import _fmt
+
+    out = demo.out
+    v, d = metrics["value"], metrics["detection"]
+    random_init = metrics["random_init_encoder"]
+    lines = ["# vf demo", ""]
+    if random_init:
+        lines += [
+            "> **The encoder was random-initialised** (no DINOv3 weights were given: pass "
+            f"`--weights` or set `{WEIGHTS_ENV}`). Its features carry no visual meaning, so the "
+            "figures below show the pipeline working end to end, not how well ValueFormer "
+            "reads real images; the joint state and the time features still carry the task's "
+            "progress.",
+            "",
+        ]
+    lines += [
+        f"Encoder: {metrics['encoder']}", "",
+        f"Every step of the job on a simulated ALOHA transfer-cube dataset of "
+        f"{demo.size.episodes} episodes made by `vf sim` (failures, retries and operator "
+        f"takeovers with known ground truth), in {total_s / 60:.1f} min.", "",
+        "## Headline", "",
+        "| figure | value |", "|---|---|",
+        f"| validation MSE of V_mc | {_fmt(v['mse'])} |",
+        f"| validation MAE | {_fmt(v['mae'])} |",
+        f"| Delta V (success - failure) | {_fmt(v['delta_v'])} |",
+        f"| AUROC of p_fail | {_fmt(d['auroc'])} |",
+        f"| average precision | {_fmt(d['average_precision'])} |",
+        f"| alert threshold (matched {d['fpr_target']:.0%} FPR) | {_fmt(d['threshold'])} |",
+        f"| mistake onsets flagged (within {d['window_s']:.0f} s) | {_fmt(d['detected_share'])} |",
+        f"| false alarms per minute | {_fmt(d['false_alarms_per_minute'])} |",
+        "", "Full evaluation report: [run/eval/report.md](run/eval/report.md).", "",
+        "## The four rollout signatures", "",
+        "![signatures](run/eval/signatures.png)", "",
+    ]  # fmt: skip
+    found = [k for k, s in metrics["signatures"].items() if s]
+    lines += [f"Found in the validation split: {', '.join(found) or 'none'}.", ""]
+    lines += ["## Policy-training weights", ""]
+    for scheme in ("vf-mask", "awr"):
+        s = _weights_summary(out / f"weights-{scheme}.parquet")
+        if s:
+            aw = s.get("autonomous_weight", {})
+            lines.append(
+                f"- `{scheme}`: p_eff {_fmt(s.get('p_eff'))}, masked share "
+                f"{_fmt(s.get('masked_share'))}, autonomous weights median "
+                f"{_fmt(aw.get('median'))} (range {_fmt(aw.get('min'))} to {_fmt(aw.get('max'))}); "
+                f"sidecar `weights-{scheme}.parquet`."
+            )
+    figs = sorted(out.glob("weights-vf-mask.episode_*.png"))
+    if figs:
+        lines += ["", f"![weights]({figs[0].name})"]
+    lines += ["", "## Live critic: a replayed episode", ""]
+    if (out / "replay" / "monitor.png").is_file():
+        lines += [
+            f"Store episode {episode} (dataset episode {dataset_episode}) streamed through "
+            "`vf serve` at its recorded rate by `vf replay`, as a policy client would. Green: "
+            "V_mc; orange: p_fail; the line: the alert threshold.", "",
+            "![monitor](replay/monitor.png)", "",
+        ]  # fmt: skip
+    lines += ["## The steps (run them on your own LeRobot dataset)", "",
+              "| step | command | seconds |", "|---|---|---|"]  # fmt: skip
+    for st in demo.steps:
+        secs = "skipped (done before)" if st.skipped else _fmt(st.seconds, 1)
+        lines.append(f"| {st.name} | `vf {' '.join(_quote(a) for a in st.args)}` | {secs} |")
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    summary = {
+        "report": str(path), "encoder": metrics["encoder"], "random_init": random_init,
+        "value": v, "detection": d, "signatures": found,
+        "alert_threshold": metrics["alert"]["threshold"],
+        "weights": {k: _weights_summary(out / f"weights-{k}.parquet") for k in ("vf-mask", "awr")},
+        "total_s": total_s,
+        "steps": [{"name": s.name, "seconds": s.seconds, "skipped": s.skipped} for s in demo.steps],
+    }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return path
+
+
+def weights_from_env(flag: Path | None) -> Path | None:
+    if flag is not None:
+        return flag
+    env = os.environ.get(WEIGHTS_ENV)
+    return Path(env) if env else None
