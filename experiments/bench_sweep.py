@@ -1,9 +1,10 @@
-"""A vmapped sweep against the same members run one after another, at the paper's main shapes.
+"""A sweep as one program against the same members run one after another, at the paper's shapes.
 
-For S members (different seeds and label shapes), in one process: the wall time of one vmapped
-epoch program over all S, and of S single-member programs run in sequence, each over the same
-fixed number of steps (compiles timed apart). Prints both, their ratio and the per-member
-throughput. Run: `python experiments/bench_sweep.py [--members 5 10] [--steps 3]`.
+For S members (different seeds and label shapes), in one process: the wall time of one epoch
+program over all S, vmapped (`train.members=vmap`) and `lax.map`ped (`train.members=map`, one
+member after another inside the program), and of S single-member programs run in sequence, each
+over the same fixed number of steps (compiles timed apart). Prints the three, their ratios and
+the per-member throughput. Run: `python experiments/bench_sweep.py [--members 5 10] [--steps 3]`.
 """
 
 import argparse
@@ -19,13 +20,14 @@ from bench_train import corpus
 from vfjax.config import get_config
 from vfjax.data import build_train_data
 from vfjax.labels import ABLATION_SHAPES
+from vfjax.run import members_epoch
 from vfjax.sweep import member_hparams
 from vfjax.train import make_train, stack_members
 
 
-def timed_epoch(trainer, hps, data):
+def timed_epoch(trainer, hps, data, strategy="vmap"):
     init = jax.jit(jax.vmap(trainer.init))
-    epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
+    epoch = jax.jit(members_epoch(trainer, strategy), donate_argnums=0)
     state = init(hps)
     t0 = time.perf_counter()
     state, m = epoch(state, hps, data)
@@ -51,7 +53,8 @@ def main():
     for S in args.members:
         values = [{"seed": i, "shape": ABLATION_SHAPES[i % 5]} for i in range(S)]
         hps = [member_hparams(cfg, v) for v in values]
-        vm_s, vm_first = timed_epoch(trainer, stack_members(hps), data)
+        vm_s, vm_first = timed_epoch(trainer, stack_members(hps), data, "vmap")
+        map_s, map_first = timed_epoch(trainer, stack_members(hps), data, "map")
         seq_s, seq_first = 0.0, 0.0
         for hp in hps:
             s, first = timed_epoch(trainer, stack_members([hp]), data)
@@ -59,9 +62,11 @@ def main():
         windows = S * args.steps * B
         print(
             f"S={S:2d}: vmapped {vm_s:6.1f} s ({windows / vm_s:5.0f} windows/s, "
-            f"{windows / vm_s / S:4.0f} per member); sequential {seq_s:6.1f} s "
-            f"({windows / seq_s:5.0f} windows/s); sequential / vmapped = {seq_s / vm_s:.2f}x; "
-            f"first calls (compile + run): vmapped {vm_first:.0f} s, sequential {seq_first:.0f} s"
+            f"{windows / vm_s / S:4.0f} per member); mapped {map_s:6.1f} s "
+            f"({windows / map_s:5.0f} windows/s); sequential {seq_s:6.1f} s "
+            f"({windows / seq_s:5.0f} windows/s); sequential / vmapped = {seq_s / vm_s:.2f}x, "
+            f"sequential / mapped = {seq_s / map_s:.2f}x; first calls (compile + run): "
+            f"vmapped {vm_first:.0f} s, mapped {map_first:.0f} s, sequential {seq_first:.0f} s"
         )
 
 

@@ -27,14 +27,18 @@ def toy():
 
 
 @pytest.mark.slow
-def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(toy, tmp_path):
+@pytest.mark.parametrize("strategy", ["vmap", "map"])
+def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(
+    toy, tmp_path, strategy
+):
     corpus, anns = toy
+    cfg = override(CFG, [f"train.members={strategy}"])
     sweep = Sweep(
         "ablation",
         "five shapes",
         (Group("shapes", members=tuple({"shape": s} for s in ABLATION_SHAPES)),),
     )
-    rows = run_sweep(sweep, CFG, corpus, anns, 4, tmp_path / "sweep", log=lambda s: None)
+    rows = run_sweep(sweep, cfg, corpus, anns, 4, tmp_path / "sweep", log=lambda s: None)
     assert [r["shape"] for r in rows] == list(ABLATION_SHAPES)
     assert (tmp_path / "sweep" / "results.csv").exists() and (
         tmp_path / "sweep" / "results.md"
@@ -42,10 +46,10 @@ def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(t
     history = json.loads(json.dumps(rows))  # plain values only
     assert all(r["best_epoch"] >= 1 for r in history)
 
-    data, split = build_train_data(corpus, anns, CFG, 4)
-    hps = [member_hparams(CFG, {"shape": s}) for s in ABLATION_SHAPES]
+    data, split = build_train_data(corpus, anns, cfg, 4)
+    hps = [member_hparams(cfg, {"shape": s}) for s in ABLATION_SHAPES]
     together = fit(
-        CFG,
+        cfg,
         data,
         split,
         n_train_rows(data),
@@ -56,7 +60,7 @@ def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(t
     assert together.n_compiles == 1  # three epochs, five shapes, one compiled program
     i = 2  # cliff
     alone = fit(
-        CFG,
+        cfg,
         data,
         split,
         n_train_rows(data),

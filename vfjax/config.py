@@ -131,9 +131,14 @@ class TrainConfig:
     takeover_share: float = 0.2  # cap on takeover frames' share of the sampler's mass
     val_fraction: float = 0.15  # share of episodes held out for validation (by episode)
     seed: int = 0
+    # How one program steps the members of a sweep: "vmap" (all at once; fills a GPU), "map"
+    # (one after another inside the same compiled program; on a CPU one member already fills
+    # the cores, and batched matmuls are slower), "auto" (map on a single CPU device, else vmap).
+    members: str = "auto"
 
     def __post_init__(self):
         _check(self.lr > 0.0, "train.lr must be > 0")
+        _check(self.members in ("auto", "vmap", "map"), "train.members must be auto, vmap or map")
         _check(self.weight_decay >= 0.0, "train.weight_decay must be >= 0")
         _check(self.batch_size >= 1, "train.batch_size must be >= 1")
         _check(self.max_epochs >= 1, "train.max_epochs must be >= 1")
@@ -175,7 +180,12 @@ class Config:
 
 def config_from_dict(d: dict[str, Any]) -> Config:
     """The inverse of `Config.to_dict` (a run's `config.json`); validates like any config."""
-    sections = {"labels": LabelConfig, "model": ModelConfig, "train": TrainConfig, "data": DataConfig}
+    sections = {
+        "labels": LabelConfig,
+        "model": ModelConfig,
+        "train": TrainConfig,
+        "data": DataConfig,
+    }
     fields = {}
     for name, kind in sections.items():
         raw = dict(d.get(name, {}))

@@ -42,6 +42,9 @@ class DemoSize:
     resolution: int = 32
     epochs: int = 15
     n_boot: int = 500
+    replay_speed: float = (
+        1.0  # 1: the recorded rate, as a robot would stream; 0: as fast as answered
+    )
 
 
 @dataclass
@@ -195,6 +198,7 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
             demo.steps.append(Step("serve", serve, log_path, time.perf_counter() - t0))
             demo.run(Step("replay", ["replay", str(dataset), "--episode", str(dataset_episode),
                                      "--out", str(replay_dir), "--force",
+                                     "--speed", str(s.replay_speed),
                                      "--server", f"ws://127.0.0.1:{port}"]))  # fmt: skip
         finally:
             proc.send_signal(signal.SIGINT)
@@ -202,6 +206,10 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
                 proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 proc.kill()
+    else:
+        for name in ("serve", "replay"):
+            demo.steps.append(Step(name, [name, "..."], skipped=True))
+            demo.log(f"[{name}] done before, skipped")
     total = time.perf_counter() - t_start
     return write_demo_report(demo, metrics, episode, dataset_episode, total)
 

@@ -1,6 +1,7 @@
 """The host loop around the jitted epoch: checkpoints, early stopping, history, resume.
 
-A run trains M members (M = 1 for `vf train`, more for a sweep) as one vmapped program. After
+A run trains M members (M = 1 for `vf train`, more for a sweep) as one compiled program (vmapped
+over the members, or `lax.map`ped on a CPU: `train.members`). After
 every epoch it keeps each member's best parameters (by validation MSE of `V_mc`), applies early
 stopping as bookkeeping (a stopped member keeps its best; the loop ends when all have stopped or
 `max_epochs` is reached), and checkpoints with Orbax. A run directory holds:
@@ -118,6 +119,26 @@ def member_sharding(n_members: int):
     return NamedSharding(mesh, PartitionSpec("members")), NamedSharding(mesh, PartitionSpec())
 
 
+def member_strategy(cfg: Config) -> str:
+    """ "vmap" or "map" (`train.members`; "auto": map on a single CPU device, else vmap)."""
+    if cfg.train.members != "auto":
+        return cfg.train.members
+    single_cpu = jax.device_count() == 1 and jax.default_backend() == "cpu"
+    return "map" if single_cpu else "vmap"
+
+
+def members_epoch(trainer, strategy: str):
+    """The epoch over stacked members: vmapped, or `lax.map`ped (one member after another in
+    the same program: the same code, the same numbers, the memory of one member)."""
+    if strategy == "vmap":
+        return jax.vmap(trainer.epoch, in_axes=(0, 0, None))
+
+    def mapped(state, members, data):
+        return jax.lax.map(lambda sm: trainer.epoch(sm[0], sm[1], data), (state, members))
+
+    return mapped
+
+
 def fit(
     cfg: Config,
     data: TrainData,
@@ -145,7 +166,7 @@ def fit(
     if sharding is not None:
         members, data = place(members), jax.device_put(data, sharding[1])
     init = jax.jit(jax.vmap(trainer.init))
-    epoch_fn = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
+    epoch_fn = jax.jit(members_epoch(trainer, member_strategy(cfg)), donate_argnums=0)
 
     @jax.jit
     def keep_best(best, params, improved):
