@@ -44,12 +44,19 @@ p.add_argument("--resolution", type=int, default=112)
 p.add_argument("--image", default="240x320", help="camera image HxW")
 p.add_argument("--ticks", type=int, default=20)
 p.add_argument("--warmup", type=int, default=3)
-p.add_argument("--sessions", type=int, default=4, help="K concurrent sessions for the load row")
+p.add_argument("--sessions", default="1,2,4", help="K concurrent sessions of the load rows")
 p.add_argument("--rate-hz", type=float, default=2.0)
 p.add_argument("--device", default=None)
+p.add_argument(
+    "--threads",
+    type=int,
+    default=1,
+    help="torch CPU threads (1: on a shared CPU, OpenMP's spinning threads stall each other)",
+)
 args = p.parse_args()
 
 dev = pick_device(args.device)
+torch.set_num_threads(args.threads)
 H, W = (int(x) for x in args.image.split("x"))
 rng = np.random.default_rng(0)
 cams = ALOHA_VIEWS.cameras
@@ -151,32 +158,38 @@ write_safetensors(tmp / WEIGHTS_FILE, {k: v.cpu().numpy() for k, v in head.state
 server = CriticServer(Critic(tmp, encoder(tf32=True), ServeOptions()), "127.0.0.1", 0)
 set_tf32(True)  # the server's default on CUDA
 port = server.start_in_thread()
-round_trip, server_ms, overruns = [], [], [0]
 period = 1 / args.rate_hz
 
 
-def session(i):
-    with CriticClient(f"ws://127.0.0.1:{port}") as c:
-        start = time.perf_counter() + i * period / args.sessions  # staggered like real clients
-        for k in range(args.warmup + args.ticks):
-            delay = start + k * period - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                overruns[0] += 1
-            t0 = time.perf_counter()
-            f = frames_np[k % len(frames_np)]
-            a = c.infer(f, np.zeros(cfg.state_dim, np.float32), k * period)
-            if k >= args.warmup:
-                round_trip.append(1e3 * (time.perf_counter() - t0))
-                server_ms.append(a["timing_ms"]["total"])
+def load(n_sessions):
+    """K clients ticking at rate_hz each, staggered: (round trips, server ticks, late ticks)."""
+    round_trip, server_ms, late = [], [], [0]
+
+    def session(i):
+        with CriticClient(f"ws://127.0.0.1:{port}") as c:
+            start = time.perf_counter() + i * period / n_sessions
+            for k in range(args.warmup + args.ticks):
+                delay = start + k * period - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                else:
+                    late[0] += 1
+                t0 = time.perf_counter()
+                f = frames_np[k % len(frames_np)]
+                a = c.infer(f, np.zeros(cfg.state_dim, np.float32), k * period)
+                if k >= args.warmup:
+                    round_trip.append(1e3 * (time.perf_counter() - t0))
+                    server_ms.append(a["timing_ms"]["total"])
+
+    threads = [threading.Thread(target=session, args=(i,)) for i in range(n_sessions)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return np.array(round_trip), np.array(server_ms), late[0]
 
 
-threads = [threading.Thread(target=session, args=(i,)) for i in range(args.sessions)]
-for t in threads:
-    t.start()
-for t in threads:
-    t.join()
+loads = {k: load(k) for k in (int(x) for x in args.sessions.split(","))}
 server.stop()
 
 print(
@@ -192,11 +205,8 @@ for name, ms, f, val in rows:
     df = float((f.float().cpu() - ref_f.float().cpu()).abs().max())
     dv = max(abs(a - b) for a, b in zip(val, ref_v, strict=True))
     print(f"{name:56s} {stats(ms)} {np.median(ref_ms) / np.median(ms):7.2f}x  {df:.1e}  {dv:.1e}")
-rt, sv = np.array(round_trip), np.array(server_ms)
-label = f"server, {args.sessions} sessions at {args.rate_hz:g} Hz: round trip"
-print(f"{label:56s} {stats(rt)} {np.median(ref_ms) / np.median(rt):7.2f}x")
-print(f"{'  of which the server tick':56s} {stats(sv)}")
-busy = sv.sum() / 1e3 / (args.ticks * period)
-print(
-    f"  duty {100 * busy:.0f}% of one {period * 1e3:.0f} ms period; ticks sent late: {overruns[0]}"
-)
+for n, (rt, sv, late) in loads.items():
+    label = f"server, {n} session(s) at {args.rate_hz:g} Hz each: round trip"
+    print(f"{label:56s} {stats(rt)} {np.median(ref_ms) / np.median(rt):7.2f}x")
+    duty = n * args.rate_hz * sv.mean() / 1e3
+    print(f"{'  of which the server tick':56s} {stats(sv)}   duty {100 * duty:.0f}%, late {late}")

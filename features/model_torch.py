@@ -79,3 +79,45 @@ class ValueFormerTorch(nn.Module):
             x = layer(x, src_mask=mask, is_causal=True)
         h = self.final_norm(x[:, -1])
         return self.mc_head(h), self.bin_head(self.bin_drop(h))
+
+
+class ValueFormerEnsemble(nn.Module):
+    """Several exported members of one run; `forward` gives each member's logits, `[M, B]` each.
+
+    Its state dict is the members' with the prefix `members.{i}.`, the layout `vf export
+    --ensemble` writes.
+    """
+
+    def __init__(self, model_cfg: dict[str, Any], n_members: int):
+        super().__init__()
+        self.members = nn.ModuleList(ValueFormerTorch(model_cfg) for _ in range(n_members))
+
+    def forward(
+        self, features: torch.Tensor, state: torch.Tensor, time: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        outs = [m(features, state, time) for m in self.members]
+        return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
+
+
+def load_exported(
+    directory, device: torch.device | str = "cpu"
+) -> tuple[ValueFormerEnsemble | ValueFormerTorch, dict[str, Any]]:
+    """The model of a `vf export` directory, loaded with `strict=True`, in eval mode.
+
+    Returns (module, the export's config.json). A single-member export is a `ValueFormerTorch`;
+    an `--ensemble` export a `ValueFormerEnsemble`.
+    """
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    from vfjax.export import WEIGHTS_FILE, load_export_config
+
+    config = load_export_config(directory)
+    if config["ensemble"]:
+        model: nn.Module = ValueFormerEnsemble(config["model"], len(config["members"]))
+    else:
+        model = ValueFormerTorch(config["model"])
+    state = load_file(str(Path(directory) / WEIGHTS_FILE))
+    model.load_state_dict(state, strict=True)
+    return model.to(device).eval().requires_grad_(False), config
