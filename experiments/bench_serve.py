@@ -9,15 +9,17 @@ window. Rows, each timed over --ticks ticks after --warmup:
   batched x6 on device, float32            one forward pass of all views, features stay put
   batched x6 on device, TF32               (CUDA only)
   batched x6 on device, bf16 autocast
-  server, K sessions at 2 Hz               the real websocket server on loopback, K client
+  server, K sessions at 2 Hz               the real websocket server on loopback, encoding in
+                                           float32 (TF32 on CUDA) and then in bf16; K client
                                            threads each ticking at --rate-hz; client round trip
+                                           and the server's own tick
 
 Also the largest change of the features and of V_mc / p_fail against the per-view float32 path.
 The model is the paper's architecture with random weights (timings do not depend on them); the
 encoder is random-initialised. On a CPU use a small DINOv3 (the default: ViT-S/16 at 112 px); the
 ratios are what carry to a GPU. Run:
 
-    python experiments/bench_serve.py [--size vit-s16] [--resolution 112] [--sessions 4]
+    python experiments/bench_serve.py [--size vit-s16] [--resolution 112] [--sessions 1,2,4]
 """
 
 import argparse
@@ -155,13 +157,10 @@ meta_enc = {**info, "resolution": args.resolution, "patch_size": 16, "compute_dt
     "alert": {"threshold": 0.5, "threshold_source": "default"},
 }))  # fmt: skip
 write_safetensors(tmp / WEIGHTS_FILE, {k: v.cpu().numpy() for k, v in head.state_dict().items()})
-server = CriticServer(Critic(tmp, encoder(tf32=True), ServeOptions()), "127.0.0.1", 0)
-set_tf32(True)  # the server's default on CUDA
-port = server.start_in_thread()
 period = 1 / args.rate_hz
 
 
-def load(n_sessions):
+def load(port, n_sessions):
     """K clients ticking at rate_hz each, staggered: (round trips, server ticks, late ticks)."""
     round_trip, server_ms, late = [], [], [0]
 
@@ -189,8 +188,16 @@ def load(n_sessions):
     return np.array(round_trip), np.array(server_ms), late[0]
 
 
-loads = {k: load(k) for k in (int(x) for x in args.sessions.split(","))}
-server.stop()
+loads = {}
+for compute, bf16 in (("float32" if dev.type == "cpu" else "TF32", False), ("bf16", True)):
+    server = CriticServer(
+        Critic(tmp, encoder(bf16=bf16, tf32=True), ServeOptions()), "127.0.0.1", 0
+    )
+    set_tf32(True)  # the server's default on CUDA
+    port = server.start_in_thread()
+    for k in (int(x) for x in args.sessions.split(",")):
+        loads[compute, k] = load(port, k)
+    server.stop()
 
 print(
     f"DINOv3 {args.size} (random init) at {args.resolution} px, 6 views of {H}x{W} images, "
@@ -205,8 +212,8 @@ for name, ms, f, val in rows:
     df = float((f.float().cpu() - ref_f.float().cpu()).abs().max())
     dv = max(abs(a - b) for a, b in zip(val, ref_v, strict=True))
     print(f"{name:56s} {stats(ms)} {np.median(ref_ms) / np.median(ms):7.2f}x  {df:.1e}  {dv:.1e}")
-for n, (rt, sv, late) in loads.items():
-    label = f"server, {n} session(s) at {args.rate_hz:g} Hz each: round trip"
+for (compute, n), (rt, sv, late) in loads.items():
+    label = f"server {compute}, {n} session(s) at {args.rate_hz:g} Hz each: round trip"
     print(f"{label:56s} {stats(rt)} {np.median(ref_ms) / np.median(rt):7.2f}x")
     duty = n * args.rate_hz * sv.mean() / 1e3
     print(f"{'  of which the server tick':56s} {stats(sv)}   duty {100 * duty:.0f}%, late {late}")

@@ -1,0 +1,209 @@
+"""`vf export`, `vf serve` and `vf replay`: the critic beside the robot (typer signatures only here).
+
+`vf export` is JAX-side and numpy-only (it runs on an install without torch); `vf serve` and
+`vf replay` import torch, transformers and lerobot inside the command. docs/serving.md.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+EXIT_ERROR = 2  # as every vf command
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=EXIT_ERROR)
+
+
+def _offline() -> None:
+    for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "HF_DATASETS_OFFLINE"):
+        os.environ.setdefault(name, "1")
+
+
+def export(
+    run: Annotated[
+        Path, typer.Argument(help="A run directory written by `vf train` or `vf sweep`.")
+    ],
+    out: Annotated[
+        Path, typer.Option(help="Directory to write model.safetensors and config.json.")
+    ],
+    member: Annotated[
+        int, typer.Option(help="Which member of a multi-member run to export (0-based).")
+    ] = 0,
+    ensemble: Annotated[
+        bool,
+        typer.Option(help="Export every member; the server averages their probabilities."),
+    ] = False,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing export in --out.")] = False,
+) -> None:
+    """Write the run's best checkpoint for the PyTorch twin: model.safetensors + config.json."""
+    from vfjax.export import ExportError, export_run
+
+    try:
+        config = export_run(run, out, member=member, ensemble=ensemble, force=force)
+    except (ExportError, ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    alert = config["alert"]
+    typer.echo(
+        f"wrote {out}: {config['n_tensors']} tensors, member(s) {config['members']}; "
+        f"alert threshold {alert['threshold']:g} ({alert['threshold_source']}); "
+        f"encoder: {config['encoder_provenance']}"
+    )
+
+
+def serve(
+    export_dir: Annotated[Path, typer.Argument(help="A directory written by `vf export`.")],
+    encoder: Annotated[
+        str | None,
+        typer.Option(
+            help="DINOv3 size: vit-s16, vit-b16 or vit-l16 (default: the one the store records)."
+        ),
+    ] = None,
+    weights: Annotated[
+        Path | None,
+        typer.Option(
+            help="DINOv3 weights (Hugging Face folder or Meta's .pth); omit only for an export "
+            "whose store was made with a random-initialised encoder."
+        ),
+    ] = None,
+    host: Annotated[str, typer.Option(help="Address to listen on.")] = "0.0.0.0",
+    port: Annotated[int, typer.Option(help="Port of the websocket and of GET /healthz.")] = 8765,
+    threshold: Annotated[
+        float | None,
+        typer.Option(help="p_fail alert threshold (default: the export's, from evaluation)."),
+    ] = None,
+    threshold_rule: Annotated[
+        str,
+        typer.Option(
+            help="Which recorded threshold: export (the matched-FPR one, or 0.5 by default) or "
+            "conformal."
+        ),
+    ] = "export",
+    duration_s: Annotated[
+        float | None,
+        typer.Option(
+            help="Nominal episode length for time_features=paper when a client sends none "
+            "(default: the model's nominal_horizon_s)."
+        ),
+    ] = None,
+    bf16: Annotated[
+        bool, typer.Option(help="Encode under bfloat16 autocast (faster; shifts values slightly).")
+    ] = False,
+    tf32: Annotated[
+        bool, typer.Option(help="Allow TF32 matmuls on CUDA (ignored on the CPU).")
+    ] = True,
+    device: Annotated[
+        str | None, typer.Option(help="Torch device (default: cuda if available, else cpu).")
+    ] = None,
+    max_message_mb: Annotated[
+        float, typer.Option(help="Requests larger than this get an error reply.")
+    ] = 32.0,
+    max_sessions: Annotated[int, typer.Option(help="Sessions served at once.")] = 32,
+    allow_other_encoder: Annotated[
+        bool,
+        typer.Option(help="Serve with weights other than those the feature store was made with."),
+    ] = False,
+) -> None:
+    """Serve the critic over a websocket: per-session windows, V_mc, p_fail and the alert."""
+    _offline()
+    import asyncio
+    import logging
+
+    from features.dinov3 import SIZES, pick_device
+    from features.serve import Critic, CriticServer, ServeOptions, Session, build_encoder
+    from vfjax.export import load_export_config
+
+    if encoder is not None and encoder not in SIZES:
+        _fail(f"--encoder must be one of {', '.join(SIZES)}, got {encoder!r}")
+    if threshold_rule not in ("export", "conformal"):
+        _fail(f"--threshold-rule must be export or conformal, got {threshold_rule!r}")
+    if duration_s is not None and not duration_s > 0:
+        _fail(f"--duration-s must be > 0, got {duration_s}")
+    if not max_message_mb > 0 or max_sessions < 1:
+        _fail("--max-message-mb must be > 0 and --max-sessions >= 1")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    try:
+        config = load_export_config(export_dir)
+        enc = build_encoder(
+            config,
+            weights,
+            encoder,
+            pick_device(device),
+            bf16=bf16,
+            tf32=tf32,
+            allow_other_encoder=allow_other_encoder,
+        )
+        options = ServeOptions(
+            threshold=threshold,
+            threshold_rule=threshold_rule,
+            duration_s=duration_s,
+            max_message_bytes=int(max_message_mb * (1 << 20)),
+            max_sessions=max_sessions,
+        )
+        critic = Critic(export_dir, enc, options)
+    except ValueError as e:  # ExportError and bad settings
+        _fail(str(e))
+    server = CriticServer(critic, host, port)
+    meta = critic.metadata(Session(0, critic.seq_len))
+    typer.echo(
+        f"serving {export_dir} on ws://{host}:{port} (health: http://{host}:{port}/healthz)\n"
+        f"  cameras {', '.join(meta['cameras'])}; state {meta['state_dim']}; window "
+        f"{meta['seq_len']} x {meta['stride_s']} s; {meta['members']} member(s)\n"
+        f"  encoder {meta['encoder']} on {meta['device']}\n"
+        f"  alert at p_fail >= {meta['threshold']:g} ({meta['threshold_source']})\n"
+        f"  time features: {meta['time_note']}",
+        err=True,
+    )
+    try:
+        asyncio.run(server.serve())
+    except KeyboardInterrupt:
+        pass
+    except OSError as e:
+        _fail(f"cannot listen on {host}:{port} ({e})")
+
+
+def replay(
+    dataset: Annotated[Path, typer.Argument(help="A local LeRobot dataset (v2.0, v2.1, v3.0).")],
+    episode: Annotated[int, typer.Option(help="Episode index to stream.")],
+    out: Annotated[Path, typer.Option(help="Directory for answers.parquet and monitor.png.")],
+    server: Annotated[str, typer.Option(help="The critic server's websocket URL.")] = (
+        "ws://localhost:8765"
+    ),
+    speed: Annotated[
+        float,
+        typer.Option(help="Playback speed: 1 streams at the recorded rate; 0 as fast as answered."),
+    ] = 1.0,
+    send_duration: Annotated[
+        bool,
+        typer.Option(
+            help="Send the episode's recorded length as episode_duration_s (what offline "
+            "evaluation uses; a live robot cannot)."
+        ),
+    ] = True,
+    force: Annotated[bool, typer.Option(help="Overwrite existing files in --out.")] = False,
+) -> None:
+    """Stream a recorded episode through a running critic server as a policy client would."""
+    _offline()
+    from features.replay import replay as run_replay
+
+    if speed < 0:
+        _fail(f"--speed must be >= 0, got {speed}")
+    try:
+        result = run_replay(
+            dataset, episode, server, out, speed=speed, send_duration=send_duration, force=force
+        )
+    except (ValueError, OSError) as e:
+        _fail(str(e))
+    typer.echo("\n".join(result.lines))
+
+
+def register(app: typer.Typer) -> None:
+    """Add `export`, `serve` and `replay` to the `vf` app."""
+    app.command("export")(export)
+    app.command("serve")(serve)
+    app.command("replay")(replay)

@@ -1,0 +1,259 @@
+"""`vf export`: the numpy-only safetensors writer, the key map, and JAX <-> PyTorch parity."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from toy import toy_corpus
+from typer.testing import CliRunner
+
+from vfjax.cli import app
+from vfjax.config import get_config, override
+from vfjax.data import build_train_data, n_train_rows
+from vfjax.export import (
+    ExportError,
+    export_run,
+    flax_to_torch,
+    key_map,
+    read_safetensors,
+    torch_shapes,
+    torch_to_flax,
+    write_safetensors,
+)
+from vfjax.model import ValueFormer, init_params, time_dim, window_rows
+from vfjax.run import fit, load_best_params
+from vfjax.train import HParams, stack_members
+
+CFG = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.003"])
+STORE_META = {
+    "views": [
+        {"name": "cam_high", "camera": "observation.images.cam_high", "box": None},
+        {"name": "roi", "camera": "observation.images.cam_high", "box": [0.3, 0.2, 0.7, 0.8]},
+    ],
+    "view_dim": 32,
+    "state_dim": 14,
+    "state_key": "observation.state",
+    "stride_s": 0.5,
+    "encoder": {
+        "name": "dinov3-custom",
+        "size": None,
+        "weights": None,
+        "weights_format": None,
+        "weights_sha256": None,
+        "random_init": True,
+        "seed": 0,
+        "resolution": 32,
+        "patch_size": 16,
+        "view_dim": 32,
+        "compute_dtype": "float32",
+    },
+}
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A trained two-member run of the tiny model (members differ by seed)."""
+    corpus, anns = toy_corpus()
+    data, split = build_train_data(corpus, anns, CFG, n_stages=4)
+    members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
+    out = tmp_path_factory.mktemp("run") / "run"
+    fit(
+        CFG, data, split, n_train_rows(data), members, out,
+        assets={"store": {"url": "none", "meta": STORE_META}, "task": "toy"}, log=lambda s: None,
+    )  # fmt: skip
+    return out
+
+
+def test_safetensors_written_by_hand_loads_with_safetensors(tmp_path):
+    from safetensors.numpy import load_file
+
+    rng = np.random.default_rng(0)
+    tensors = {
+        "a.weight": rng.normal(size=(3, 5)).astype(np.float32),
+        "b": np.arange(7, dtype=np.int64),
+        "scalar": np.array(2.5, np.float32),
+        "empty": np.zeros((0, 4), np.float32),
+    }
+    write_safetensors(tmp_path / "t.safetensors", tensors, {"format": "test"})
+    loaded = load_file(str(tmp_path / "t.safetensors"))
+    assert loaded.keys() == tensors.keys()
+    for k, v in tensors.items():
+        assert loaded[k].dtype == v.dtype and loaded[k].shape == v.shape
+        np.testing.assert_array_equal(loaded[k], v)
+    back, meta = read_safetensors(tmp_path / "t.safetensors")
+    assert meta == {"format": "test"}
+    for k, v in tensors.items():
+        np.testing.assert_array_equal(back[k], v)
+    assert (tmp_path / "t.safetensors").stat().st_size % 8 == 0
+
+
+def test_key_map_is_complete_and_transposes_the_kernels():
+    cfg = CFG.model
+    params = init_params(cfg, jax.random.key(0))
+    state = flax_to_torch(params, cfg)
+    n_leaves = len(jax.tree.leaves(params))
+    assert len(key_map(cfg)) == len(state) == n_leaves == len(torch_shapes(cfg)) == 35
+    assert {k: v.shape for k, v in state.items()} == torch_shapes(cfg)
+    kernel = np.asarray(params["layers_0"]["self_attn"]["in_proj"]["kernel"])  # [D, 3D]
+    np.testing.assert_array_equal(state["layers.0.self_attn.in_proj_weight"], kernel.T)
+    np.testing.assert_array_equal(
+        state["mc_head.norm0.weight"], np.asarray(params["mc_head"]["norm0"]["scale"])
+    )
+    back = torch_to_flax(state, cfg)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    # The paper's model: same map, Table I's shapes.
+    big = get_config("paper-main").model
+    shapes = torch_shapes(big)
+    assert shapes["vision_proj.weight"] == (256, 6 * 1024)
+    assert sum(int(np.prod(s)) for s in shapes.values()) == 3_459_586
+
+
+def test_a_params_tree_that_does_not_match_the_config_is_refused():
+    params = init_params(CFG.model, jax.random.key(0))
+    bad = dict(params)
+    bad.pop("time_proj")
+    with pytest.raises(ExportError, match="missing"):
+        flax_to_torch(bad, CFG.model)
+
+
+def _inputs(cfg, n_rows=40, seed=0):
+    """Windows from a random two-episode 'store', left-padded at each episode's start."""
+    rng = np.random.default_rng(seed)
+    feats = rng.normal(size=(n_rows, cfg.n_views * cfg.view_dim)).astype(np.float32)
+    state = rng.normal(size=(n_rows, cfg.state_dim)).astype(np.float32)
+    tfeat = rng.uniform(size=(n_rows, time_dim(cfg))).astype(np.float32)
+    rows = np.array([0, 1, 3, 7, 12, 20, 21, 25, 39])
+    first = np.where(rows >= 20, 20, 0)
+    win = np.asarray(window_rows(jnp.asarray(rows), jnp.asarray(first), cfg.seq_len))
+    return feats[win], state[win], tfeat[win]
+
+
+@pytest.mark.torch
+def test_jax_and_torch_agree_on_a_trained_checkpoint(run_dir, tmp_path):
+    torch = pytest.importorskip("torch")
+    from features.model_torch import ValueFormerEnsemble, ValueFormerTorch, load_exported
+
+    cfg = CFG.model
+    best = load_best_params(run_dir, CFG, n_members=2)
+    model = ValueFormer(cfg)
+    f, s, t = _inputs(cfg)
+    short = tuple(x[:, -3:] for x in (f, s, t))  # windows shorter than seq_len
+    for member in (0, 1):
+        out = tmp_path / f"m{member}"
+        config = export_run(run_dir, out, member=member)
+        assert config["members"] == [member] and config["n_tensors"] == 35
+        twin, _ = load_exported(out)
+        assert isinstance(twin, ValueFormerTorch)
+        assert {k: tuple(v.shape) for k, v in twin.state_dict().items()} == torch_shapes(cfg)
+        params = jax.tree.map(lambda x, m=member: x[m], best)
+        for x in ((f, s, t), short):
+            j_mc, j_bin = model.apply({"params": params}, *map(jnp.asarray, x))
+            with torch.inference_mode():
+                t_mc, t_bin = twin(*(torch.from_numpy(a) for a in x))
+            for a, b in ((j_mc, t_mc), (j_bin, t_bin)):
+                a, b = np.asarray(a), b.numpy()
+                assert np.max(np.abs(a - b)) <= 1e-5, np.max(np.abs(a - b))
+                sa, sb = 1 / (1 + np.exp(-a)), 1 / (1 + np.exp(-b))
+                assert np.max(np.abs(sa - sb)) <= 1e-5
+    # The two members are different models, and the ensemble export holds both.
+    config = export_run(run_dir, tmp_path / "ens", ensemble=True)
+    assert config["members"] == [0, 1] and config["n_tensors"] == 70
+    ens, _ = load_exported(tmp_path / "ens")
+    assert isinstance(ens, ValueFormerEnsemble)
+    with torch.inference_mode():
+        e_mc, _ = ens(*(torch.from_numpy(a) for a in (f, s, t)))
+    for m in (0, 1):
+        params = jax.tree.map(lambda x, m=m: x[m], best)
+        j_mc, _ = model.apply({"params": params}, *map(jnp.asarray, (f, s, t)))
+        assert np.max(np.abs(np.asarray(j_mc) - e_mc[m].numpy())) <= 1e-5
+    assert not np.allclose(e_mc[0].numpy(), e_mc[1].numpy())
+
+
+def test_vf_export_threshold_default_and_from_evaluation(run_dir, tmp_path):
+    res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "a")])
+    assert res.exit_code == 0, res.output
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert config["alert"]["threshold"] == 0.5
+    assert config["alert"]["threshold_source"] == "default"
+    assert config["model"]["seq_len"] == 8 and config["time_features"] == "paper"
+    assert config["cameras"] == ["observation.images.cam_high"] and config["stride_s"] == 0.5
+    assert "RANDOM-INITIALISED" in config["encoder_provenance"]
+    # An existing export is kept unless --force.
+    res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "a")])
+    assert res.exit_code == 2 and "--force" in res.output
+    (run_dir / "eval").mkdir(exist_ok=True)
+    metrics = {
+        "alert": {"threshold": 0.37, "rule": "matched-fpr", "fpr": 0.05, "conformal_threshold": 0.6}
+    }
+    (run_dir / "eval" / "metrics.json").write_text(json.dumps(metrics))
+    try:
+        res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "a"), "--force"])
+        assert res.exit_code == 0, res.output
+        alert = json.loads((tmp_path / "a" / "config.json").read_text())["alert"]
+        assert alert["threshold"] == 0.37 and alert["conformal_threshold"] == 0.6
+        assert alert["threshold_source"] == "eval/metrics.json" and alert["fpr"] == 0.05
+    finally:
+        (run_dir / "eval" / "metrics.json").unlink()
+    res = runner.invoke(
+        app, ["export", str(run_dir), "--out", str(tmp_path / "b"), "--member", "2"]
+    )
+    assert res.exit_code == 2 and "--member 2: the run has 2 member(s)" in res.output
+    res = runner.invoke(app, ["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "not a run directory" in res.output
+
+
+def test_vf_export_runs_without_torch(run_dir, tmp_path):
+    code = (
+        "import sys\n"
+        "from vfjax.cli import app\n"
+        f"app(['export', {str(run_dir)!r}, '--out', {str(tmp_path / 'x')!r}], standalone_mode=False)\n"
+        "bad = [m for m in ('torch', 'transformers', 'lerobot') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    assert (tmp_path / "x" / "model.safetensors").is_file()
+
+
+def test_export_and_client_never_import_torch_or_jax_at_import():
+    code = (
+        "import sys, vfjax.export, vfjax.client\n"
+        "bad = [m for m in ('torch', 'jax', 'flax', 'transformers') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+@pytest.mark.torch
+def test_the_server_averages_an_ensemble_exports_members(run_dir, tmp_path):
+    pytest.importorskip("torch")
+    from features.dinov3 import ViewEncoder, dinov3_config, load_model
+    from features.serve import Critic, ServeOptions, export_views
+    from vfjax.client import pack
+
+    config = export_run(run_dir, tmp_path / "ens", ensemble=True)
+    tiny = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2)
+    model, info = load_model(None, random_init=True, config=dinov3_config("vit-s16", **tiny))
+    encoder = ViewEncoder(model, info, export_views(config), 32)
+    critic = Critic(tmp_path / "ens", encoder, ServeOptions(threshold=0.0))
+    session = critic.new_session()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        tick = {
+            "images": {"observation.images.cam_high": rng.integers(0, 256, (40, 56, 3), np.uint8)},
+            "state": rng.normal(size=14).astype(np.float32),
+            "timestamp": 0.5 * k,
+        }
+        reply = critic.handle(session, pack(tick))
+        assert reply["type"] == "value", reply
+        members = reply["members"]
+        assert len(members["v_mc"]) == 2 and members["v_mc"][0] != members["v_mc"][1]
+        assert reply["v_mc"] == pytest.approx(np.mean(members["v_mc"]), abs=1e-7)
+        assert reply["p_fail"] == pytest.approx(np.mean(members["p_fail"]), abs=1e-7)
+        assert reply["alert"] and reply["window"] == k + 1
+    assert critic.metadata(session)["members"] == 2

@@ -1,0 +1,242 @@
+"""The live critic: a real websocket server on loopback, a real tiny LeRobot dataset, real DINOv3.
+
+One module fixture runs the job's chain on a tiny dataset (vf extract with a random-initialised
+ViT-S/16 at 32 px, vf train of the tiny model for one epoch, vf export) and starts the server on
+a free port of 127.0.0.1 in a background thread.
+"""
+
+import json
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("torch")
+pytestmark = pytest.mark.torch
+
+import tiny_lerobot as tiny  # noqa: E402
+from test_extract_cli import VIEWS_TOML  # noqa: E402
+
+from vfjax.cli import app  # noqa: E402
+from vfjax.client import CriticClient, CriticError, health, pack, unpack  # noqa: E402
+
+runner = CliRunner()
+CAMERA = "observation.images.cam_high"
+LIMIT = 1 << 20  # the test server's message limit: 1 MiB
+
+
+def run(*args):
+    res = runner.invoke(app, [str(a) for a in args])
+    assert res.exit_code == 0, res.output
+    return res
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    from features.serve import Critic, CriticServer, ServeOptions, build_encoder
+    from vfjax.export import load_export_config
+
+    tmp = tmp_path_factory.mktemp("serve")
+    (tmp / "views.toml").write_text(VIEWS_TOML)
+    dataset = tiny.write_v2(tmp / "ds", lengths=(30, 45, 70))
+    run(
+        "extract", dataset, "--out", tmp / "store", "--views", tmp / "views.toml",
+        "--random-init", "--size", "vit-s16", "--resolution", "32", "--batch-size", "8",
+        "--features-dtype", "float32", "--stride-s", "0.5",
+    )  # fmt: skip
+    run(
+        "train", tmp / "store", "--out", tmp / "run", "--config", "tiny",
+        "--set", "train.max_epochs=2", "--set", "data.task=insertion",
+    )  # fmt: skip
+    run("export", tmp / "run", "--out", tmp / "export")
+    config = load_export_config(tmp / "export")
+    critic = Critic(tmp / "export", build_encoder(config), ServeOptions(max_message_bytes=LIMIT))
+    server = CriticServer(critic, "127.0.0.1", 0)
+    port = server.start_in_thread()
+    yield {"tmp": tmp, "dataset": dataset, "uri": f"ws://127.0.0.1:{port}", "server": server}
+    server.stop()
+
+
+def offline_values(tmp, episode):
+    """V_mc and p_fail of every store row of an episode: window_rows + ValueFormer in JAX."""
+    import jax
+    import jax.numpy as jnp
+
+    from vfjax.config import config_from_dict
+    from vfjax.model import ValueFormer, time_features, window_rows
+    from vfjax.run import load_best_params
+    from vfjax.store import open_store
+
+    cfg = config_from_dict(json.loads((tmp / "run" / "config.json").read_text()))
+    params = jax.tree.map(lambda x: x[0], load_best_params(tmp / "run", cfg))
+    fs = open_store(tmp / "store")
+    ep = fs.episodes
+    i = int(np.flatnonzero(ep["episode_index"] == episode)[0])
+    first, n = int(ep["first_row"][i]), int(ep["n_rows"][i])
+    rows = np.arange(first, first + n)
+    win = np.asarray(window_rows(jnp.asarray(rows), jnp.full(n, first), cfg.model.seq_len))
+    feats, state, ts = fs.read("features"), fs.read("state"), fs.read("timestamp")
+    tfeat = np.asarray(time_features(ts, float(ep["duration_s"][i]), cfg.model))
+    v_mc, v_bin = ValueFormer(cfg.model).apply(
+        {"params": params}, feats[win], state[win], tfeat[win]
+    )
+    return np.asarray(jax.nn.sigmoid(v_mc)), 1 - np.asarray(jax.nn.sigmoid(v_bin)), ts[rows]
+
+
+def test_replayed_episode_matches_offline_evaluation_of_the_same_frames(chain):
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    tmp, out = chain["tmp"], chain["tmp"] / "replay"
+    assert health(chain["uri"])
+    t0 = time.perf_counter()
+    res = run(
+        "replay", chain["dataset"], "--episode", "2", "--server", chain["uri"], "--out", out,
+        "--speed", "2",
+    )  # fmt: skip
+    elapsed = time.perf_counter() - t0
+    assert "replayed episode 2" in res.output and "RANDOM-INITIALISED" in res.output
+    answers = pq.read_table(out / "answers.parquet").to_pydict()
+    v_mc, p_fail, ts = offline_values(tmp, 2)
+    assert len(answers["v_mc"]) == len(v_mc) == 14  # 7 s at a 0.5 s stride; the window is 8
+    assert elapsed >= (ts[-1] - ts[0]) / 2  # streamed at the recorded rate (here twice as fast)
+    np.testing.assert_allclose(answers["timestamp"], ts, atol=1e-6)
+    np.testing.assert_allclose(answers["v_mc"], v_mc, atol=2e-5)
+    np.testing.assert_allclose(answers["p_fail"], p_fail, atol=2e-5)
+    assert answers["frame_index"][:3] == [0, 5, 10] and set(answers["episode_index"]) == {2}
+    assert answers["alert"] == [p >= 0.5 for p in answers["p_fail"]]
+    assert Image.open(out / "monitor.png").size[0] > 600
+    # The same replay again needs --force.
+    res = runner.invoke(app, ["replay", str(chain["dataset"]), "--episode", "2", "--server",
+                              chain["uri"], "--out", str(out), "--speed", "0"])  # fmt: skip
+    assert res.exit_code == 2 and "--force" in res.output
+
+
+def _tick(k, h=48, w=64):
+    return {CAMERA: tiny.frame(0, k, h, w)}, tiny.state(0, k), 0.5 * k
+
+
+def _raw(data, dtype, shape):
+    """A request whose image is a hand-made (and here broken) msgpack-numpy array."""
+    array = {"__ndarray__": True, "data": data, "dtype": dtype, "shape": shape}
+    return pack({"images": {CAMERA: array}, "state": tiny.state(0, 0), "timestamp": 0.0})
+
+
+def test_bad_input_gets_an_error_and_every_session_goes_on(chain):
+    a, b = CriticClient(chain["uri"]), CriticClient(chain["uri"])
+    meta = a.metadata
+    assert meta["cameras"] == [CAMERA] and meta["state_dim"] == 4 and meta["seq_len"] == 8
+    assert meta["session"] != b.metadata["session"] and "time_note" in meta
+    good = {"images": _tick(0)[0], "state": _tick(0)[1], "timestamp": 0.0}
+    img, st = _tick(0)[0][CAMERA], _tick(0)[1]
+    bad_cases = [
+        (b"\xc1 not msgpack", "malformed message"),
+        (pack([1, 2, 3]), "a request must be a map"),
+        (pack({**good, "images": {}}), f"missing camera(s) {CAMERA}"),
+        (pack({**good, "images": {CAMERA: img[..., :2]}}), "expected uint8 [H, W, 3]"),
+        (pack({**good, "images": {CAMERA: img.astype(np.float32)}}), "float32 [48, 64, 3]"),
+        (pack({**good, "images": {CAMERA: img[:8]}}), "sides must be 16 to 4096 px"),
+        (pack({**good, "state": st[:3]}), "state has shape [3], expected [4]"),
+        (pack({**good, "state": "high"}), "state must be a numeric array of length 4"),
+        (pack({**good, "timestamp": float("nan")}), "timestamp must be finite"),
+        (_raw(b"\0" * 10, "|u1", [48, 64, 3]), "needs 9216 bytes"),
+        (_raw(b"\0" * 8, "|O", [1]), "not allowed on the wire"),
+        (b"\x00" * (LIMIT + 1), f"over the server's limit of {LIMIT} bytes"),
+    ]
+    answers_a = []
+    for k, (data, message) in enumerate(bad_cases):
+        reply = a.send_bytes(data)
+        assert reply["type"] == "error" and message in reply["error"], (message, reply)
+        images, state, t = _tick(k)  # the other session is served in between
+        assert b.infer(images, state, t)["type"] == "value"
+        if k % 4 == 0:  # and the session that sent the bad request goes on too
+            j = len(answers_a)
+            answers_a.append(a.infer(*_tick(j)))
+    # Problems that depend on the session's episode so far.
+    j = len(answers_a)
+    with pytest.raises(CriticError, match=r"timestamp 0 s is not after the previous tick's 1 s"):
+        a.infer(*_tick(0)[:2], 0.0)
+    with pytest.raises(
+        CriticError, match=r"image is 32x32, this episode's earlier ticks were 48x64"
+    ):
+        a.infer({CAMERA: tiny.frame(0, j, 32, 32)}, *_tick(j)[1:])
+    a._ws.send("a text frame")
+    assert "send binary msgpack" in unpack(a._ws.recv())["error"]
+    assert "reset must be true or false" in a.send_bytes(pack({"reset": "no"}))["error"]
+    answers_a.append(a.infer(*_tick(j)))
+    # The errors left A's window as it was: a fresh session sent only the good ticks agrees.
+    with CriticClient(chain["uri"]) as c:
+        clean = [c.infer(*_tick(k)) for k in range(len(answers_a))]
+    for x, y in zip(answers_a, clean, strict=True):
+        assert x["v_mc"] == pytest.approx(y["v_mc"], abs=1e-6)
+        assert x["p_fail"] == pytest.approx(y["p_fail"], abs=1e-6)
+        assert x["window"] == y["window"]
+    assert set(answers_a[-1]["timing_ms"]) == {"unpack", "upload", "encode", "head", "total"}
+    # reset starts a new episode; a disconnect frees the session.
+    a.reset()
+    assert a.infer(*_tick(0))["window"] == 1
+    server = chain["server"]
+    n = len(server.sessions)
+    a.close()
+    deadline = time.monotonic() + 10
+    while len(server.sessions) >= n and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert len(server.sessions) == n - 1
+    with urllib.request.urlopen(chain["uri"].replace("ws", "http") + "/healthz") as r:
+        assert r.status == 200 and json.loads(r.read())["sessions"] == n - 1
+    assert b.infer(*_tick(20))["type"] == "value"
+    b.close()
+
+
+def test_serve_refuses_a_missing_export_and_an_encoder_it_cannot_rebuild(chain, tmp_path):
+    import shutil
+
+    res = runner.invoke(app, ["serve", str(tmp_path / "nowhere")])
+    assert res.exit_code == 2 and "not an export (no config.json)" in res.output
+    other = tmp_path / "export"
+    shutil.copytree(chain["tmp"] / "export", other)
+    config = json.loads((other / "config.json").read_text())
+    config["encoder"] |= {"random_init": False, "weights": "/w/dinov3", "weights_sha256": "ab" * 32}
+    (other / "config.json").write_text(json.dumps(config))
+    res = runner.invoke(app, ["serve", str(other)])
+    assert res.exit_code == 2 and "pass --weights with those weights" in res.output
+    res = runner.invoke(app, ["serve", str(chain["tmp"] / "export"), "--encoder", "vit-b16"])
+    assert res.exit_code == 2 and "--encoder vit-b16, but the feature store was encoded with" in (
+        res.output
+    )
+
+
+@pytest.mark.slow
+def test_vf_serve_as_a_process_answers_a_client(chain, vf_exe):
+    import os
+    import signal
+    import socket
+    import subprocess
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [vf_exe, "serve", str(chain["tmp"] / "export"), "--host", "127.0.0.1", "--port",
+           str(port), "--threshold", "0.25"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    uri = f"ws://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert health(uri), proc.stdout.read() if proc.poll() is not None else "no health"
+        with CriticClient(uri) as c:
+            assert c.metadata["threshold"] == 0.25
+            assert c.metadata["threshold_source"] == "--threshold"
+            answer = c.infer(*_tick(0))
+            assert answer["window"] == 1 and answer["alert"] == (answer["p_fail"] >= 0.25)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            out, _ = proc.communicate()
+    assert f"serving {chain['tmp'] / 'export'} on ws://127.0.0.1:{port}" in out

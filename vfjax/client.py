@@ -1,0 +1,166 @@
+"""A client of the live critic server (`vf serve`): msgpack-numpy messages over a websocket.
+
+Imports only numpy, msgpack and websockets (and the standard library): a policy client adds it
+without JAX, torch or the server's dependencies. The wire format is the one policy servers such
+as openpi's use: every message is a msgpack map; numpy arrays travel as
+`{"__ndarray__": True, "data": <bytes>, "dtype": <dtype.str>, "shape": [...]}`, numpy scalars as
+`{"__npgeneric__": True, "data": <value>, "dtype": <dtype.str>}`.
+
+On connect the server sends one metadata message (the cameras and state width it expects, the
+stride, the threshold, the time-feature rule). Then each tick is one request and one reply:
+
+    request  {"images": {camera: uint8 [H, W, 3]}, "state": float32 [state_dim],
+              "timestamp": seconds since the episode start,
+              optional "reset": true (a new episode starts with this tick),
+              optional "episode_duration_s": nominal length (time_features "paper" only)}
+    reply    {"type": "value", "v_mc", "v_bin", "p_fail", "alert", "threshold", "tick",
+              "timestamp", "window", "timing_ms": {...}}
+    or       {"type": "error", "error": "<what was wrong>"}  (the session goes on)
+
+`{"reset": true}` alone starts a new episode without a tick. `GET /healthz` on the same port
+answers 200 while the server runs.
+
+    with CriticClient("ws://robot-gpu:8765") as critic:
+        print(critic.metadata["cameras"])
+        answer = critic.infer(images, state, timestamp)
+"""
+
+from __future__ import annotations
+
+import math
+import urllib.error
+import urllib.request
+from typing import Any
+
+import msgpack
+import numpy as np
+from websockets.sync.client import connect
+
+# Array dtypes allowed on the wire: booleans, integers, floats. Object, void and complex arrays
+# are refused on unpacking (an object array built from raw bytes would hold wild pointers).
+WIRE_KINDS = "biuf"
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in WIRE_KINDS:
+            raise TypeError(f"cannot send an array of dtype {obj.dtype}")
+        return {
+            "__ndarray__": True,
+            "data": np.ascontiguousarray(obj).tobytes(),
+            "dtype": obj.dtype.str,
+            "shape": list(obj.shape),
+        }
+    if isinstance(obj, np.generic):
+        if obj.dtype.kind not in WIRE_KINDS:
+            raise TypeError(f"cannot send a scalar of dtype {obj.dtype}")
+        return {"__npgeneric__": True, "data": obj.item(), "dtype": obj.dtype.str}
+    raise TypeError(f"cannot send an object of type {type(obj).__name__}")
+
+
+def _unpack_hook(obj: dict) -> Any:
+    if obj.get("__ndarray__") is True:
+        dtype = np.dtype(obj["dtype"])
+        if dtype.kind not in WIRE_KINDS:
+            raise ValueError(f"array dtype {dtype} is not allowed on the wire")
+        shape = tuple(int(n) for n in obj["shape"])
+        data = obj["data"]
+        if not isinstance(data, bytes):
+            raise ValueError("array data must be bytes")
+        need = math.prod(shape) * dtype.itemsize
+        if any(n < 0 for n in shape) or need != len(data):
+            raise ValueError(
+                f"array of shape {list(shape)} and dtype {dtype} needs {need} bytes, "
+                f"the message has {len(data)}"
+            )
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if obj.get("__npgeneric__") is True:
+        dtype = np.dtype(obj["dtype"])
+        if dtype.kind not in WIRE_KINDS:
+            raise ValueError(f"scalar dtype {dtype} is not allowed on the wire")
+        return dtype.type(obj["data"])
+    return obj
+
+
+def pack(obj: Any) -> bytes:
+    """A message (dicts, lists, numbers, strings, numpy arrays) as msgpack-numpy bytes."""
+    return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
+
+
+def unpack(data: bytes) -> Any:
+    """The inverse of `pack`; arrays come back read-only, viewing the message's bytes."""
+    return msgpack.unpackb(data, object_hook=_unpack_hook, raw=False, strict_map_key=False)
+
+
+class CriticError(RuntimeError):
+    """The server answered a request with an error (the session is still open)."""
+
+
+class CriticClient:
+    """One session with a critic server: its own rolling window, freed on close."""
+
+    def __init__(self, uri: str = "ws://localhost:8765", *, timeout_s: float = 30.0):
+        self.uri = uri
+        self._timeout = timeout_s
+        # No size limit here: the server's replies are small, its limit is its own.
+        self._connection = connect(uri, max_size=None, compression=None, open_timeout=timeout_s)
+        self._ws = self._connection.__enter__()  # the context-manager form, on every version
+        self.metadata: dict[str, Any] = unpack(self._ws.recv(timeout=timeout_s))
+
+    def send(self, message: dict[str, Any]) -> dict[str, Any]:
+        """Send one request and return the reply as it came (errors included)."""
+        return self.send_bytes(pack(message))
+
+    def send_bytes(self, data: bytes) -> dict[str, Any]:
+        """Send raw bytes as one binary message and return the reply."""
+        self._ws.send(data)
+        return unpack(self._ws.recv(timeout=self._timeout))
+
+    def infer(
+        self,
+        images: dict[str, np.ndarray],
+        state: np.ndarray,
+        timestamp: float,
+        *,
+        reset: bool = False,
+        episode_duration_s: float | None = None,
+    ) -> dict[str, Any]:
+        """One tick: the critic's answer for this observation; raises CriticError on an error."""
+        message: dict[str, Any] = {
+            "images": images,
+            "state": np.asarray(state, np.float32),
+            "timestamp": float(timestamp),
+        }
+        if reset:
+            message["reset"] = True
+        if episode_duration_s is not None:
+            message["episode_duration_s"] = float(episode_duration_s)
+        reply = self.send(message)
+        if reply.get("type") == "error":
+            raise CriticError(reply["error"])
+        return reply
+
+    def reset(self) -> None:
+        """Start a new episode: the next tick's window is its first frame alone, left-padded."""
+        reply = self.send({"reset": True})
+        if reply.get("type") == "error":
+            raise CriticError(reply["error"])
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> CriticClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def health(uri: str, timeout_s: float = 5.0) -> bool:
+    """Whether the server at `uri` (ws://host:port or http://host:port) answers its health check."""
+    base = uri.replace("wss://", "https://").replace("ws://", "http://").rstrip("/")
+    try:
+        with urllib.request.urlopen(base + "/healthz", timeout=timeout_s) as response:
+            return response.status == 200
+    except (urllib.error.URLError, OSError):
+        return False

@@ -1,0 +1,410 @@
+"""Export a run's inference parameters for the PyTorch twin: `model.safetensors` + `config.json`.
+
+numpy only (vfjax never imports torch). The safetensors file is written by hand: an 8-byte
+little-endian header length, a JSON header giving each tensor's dtype, shape and byte range,
+then the raw little-endian bytes. Parameter names are `features.model_torch.ValueFormerTorch`'s;
+`key_map` is the one explicit map from Flax paths to them, with the transposes spelled out
+(Flax's Dense kernel is `[in, out]`, torch's Linear weight `[out, in]`). Key counts and shapes
+are asserted on the way out.
+
+An export holds one member of a run (`member`, default 0) or all of them (`ensemble`): a
+single member's keys are the twin's own (`vision_proj.weight`); an ensemble's are prefixed
+`members.{i}.`, the layout of `features.model_torch.ValueFormerEnsemble`.
+
+`config.json` holds everything the server needs besides weights: the model section of the run's
+configuration (architecture, time-feature choice, nominal horizon), the views, the encoder's
+record from the feature store, the stride, the state width, the alert threshold (copied from
+`RUN/eval/metrics.json` when evaluation wrote one, else 0.5 with `"threshold_source":
+"default"`), and the exported members' hyperparameters.
+
+Like `vfjax.annotations`, this module imports no jax at its top level (the run is read inside
+`export_run`), so the PyTorch side reads exports through `load_export_config` and
+`read_safetensors` without pulling in jax.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from vfjax.config import Config, ModelConfig
+
+FORMAT = "vfjax-critic-export"
+FORMAT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+DEFAULT_THRESHOLD = 0.5
+
+# numpy dtype -> safetensors dtype tag (the format's own names).
+_ST_DTYPES = {
+    "float32": "F32",
+    "float16": "F16",
+    "float64": "F64",
+    "int64": "I64",
+    "int32": "I32",
+    "int16": "I16",
+    "int8": "I8",
+    "uint8": "U8",
+    "bool": "BOOL",
+}
+_NP_DTYPES = {v: k for k, v in _ST_DTYPES.items()}
+
+
+class ExportError(ValueError):
+    """A run that cannot be exported, or an export that cannot be read."""
+
+
+# ------------------------------------------------------------------------------ safetensors
+
+
+def write_safetensors(
+    path: str | Path, tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str] | None = None
+) -> None:
+    """Write `tensors` (name -> array) as a safetensors file, atomically."""
+    header: dict[str, Any] = {}
+    if metadata:
+        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+    blobs, offset = [], 0
+    for name in sorted(tensors):
+        a = np.asarray(tensors[name])
+        if a.dtype.name not in _ST_DTYPES:
+            raise ExportError(f"tensor {name!r}: dtype {a.dtype} has no safetensors tag")
+        data = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
+        header[name] = {
+            "dtype": _ST_DTYPES[a.dtype.name],
+            "shape": list(a.shape),
+            "data_offsets": [offset, offset + len(data)],
+        }
+        blobs.append(data)
+        offset += len(data)
+    text = json.dumps(header, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 8)  # the data starts 8-byte aligned
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("wb") as f:
+        f.write(np.uint64(len(text)).astype("<u8").tobytes())
+        f.write(text)
+        for data in blobs:
+            f.write(data)
+    tmp.replace(path)
+
+
+def read_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """(name -> array, metadata) of a safetensors file; checks the byte ranges."""
+    raw = Path(path).read_bytes()
+    if len(raw) < 8:
+        raise ExportError(f"{path}: too short for a safetensors file")
+    n = int(np.frombuffer(raw[:8], "<u8")[0])
+    if 8 + n > len(raw):
+        raise ExportError(f"{path}: header length {n} runs past the end of the file")
+    header = json.loads(raw[8 : 8 + n])
+    metadata = header.pop("__metadata__", {})
+    body = memoryview(raw)[8 + n :]
+    out = {}
+    for name, entry in header.items():
+        start, end = entry["data_offsets"]
+        dtype = np.dtype(_NP_DTYPES[entry["dtype"]]).newbyteorder("<")
+        a = np.frombuffer(body[start:end], dtype=dtype)
+        out[name] = a.reshape(entry["shape"]).astype(dtype.newbyteorder("="))
+    return out, metadata
+
+
+# ------------------------------------------------------------------------------- key map
+
+
+def key_map(cfg: ModelConfig) -> list[tuple[str, tuple[str, ...], bool]]:
+    """`(torch name, Flax path, transpose)` for every parameter of the model, in torch order.
+
+    Dense: kernel `[in, out]` -> weight `[out, in]` (transposed), bias as is. LayerNorm: scale ->
+    weight, bias -> bias. The fused attention projection needs no reordering: Flax's `in_proj`
+    output is laid out `[3, heads, head_dim]` (q, k, v, then heads), which is torch's
+    `in_proj_weight` row order.
+    """
+    rows: list[tuple[str, tuple[str, ...], bool]] = []
+
+    def dense(torch_name: str, *path: str) -> None:
+        rows.append((f"{torch_name}.weight", (*path, "kernel"), True))
+        rows.append((f"{torch_name}.bias", (*path, "bias"), False))
+
+    def norm(torch_name: str, *path: str) -> None:
+        rows.append((f"{torch_name}.weight", (*path, "scale"), False))
+        rows.append((f"{torch_name}.bias", (*path, "bias"), False))
+
+    dense("vision_proj", "vision_proj")
+    dense("state_proj", "state_proj")
+    dense("time_proj", "time_proj")
+    rows.append(("pos_embed", ("pos_embed",), False))
+    for i in range(cfg.n_layers):
+        f, t = f"layers_{i}", f"layers.{i}"
+        rows.append((f"{t}.self_attn.in_proj_weight", (f, "self_attn", "in_proj", "kernel"), True))
+        rows.append((f"{t}.self_attn.in_proj_bias", (f, "self_attn", "in_proj", "bias"), False))
+        dense(f"{t}.self_attn.out_proj", f, "self_attn", "out_proj")
+        dense(f"{t}.linear1", f, "linear1")
+        dense(f"{t}.linear2", f, "linear2")
+        norm(f"{t}.norm1", f, "norm1")
+        norm(f"{t}.norm2", f, "norm2")
+    norm("final_norm", "final_norm")
+    dense("mc_head.fc0", "mc_head", "fc0")
+    norm("mc_head.norm0", "mc_head", "norm0")
+    dense("mc_head.fc1", "mc_head", "fc1")
+    norm("mc_head.norm1", "mc_head", "norm1")
+    dense("mc_head.out", "mc_head", "out")
+    dense("bin_head.fc0", "bin_head", "fc0")
+    dense("bin_head.out", "bin_head", "out")
+    return rows
+
+
+def torch_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
+    """The shape of every parameter of `ValueFormerTorch(cfg)`, computed from the config alone."""
+    d, F = cfg.d_model, cfg.n_views * cfg.view_dim
+    T = 1 if cfg.time_features == "seconds" else 2
+    lin = lambda o, i: {"weight": (o, i), "bias": (o,)}  # noqa: E731
+    ln = lambda n: {"weight": (n,), "bias": (n,)}  # noqa: E731
+    blocks: dict[str, dict[str, tuple[int, ...]]] = {
+        "vision_proj": lin(d, F),
+        "state_proj": lin(d, cfg.state_dim),
+        "time_proj": lin(d, T),
+    }
+    for i in range(cfg.n_layers):
+        t = f"layers.{i}"
+        blocks[f"{t}.self_attn"] = {"in_proj_weight": (3 * d, d), "in_proj_bias": (3 * d,)}
+        blocks[f"{t}.self_attn.out_proj"] = lin(d, d)
+        blocks[f"{t}.linear1"] = lin(4 * d, d)
+        blocks[f"{t}.linear2"] = lin(d, 4 * d)
+        blocks[f"{t}.norm1"], blocks[f"{t}.norm2"] = ln(d), ln(d)
+    blocks["final_norm"] = ln(d)
+    blocks |= {
+        "mc_head.fc0": lin(512, d),
+        "mc_head.norm0": ln(512),
+        "mc_head.fc1": lin(256, 512),
+        "mc_head.norm1": ln(256),
+        "mc_head.out": lin(1, 256),
+        "bin_head.fc0": lin(128, d),
+        "bin_head.out": lin(1, 128),
+    }
+    out = {f"{b}.{k}": s for b, params in blocks.items() for k, s in params.items()}
+    out["pos_embed"] = (cfg.seq_len, d)
+    return out
+
+
+def _flatten(tree: Mapping, prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out |= _flatten(v, (*prefix, str(k)))
+        else:
+            out[(*prefix, str(k))] = v
+    return out
+
+
+def flax_to_torch(params: Mapping, cfg: ModelConfig) -> dict[str, np.ndarray]:
+    """One member's Flax parameters -> the twin's state dict, as float32 numpy arrays."""
+    flat = {p: np.asarray(v) for p, v in _flatten(params).items()}
+    rows = key_map(cfg)
+    used = {path for _, path, _ in rows}
+    missing = sorted("/".join(p) for p in used - set(flat))
+    unmapped = sorted("/".join(p) for p in set(flat) - used)
+    if missing or unmapped:
+        raise ExportError(
+            f"the parameters do not match the model config: missing {missing[:5]}, "
+            f"unmapped {unmapped[:5]}"
+        )
+    shapes = torch_shapes(cfg)
+    assert len(rows) == len(flat) == len(shapes), (len(rows), len(flat), len(shapes))
+    out = {}
+    for name, path, transpose in rows:
+        a = flat[path]
+        a = np.ascontiguousarray(a.T if transpose else a, dtype=np.float32)
+        if a.shape != shapes[name]:
+            raise ExportError(
+                f"{'/'.join(path)} -> {name}: shape {a.shape}, the twin expects {shapes[name]}"
+            )
+        out[name] = a
+    assert set(out) == set(shapes)
+    return out
+
+
+def torch_to_flax(state: Mapping[str, np.ndarray], cfg: ModelConfig) -> dict:
+    """The inverse of `flax_to_torch` (for checks): a nested Flax parameter dict."""
+    tree: dict = {}
+    for name, path, transpose in key_map(cfg):
+        node = tree
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+        a = np.asarray(state[name])
+        node[path[-1]] = a.T if transpose else a
+    return tree
+
+
+# ------------------------------------------------------------------------------ export a run
+
+
+def load_run_config(run_dir: str | Path) -> tuple[Config, dict[str, Any]]:
+    """(configuration, assets) of a run directory."""
+    run_dir = Path(run_dir)
+    for name in ("config.json", "assets.json"):
+        if not (run_dir / name).is_file():
+            raise ExportError(f"{run_dir}: not a run directory (no {name})")
+    if not (run_dir / "checkpoints").is_dir():
+        raise ExportError(f"{run_dir}: the run has no checkpoints yet")
+    from vfjax.config import config_from_dict
+
+    cfg = config_from_dict(json.loads((run_dir / "config.json").read_text()))
+    assets = json.loads((run_dir / "assets.json").read_text())
+    return cfg, assets
+
+
+def _store_meta(run_dir: Path, assets: dict[str, Any]) -> dict[str, Any]:
+    """The feature store's header: kept in assets.json by `vf train`, else read from the store."""
+    store = assets.get("store") or {}
+    if isinstance(store.get("meta"), dict):
+        return store["meta"]
+    url = store.get("url")
+    if not url:
+        raise ExportError(f"{run_dir}/assets.json records no feature store")
+    from vfjax.store import StoreError, open_store
+
+    try:
+        return open_store(url).meta
+    except StoreError as e:
+        raise ExportError(
+            f"{run_dir}/assets.json keeps no store header and the store it names cannot be "
+            f"read ({e}); the export needs its views and encoder"
+        ) from e
+
+
+def _alert(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / "eval" / "metrics.json"
+    if not path.is_file():
+        return {
+            "threshold": DEFAULT_THRESHOLD,
+            "rule": "default",
+            "fpr": None,
+            "conformal_threshold": None,
+            "threshold_source": "default",
+        }
+    try:
+        alert = json.loads(path.read_text())["alert"]
+        threshold = float(alert["threshold"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ExportError(f"{path}: no alert threshold in it ({e!r})") from e
+    if not 0.0 <= threshold <= 1.0:
+        raise ExportError(f"{path}: alert threshold {threshold} is not a probability")
+    conformal = alert.get("conformal_threshold")
+    return {
+        "threshold": threshold,
+        "rule": alert.get("rule", "matched-fpr"),
+        "fpr": alert.get("fpr"),
+        "conformal_threshold": None if conformal is None else float(conformal),
+        "threshold_source": str(path.relative_to(run_dir)),
+    }
+
+
+def export_run(
+    run_dir: str | Path,
+    out: str | Path,
+    *,
+    member: int = 0,
+    ensemble: bool = False,
+    force: bool = False,
+) -> dict[str, Any]:
+    """Write `out/model.safetensors` and `out/config.json` from the run's best checkpoint.
+
+    Returns the exported config.json as a dict.
+    """
+    from vfjax.run import load_best_params
+    from vfjax.store import encoder_provenance
+
+    run_dir, out = Path(run_dir).absolute(), Path(out)
+    cfg, assets = load_run_config(run_dir)
+    hparams = assets.get("members") or [{}]
+    n_members = len(hparams)
+    if ensemble:
+        chosen = list(range(n_members))
+    else:
+        if not 0 <= member < n_members:
+            raise ExportError(f"--member {member}: the run has {n_members} member(s)")
+        chosen = [member]
+    meta = _store_meta(run_dir, assets)
+    _check_widths(cfg.model, meta, run_dir)
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise ExportError(f"{out} exists; pass --force to overwrite it")
+        shutil.rmtree(out)
+    params = load_best_params(run_dir, cfg, n_members)
+    tensors: dict[str, np.ndarray] = {}
+    for j, m in enumerate(chosen):
+        one = _member(params, m)
+        state = flax_to_torch(one, cfg.model)
+        prefix = f"members.{j}." if ensemble else ""
+        tensors |= {prefix + k: v for k, v in state.items()}
+    n_keys = len(key_map(cfg.model)) * len(chosen)
+    assert len(tensors) == n_keys, (len(tensors), n_keys)
+    views = meta["views"]
+    cameras = list(dict.fromkeys(v["camera"] for v in views))
+    config = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model": dict(vars(cfg.model)),
+        "time_features": cfg.model.time_features,
+        "nominal_horizon_s": cfg.model.nominal_horizon_s,
+        "stride_s": float(meta["stride_s"]),
+        "state_dim": int(meta["state_dim"]),
+        "state_key": meta.get("state_key", "observation.state"),
+        "views": views,
+        "cameras": cameras,
+        "view_dim": int(meta["view_dim"]),
+        "encoder": meta["encoder"],
+        "encoder_provenance": encoder_provenance(meta["encoder"]),
+        "alert": _alert(run_dir),
+        "ensemble": bool(ensemble),
+        "members": chosen,
+        "member_hparams": [hparams[m] for m in chosen],
+        "n_tensors": len(tensors),
+        "run": {"dir": str(run_dir), "config_name": cfg.name, "task": assets.get("task")},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_safetensors(
+        out / WEIGHTS_FILE, tensors, {"format": FORMAT, "members": json.dumps(chosen)}
+    )
+    (out / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+    return config
+
+
+def _member(params, m: int) -> dict:
+    return {
+        k: (_member(v, m) if isinstance(v, Mapping) else np.asarray(v)[m])
+        for k, v in params.items()
+    }
+
+
+def _check_widths(model: ModelConfig, meta: dict[str, Any], run_dir: Path) -> None:
+    got = (len(meta["views"]), int(meta["view_dim"]), int(meta["state_dim"]))
+    want = (model.n_views, model.view_dim, model.state_dim)
+    if got != want:
+        raise ExportError(
+            f"{run_dir}: the store has {got[0]} views x {got[1]} dims and state {got[2]}, the "
+            f"model {want[0]} x {want[1]} and state {want[2]}"
+        )
+
+
+def load_export_config(directory: str | Path) -> dict[str, Any]:
+    """An export's config.json, checked for its format tag and version."""
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise ExportError(f"{directory}: not an export (no {CONFIG_FILE}); run `vf export` first")
+    config = json.loads(path.read_text())
+    if config.get("format") != FORMAT or config.get("format_version") != FORMAT_VERSION:
+        raise ExportError(
+            f"{path}: format {config.get('format')!r} version {config.get('format_version')!r}, "
+            f"this vfjax reads {FORMAT!r} version {FORMAT_VERSION}"
+        )
+    if not (Path(directory) / WEIGHTS_FILE).is_file():
+        raise ExportError(f"{directory}: no {WEIGHTS_FILE}")
+    return config
