@@ -59,6 +59,7 @@ bench: setup
 	$(BIN)/python experiments/bench_extract.py
 	$(BIN)/python experiments/bench_train.py --steps 4
 	$(BIN)/python experiments/bench_sweep.py --members 5 --steps 3
+	$(BIN)/python experiments/bench_serve.py --ticks 20 --warmup 3 --sessions 1,2,4
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
