@@ -7,10 +7,10 @@ target (`labels.use_takeovers`), with the takeovers capped at a share of the sam
 Every member is evaluated on the same held-out episodes against the same full truth (every
 interval and every takeover), at a matched 5 % per-frame false-positive rate.
 
-The grid (one vmapped program per window length): manual-only x 2 seeds, and manual +
-intervention over takeover share {0.1, 0.2, 0.3} x binary-head weight beta {0.5, 1} at seed 0,
-plus seed 1 at share 0.2, beta 1 (the paper's deployed detector: a 2-seed ensemble of
-seq_len 16, share 0.2), for each seq_len in --seq-lens.
+The grid (one program per window length): manual-only x 2 seeds, and manual + intervention at
+takeover share {0.1, 0.2, 0.3} (beta 1, seed 0), at binary-head weight beta 0.5 (share 0.2),
+and at seed 1 (share 0.2, beta 1; with seed 0 the paper's deployed detector: a 2-seed ensemble
+of seq_len 16, share 0.2), for each seq_len in --seq-lens.
 
     python experiments/exp_hil.py --store STORE --out OUT [--epochs 20] [--seq-lens 16 8]
 """
@@ -65,13 +65,13 @@ def manual_only(src: Path, dst: Path) -> Path:
 MEMBERS = (
     tuple({"use_takeovers": False, "seed": s} for s in (0, 1))
     + tuple(
-        {"use_takeovers": True, "takeover_share": share, "beta": beta, "seed": 0}
+        {"use_takeovers": True, "takeover_share": share, "beta": 1.0, "seed": 0}
         for share in (0.1, 0.2, 0.3)
-        for beta in (0.5, 1.0)
     )
+    + ({"use_takeovers": True, "takeover_share": 0.2, "beta": 0.5, "seed": 0},)
     + ({"use_takeovers": True, "takeover_share": 0.2, "beta": 1.0, "seed": 1},)
 )
-DEPLOYED = (5, 8)  # share 0.2, beta 1, seeds 0 and 1
+DEPLOYED = (3, 6)  # share 0.2, beta 1, seeds 0 and 1
 
 
 def main(argv=None):
