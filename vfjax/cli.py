@@ -488,8 +488,8 @@ def demo(
     out: Annotated[Path, typer.Option(help="Directory for every artefact of the job.")] = Path(
         "demo"
     ),
-    episodes: Annotated[int, typer.Option(help="Simulated episodes to make.")] = 24,
-    epochs: Annotated[int, typer.Option(help="Training epochs (at most; early stopping).")] = 15,
+    episodes: Annotated[int, typer.Option(help="Simulated episodes to make.")] = 32,
+    epochs: Annotated[int, typer.Option(help="Training epochs (at most; early stopping).")] = 20,
     weights: Annotated[
         Path | None,
         typer.Option(
@@ -507,6 +507,8 @@ def demo(
     weight, export, serve and replay; ends with DIR/report.md."""
     from vfjax.demo import Demo, DemoError, DemoSize, run_demo, weights_from_env
 
+    if epochs < 2:
+        _fail(f"--epochs must be >= 2 (one of warm-up), got {epochs}")
     if episodes < 8:
         _fail(f"--episodes must be >= 8 (train and validation need several), got {episodes}")
     w = weights_from_env(weights)
@@ -546,7 +548,7 @@ def demo(
                 f"{f(s.get('masked_share'))}, median autonomous weight "
                 f"{f((s.get('autonomous_weight') or {}).get('median'))}"
             )
-    typer.echo(f"done in {summary['total_s'] / 60:.1f} min; report: {report}")
+    typer.echo(f"the steps took {summary['total_s'] / 60:.1f} min; report: {report}")
 
 
 # ------------------------------------------------------------------- commands kept in modules

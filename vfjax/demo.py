@@ -36,11 +36,11 @@ WEIGHTS_ENV = "VF_DINOV3_WEIGHTS"
 
 @dataclass
 class DemoSize:
-    episodes: int = 24
+    episodes: int = 32
     height: int = 120
     width: int = 160
     resolution: int = 32
-    epochs: int = 15
+    epochs: int = 20
     n_boot: int = 500
     replay_speed: float = (
         1.0  # 1: the recorded rate, as a robot would stream; 0: as fast as answered
@@ -64,6 +64,7 @@ class Demo:
     dinov3_size: str = "vit-s16"
     log: Any = print
     steps: list[Step] = field(default_factory=list)
+    shown_out: str | None = None  # --out as the user typed it, for the commands in the report
 
     @property
     def vf(self) -> list[str]:
@@ -81,6 +82,7 @@ class Demo:
         shown = "vf " + " ".join(_quote(a) for a in step.args)
         if step.done.exists():
             step.skipped = True
+            step.seconds = _seconds(step.done)
             self.log(f"[{step.name}] done before, skipped: {shown}")
             return
         self.log(f"[{step.name}] {shown}")
@@ -101,6 +103,13 @@ class Demo:
 
 class DemoError(RuntimeError):
     pass
+
+
+def _seconds(done: Path) -> float | None:
+    try:
+        return float(done.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _quote(a: str) -> str:
@@ -138,6 +147,7 @@ def pick_replay_episode(metrics: dict) -> int | None:
 
 
 def run_demo(demo: Demo, force: bool = False) -> Path:
+    demo.shown_out = demo.shown_out or str(demo.out)
     out = demo.out.absolute()
     demo.out = out
     if force and out.exists():
@@ -160,8 +170,8 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
     view_dim = json.loads((store / "meta.json").read_text())["view_dim"]
     demo.run(Step("train", ["train", str(store), "--out", str(run_dir), "--config", "sim-aloha",
                             "--set", f"model.view_dim={view_dim}",
-                            "--set", f"train.max_epochs={s.epochs}",
-                            "--set", "train.warmup_epochs=1", "--set", "train.patience=6"]),
+                            "--set", "train.warmup_epochs=1",
+                            "--set", f"train.max_epochs={s.epochs}", "--set", "train.patience=6"]),
              restart=(["--resume"] if (run_dir / "checkpoints").is_dir() else ["--force"])
              if run_dir.exists() else None)  # fmt: skip
     demo.run(Step("eval", ["eval", str(run_dir), "--n-boot", str(s.n_boot)]))
@@ -195,7 +205,9 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
             proc = subprocess.Popen([*demo.vf, *serve], stdout=f, stderr=subprocess.STDOUT)
         try:
             _wait_healthy(f"http://127.0.0.1:{port}/healthz", proc, 180, log_path)
-            demo.steps.append(Step("serve", serve, log_path, time.perf_counter() - t0))
+            seconds = time.perf_counter() - t0
+            demo.steps.append(Step("serve", serve, out / "logs" / "serve.done", seconds))
+            (out / "logs" / "serve.done").write_text(f"{seconds:.1f}\n{json.dumps(serve)}\n")
             demo.run(Step("replay", ["replay", str(dataset), "--episode", str(dataset_episode),
                                      "--out", str(replay_dir), "--force",
                                      "--speed", str(s.replay_speed),
@@ -207,11 +219,17 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
             except subprocess.TimeoutExpired:
                 proc.kill()
     else:
-        for name in ("serve", "replay"):
-            demo.steps.append(Step(name, [name, "..."], skipped=True))
-            demo.log(f"[{name}] done before, skipped")
-    total = time.perf_counter() - t_start
-    return write_demo_report(demo, metrics, episode, dataset_episode, total)
+        serve_done = out / "logs" / "serve.done"
+        lines = serve_done.read_text().splitlines() if serve_done.exists() else []
+        args = json.loads(lines[1]) if len(lines) > 1 else ["serve", "..."]
+        demo.steps.append(Step("serve", args, serve_done, _seconds(serve_done), skipped=True))
+        demo.log("[serve] done before, skipped")
+        demo.run(Step("replay", ["replay", str(dataset), "--episode", str(dataset_episode),
+                                 "--out", str(replay_dir), "--force",
+                                 "--speed", str(s.replay_speed), "--server", "..."]))  # fmt: skip
+    wall = time.perf_counter() - t_start
+    total = sum(st.seconds or 0.0 for st in demo.steps)
+    return write_demo_report(demo, metrics, episode, dataset_episode, total, wall)
 
 
 def _takeover_episode(dataset: Path) -> int:
@@ -230,7 +248,9 @@ def _weights_summary(path: Path) -> dict | None:
     return json.loads(p.read_text()) if p.is_file() else None
 
 
-def write_demo_report(demo: Demo, metrics: dict, episode, dataset_episode, total_s) -> Path:
+def write_demo_report(
+    demo: Demo, metrics: dict, episode, dataset_episode, total_s, wall_s=None
+) -> Path:
     from vfjax.report import _fmt
 
     out = demo.out
@@ -250,7 +270,7 @@ def write_demo_report(demo: Demo, metrics: dict, episode, dataset_episode, total
         f"Encoder: {metrics['encoder']}", "",
         f"Every step of the job on a simulated ALOHA transfer-cube dataset of "
         f"{demo.size.episodes} episodes made by `vf sim` (failures, retries and operator "
-        f"takeovers with known ground truth), in {total_s / 60:.1f} min.", "",
+        f"takeovers with known ground truth); its steps took {total_s / 60:.1f} min.", "",
         "## Headline", "",
         "| figure | value |", "|---|---|",
         f"| validation MSE of V_mc | {_fmt(v['mse'])} |",
@@ -291,9 +311,13 @@ def write_demo_report(demo: Demo, metrics: dict, episode, dataset_episode, total
         ]  # fmt: skip
     lines += ["## The steps (run them on your own LeRobot dataset)", "",
               "| step | command | seconds |", "|---|---|---|"]  # fmt: skip
+    shown = demo.shown_out or str(out)
     for st in demo.steps:
-        secs = "skipped (done before)" if st.skipped else _fmt(st.seconds, 1)
-        lines.append(f"| {st.name} | `vf {' '.join(_quote(a) for a in st.args)}` | {secs} |")
+        secs = _fmt(st.seconds, 1) if st.seconds is not None else "n/a"
+        if st.skipped:
+            secs += " (an earlier run)"
+        cmd = " ".join(_quote(a) for a in st.args).replace(str(out), shown)
+        lines.append(f"| {st.name} | `vf {cmd}` | {secs} |")
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     summary = {
@@ -301,7 +325,7 @@ def write_demo_report(demo: Demo, metrics: dict, episode, dataset_episode, total
         "value": v, "detection": d, "signatures": found,
         "alert_threshold": metrics["alert"]["threshold"],
         "weights": {k: _weights_summary(out / f"weights-{k}.parquet") for k in ("vf-mask", "awr")},
-        "total_s": total_s,
+        "total_s": total_s, "wall_s_this_call": wall_s,
         "steps": [{"name": s.name, "seconds": s.seconds, "skipped": s.skipped} for s in demo.steps],
     }  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
