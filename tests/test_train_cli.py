@@ -111,7 +111,11 @@ def test_sweep_of_the_five_label_shapes_writes_its_results_table(store, tmp_path
     evaluated = list(csv.DictReader((tmp_path / "sweep" / "eval" / "results.csv").open()))
     assert [r["shape"] for r in evaluated] == [r["shape"] for r in rows]
     assert (tmp_path / "sweep" / "eval" / "sweep.png").stat().st_size > 0
-    assert (tmp_path / "sweep" / "shapes" / "chunk-0" / "eval" / "report.md").is_file()
+    # Members that differ in their label shape get a report each, and an index links them.
+    run_eval = tmp_path / "sweep" / "shapes" / "chunk-0" / "eval"
+    index = (run_eval / "report.md").read_text()
+    assert "| 2 | cliff |" in index and "(member-2/report.md)" in index
+    assert "member 2 (label_shape cliff)" in (run_eval / "member-2" / "report.md").read_text()
     res = run(
         "sweep", store, "--out", tmp_path / "sweep", "--sweep", "label-ablaton", "--config", "tiny"
     )

@@ -632,11 +632,55 @@ def evaluate_run(
     out = Path(out) if out is not None else run.run_dir / "eval"
     out.mkdir(parents=True, exist_ok=True)
     write_predictions(pred, out / "predictions.parquet")
-    tmp = out / "metrics.json.tmp"
-    tmp.write_text(json.dumps(metrics, indent=2) + "\n")
-    tmp.replace(out / "metrics.json")
+    _write_json(out / "metrics.json", metrics)
+    varied = varied_hparams(metrics["members_hparams"])
+    if varied - {"seed"}:
+        # Members that differ in more than their seed (a label-shape sweep, a grid): their mean
+        # is no ensemble anyone would deploy, so each member gets its own report.
+        from vfjax.report import write_members_index
+
+        reports = []
+        for m in range(pred.member_v_mc.shape[0]):
+            sub = out / f"member-{m}"
+            mm = evaluate(members_subset(pred, [m]), fpr=fpr, sustain=sustain,
+                          window_s=window_s, n_boot=n_boot)  # fmt: skip
+            mm["members_hparams"] = [metrics["members_hparams"][m]]
+            _write_json(sub / "metrics.json", mm)
+            hp = metrics["members_hparams"][m]
+            title = f"ValueFormer evaluation: member {m} (" + ", ".join(
+                f"{k} {hparam_text(k, hp[k])}" for k in sorted(varied)) + ")"  # fmt: skip
+            reports.append(write_report(sub, pred_member(pred, m), mm, run_dir=run.run_dir,
+                                        title=title))  # fmt: skip
+        return metrics, write_members_index(out, metrics, sorted(varied), reports)
     report = write_report(out, pred, metrics, run_dir=run.run_dir)
     return metrics, report
+
+
+def hparam_text(name: str, value) -> str:
+    """A member's hyperparameter as a reader wants it (label shapes by name)."""
+    if name == "label_shape":
+        from vfjax.labels import SHAPE_NAMES
+
+        return SHAPE_NAMES[int(value)]
+    return str(value)
+
+
+def varied_hparams(members: list[dict[str, Any]]) -> set[str]:
+    """The hyperparameters that differ between a run's members."""
+    if len(members) < 2:
+        return set()
+    return {k for k in members[0] if any(m.get(k) != members[0][k] for m in members[1:])}
+
+
+def pred_member(pred: Predictions, m: int) -> Predictions:
+    return members_subset(pred, [m])
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
 
 
 def is_sweep(path: Path) -> bool:
@@ -672,10 +716,9 @@ def evaluate_sweep(sweep_dir: Path, *, n_boot: int = 200, **kwargs) -> tuple[lis
                 **{k: v for k, v in m.items() if k != "member"},
                 "ensemble_of_run": False,
             })  # fmt: skip
-        hps = metrics["members_hparams"]
-        seeds_only = all({k: v for k, v in h.items() if k != "seed"} ==
-                         {k: v for k, v in hps[0].items() if k != "seed"} for h in hps)  # fmt: skip
-        if metrics["n_members"] > 1 and seeds_only:  # an ensemble of seeds, nothing else varied
+        if metrics["n_members"] > 1 and not varied_hparams(metrics["members_hparams"]) - {
+            "seed"
+        }:  # an ensemble of seeds, nothing else varied
             v, d = metrics["value"], metrics["detection"]
             rows.append({
                 "group": group, "run": str(run_dir), "slot": "ensemble", "member": "ensemble",

@@ -340,3 +340,29 @@ def write_sweep_report(out_dir: Path, sweep_dir: Path, rows: list[dict[str, Any]
     path = out_dir / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def write_members_index(out_dir: Path, metrics: dict, varied: list[str], reports: list[Path]):
+    """RUN/eval/report.md for a run whose members differ in more than their seed: the members'
+    table and a link to each member's own report."""
+    lines = [
+        "# ValueFormer evaluation: a run of several different members", "",
+        f"Encoder: {metrics['encoder']}", "",
+        f"The members differ in {', '.join(varied)}, so their mean is not an ensemble to deploy: "
+        "each member has its own report. Figures on the validation split "
+        f"({metrics['episodes']['evaluated']} episodes).", "",
+        "| member | " + " | ".join(varied) + " | MSE | MAE | Delta V | AUROC | AP | report |",
+        "|---|" + "---|" * (len(varied) + 6),
+    ]  # fmt: skip
+    for m, rep in zip(metrics["members"], reports, strict=True):
+        from vfjax.evaluate import hparam_text
+
+        hp = metrics["members_hparams"][m["member"]]
+        lines.append(
+            f"| {m['member']} | " + " | ".join(hparam_text(k, hp.get(k)) for k in varied) + " | "
+            f"{_fmt(m['mse'])} | {_fmt(m['mae'])} | {_fmt(m['delta_v'])} | {_fmt(m['auroc'])} | "
+            f"{_fmt(m['average_precision'])} | [report]({rep.relative_to(out_dir)}) |"
+        )
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
