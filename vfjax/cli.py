@@ -500,7 +500,13 @@ def demo(
     dinov3_size: Annotated[
         str, typer.Option(help="DINOv3 size: vit-s16, vit-b16 or vit-l16.")
     ] = "vit-s16",
-    resolution: Annotated[int, typer.Option(help="Encoder input size in px.")] = 32,
+    resolution: Annotated[
+        int | None,
+        typer.Option(
+            help="Encoder input size in px (default: 32 for the random encoder, whose features "
+            "mean nothing at any size; 224 with real weights)."
+        ),
+    ] = None,
     force: Annotated[bool, typer.Option(help="Delete --out first and start over.")] = False,
 ) -> None:
     """The whole job on data the project makes itself: simulate, extract, train, evaluate,
@@ -520,6 +526,8 @@ def demo(
             "random-initialised encoder; the report says so.",
             fg="yellow",
         )
+    if resolution is None:
+        resolution = 32 if w is None else 224
     size = DemoSize(episodes=episodes, epochs=epochs, resolution=resolution)
     try:
         report = run_demo(Demo(out, size, weights=w, dinov3_size=dinov3_size), force=force)

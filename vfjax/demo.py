@@ -160,11 +160,12 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
                           "--episodes", str(s.episodes), "--height", str(s.height),
                           "--width", str(s.width)]),
              restart=["--force"] if dataset.exists() else None)  # fmt: skip
-    enc = (
-        ["--weights", str(demo.weights), "--size", demo.dinov3_size]
-        if demo.weights
-        else ["--random-init", "--size", demo.dinov3_size]
-    )
+    if demo.weights is None:
+        enc = ["--random-init", "--size", demo.dinov3_size]
+    elif demo.weights.is_file():  # Meta's .pth names no size; a Hugging Face folder does
+        enc = ["--weights", str(demo.weights), "--size", demo.dinov3_size]
+    else:
+        enc = ["--weights", str(demo.weights)]
     demo.run(Step("extract", ["extract", f"{dataset}=rollout", "--out", str(store), *enc,
                               "--resolution", str(s.resolution)]))  # fmt: skip
     view_dim = json.loads((store / "meta.json").read_text())["view_dim"]
