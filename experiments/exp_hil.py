@@ -123,12 +123,12 @@ def main(argv=None):
             ])  # fmt: skip
         ens = evaluate(members_subset(pred, DEPLOYED), n_boot=args.n_boot)
         headline[n] = ens
-    manual_rows = [r for r in detail if r[1] == "manual only"]
-    hil_rows = [r for r in detail if r[1] != "manual only"]
+    n0 = args.seq_lens[0]  # the side-by-side table is for the first window length
+    manual_rows = [r for r in detail if r[1] == "manual only" and r[0] == n0]
+    hil_rows = [r for r in detail if r[1] != "manual only" and r[0] == n0]
     best_manual = max(manual_rows, key=lambda r: r[5] or 0)
     best_hil = max(hil_rows, key=lambda r: r[5] or 0)
     worst_hil = min(hil_rows, key=lambda r: r[5] or 0)
-    n0 = args.seq_lens[0]
     e = headline[n0]
     ed, ci = e["detection"], e["ci"]
     body = [
