@@ -168,17 +168,22 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
         enc = ["--weights", str(demo.weights)]
     demo.run(Step("extract", ["extract", f"{dataset}=rollout", "--out", str(store), *enc,
                               "--resolution", str(s.resolution)]))  # fmt: skip
-    view_dim = json.loads((store / "meta.json").read_text())["view_dim"]
+    store_meta = json.loads((store / "meta.json").read_text())
+    view_dim = store_meta["view_dim"]
+    # Hold out one episode of each kind the simulator made (clean, retry, collapse, stuck,
+    # takeover, expert), so that the report shows every signature; a seeded random split of a
+    # small set can leave out every failure.
+    val = held_out_by_kind(dataset, store_meta)
     demo.run(Step("train", ["train", str(store), "--out", str(run_dir), "--config", "sim-aloha",
                             "--set", f"model.view_dim={view_dim}",
                             "--set", "train.warmup_epochs=1",
-                            "--set", f"train.max_epochs={s.epochs}", "--set", "train.patience=6"]),
+                            "--set", f"train.max_epochs={s.epochs}", "--set", "train.patience=6",
+                            *[a for e in val for a in ("--val-episode", str(e))]]),
              restart=(["--resume"] if (run_dir / "checkpoints").is_dir() else ["--force"])
              if run_dir.exists() else None)  # fmt: skip
     demo.run(Step("eval", ["eval", str(run_dir), "--n-boot", str(s.n_boot)]))
     metrics = json.loads((run_dir / "eval" / "metrics.json").read_text())
     episode = pick_replay_episode(metrics)
-    store_meta = json.loads((store / "meta.json").read_text())
     ep_table = store_meta["episodes"]
     dataset_episode = (
         int(ep_table["episode_index"][ep_table["episode"].index(episode)])
@@ -231,6 +236,26 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
     wall = time.perf_counter() - t_start
     total = sum(st.seconds or 0.0 for st in demo.steps)
     return write_demo_report(demo, metrics, episode, dataset_episode, total, wall)
+
+
+def held_out_by_kind(dataset: Path, store_meta: dict, seed: int = 0) -> list[int]:
+    """Store episode ids to validate on: one of each episode kind of `vf sim`'s episodes.csv
+    (kinds with a single episode stay in training)."""
+    import csv
+    import random
+
+    with (dataset / "annotations" / "episodes.csv").open() as f:
+        kinds: dict[str, list[int]] = {}
+        for row in csv.DictReader(f):
+            kinds.setdefault(row["kind"], []).append(int(row["episode"]))
+    ep = store_meta["episodes"]
+    to_store = dict(zip(ep["episode_index"], ep["episode"], strict=True))
+    rng = random.Random(seed)
+    return sorted(
+        int(to_store[rng.choice(ids)])
+        for _, ids in sorted(kinds.items())
+        if len(ids) >= 2 and all(i in to_store for i in ids)
+    )
 
 
 def _takeover_episode(dataset: Path) -> int:
