@@ -489,7 +489,7 @@ def demo(
         "demo"
     ),
     episodes: Annotated[int, typer.Option(help="Simulated episodes to make.")] = 32,
-    epochs: Annotated[int, typer.Option(help="Training epochs (at most; early stopping).")] = 20,
+    epochs: Annotated[int, typer.Option(help="Training epochs (at most; early stopping).")] = 40,
     weights: Annotated[
         Path | None,
         typer.Option(

@@ -40,7 +40,10 @@ class DemoSize:
     height: int = 120
     width: int = 160
     resolution: int = 32
-    epochs: int = 20
+    epochs: int = 40
+    # A small dataset gives few steps per epoch (32 episodes: about 6), so the demo trains at a
+    # higher peak rate than the paper's 1e-4 (measured: validation MSE 0.011 against 0.039).
+    lr: float = 5e-4
     n_boot: int = 500
     replay_speed: float = (
         1.0  # 1: the recorded rate, as a robot would stream; 0: as fast as answered
@@ -176,8 +179,9 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
     val = held_out_by_kind(dataset, store_meta)
     demo.run(Step("train", ["train", str(store), "--out", str(run_dir), "--config", "sim-aloha",
                             "--set", f"model.view_dim={view_dim}",
-                            "--set", "train.warmup_epochs=1",
-                            "--set", f"train.max_epochs={s.epochs}", "--set", "train.patience=6",
+                            "--set", f"train.warmup_epochs={2 if s.epochs > 4 else 1}",
+                            "--set", f"train.max_epochs={s.epochs}", "--set", "train.patience=10",
+                            "--set", f"train.lr={s.lr}",
                             *[a for e in val for a in ("--val-episode", str(e))]]),
              restart=(["--resume"] if (run_dir / "checkpoints").is_dir() else ["--force"])
              if run_dir.exists() else None)  # fmt: skip
