@@ -76,10 +76,10 @@ def test_every_figure_on_a_hand_made_trace():
     # B's alert is sustained (two samples in a row) at 1.5 s: 0.5 s before the 2.0 s onset.
     assert d["onsets"] == 1 and d["detected_before_share"] == 1.0
     assert d["median_lead_s"] == pytest.approx(0.5)
-    # A's single blip never alerts; B's run starts on a good frame (1.5 s): one false alarm in
-    # 14 good samples of 0.5 s.
-    assert d["false_alarms"] == 1
-    assert d["false_alarms_per_minute"] == pytest.approx(1 / (14 * 0.5 / 60))
+    # A's single blip never alerts; B's run starts on a good frame (1.5 s) but is the early
+    # warning of the 2.0 s onset, so it is not also a false alarm: 0 in 14 good samples.
+    assert d["false_alarms"] == 0 and d["negative_minutes"] == pytest.approx(14 * 0.5 / 60)
+    assert d["false_alarms_per_minute"] == 0.0
     el = m["episode_level"]
     assert el["failed_flagged_share"] == 1.0 and el["mean_detection_time_frac"] == 1.5 / 5.0
     assert el["clean_success_flagged_share"] == 0.0
@@ -98,6 +98,14 @@ def test_a_sustained_alert_needs_the_configured_run_of_samples():
     assert d["median_lead_s"] == pytest.approx(1.0)
 
 
+def test_an_alert_long_before_the_onset_is_a_false_alarm_not_a_detection():
+    # With a 1 s window B's alert (raised at 1.5 s, still on) began before the window opens.
+    d = evaluate(hand_made(), fpr=0.2, sustain=2, window_s=0.4, n_boot=0)["detection"]
+    assert d["detected_before_share"] == 0.0 and d["detected_share"] == 0.0
+    assert d["false_alarms"] == 1
+    assert d["false_alarms_per_minute"] == pytest.approx(1 / (14 * 0.5 / 60))
+
+
 def test_a_takeover_counts_as_caught_when_an_alert_precedes_it():
     pred = hand_made()
     pred.episodes[1].takeover_starts = [2.5]  # the operator reacts 0.5 s after the mistake
@@ -110,6 +118,53 @@ def test_bootstrap_intervals_bracket_the_estimate():
     ci = evaluate(hand_made(), fpr=0.2, n_boot=200)["ci"]
     for name in ("mse", "mae", "auroc"):
         assert ci[name]["low"] <= ci[name]["estimate"] <= ci[name]["high"], name
+    # AUROC needs B (the only episode with positives): resamples of A alone do not count.
+    assert ci["mse"]["valid_draws"] == 200 and 120 < ci["auroc"]["valid_draws"] < 180
+
+
+def test_a_resampled_episode_counts_as_often_as_it_is_drawn():
+    # Five successes of 10 samples whose V_mc is off by 0.3, 0.2, 0.1, 0, 0: episode MSEs 0.09,
+    # 0.04, 0.01, 0, 0. A resample's MSE is the mean over its draws, repeats included ({A, A, B}
+    # gives 0.22 / 3, not the 0.065 of {A, B}): the same seeded draws computed here by hand give
+    # the same interval, and merging repeats would give another.
+    n, k = 10, 5
+    label = np.tile(np.linspace(0.1, 0.5, n), k)
+    per_episode = np.array([0.09, 0.04, 0.01, 0.0, 0.0])
+    cols = {
+        "timestamp": np.tile(np.arange(n) * 0.5, k), "source": np.array(["rollout"] * n * k),
+        "v_mc": label + np.repeat(np.sqrt(per_episode), n), "p_fail": np.full(n * k, 0.1),
+        "label_mc": label, "label_bin": np.ones(n * k), "mask_bin": np.ones(n * k),
+    }  # fmt: skip
+    eps = [EpisodeInfo(i, "rollout", "success", "val", i * n, n, 5.0) for i in range(k)]
+    pred = Predictions(cols, cols["v_mc"][None], cols["p_fail"][None], eps, RANDOM, 0.5)
+    ci = evaluate(pred, fpr=0.2, n_boot=300, seed=3)["ci"]["mse"]
+    rng = np.random.default_rng(3)
+    draws = [rng.integers(0, k, k) for _ in range(300)]
+    lo, hi = np.quantile([per_episode[i].mean() for i in draws], [0.025, 0.975])
+    merged = np.quantile([per_episode[np.unique(i)].mean() for i in draws], [0.025, 0.975])
+    assert ci["estimate"] == pytest.approx(0.14 / 5)
+    assert (ci["low"], ci["high"]) == pytest.approx((lo, hi))
+    assert not np.allclose(merged, (lo, hi))
+
+
+def test_onsets_follow_the_binary_labels_route():
+    from vfjax.annotations import EpisodeAnnotation, Interval
+
+    t = np.arange(20) * 0.5
+    none = np.zeros(20, bool)
+    single, hil = get_config("paper-main"), get_config("paper-hil")
+    assert single.labels.vbin_route == "single-point" and hil.labels.vbin_route == "intervals"
+    # A failure known only by its stage: positive from k_fail = floor(2/4 * 20) = 10 (5.0 s).
+    ann = EpisodeAnnotation(0, "failure", stages_done=2)
+    assert mistake_segments(ann, t, none, single, 10.0, n_stages=4) == [(5.0, 10.0)]
+    # A success's intervals are mistakes on the interval route only; the single point has none.
+    ann = EpisodeAnnotation(0, "success", intervals=(Interval(3.0, 6.0),))
+    assert mistake_segments(ann, t, none, single, 10.0, n_stages=4) == []
+    assert mistake_segments(ann, t, none, hil, 10.0, n_stages=4) == [(3.0, 6.0)]
+    # A failure with t_fail and an interval: the single-point route takes t_fail.
+    ann = EpisodeAnnotation(0, "failure", stages_done=1, t_fail=8.0,
+                            intervals=(Interval(3.0, 4.0),))  # fmt: skip
+    assert mistake_segments(ann, t, none, single, 10.0, n_stages=4) == [(8.0, 10.0)]
 
 
 def test_mistake_events_merge_an_interval_and_its_takeover():
@@ -177,3 +232,15 @@ def test_predictions_and_report_are_written_and_name_the_encoder(trained):
     m = evaluate(pred, n_boot=0)
     report = write_report(tmp / "real", pred, m, run_dir=run.run_dir).read_text()
     assert "random-initialised" not in report and "Encoder: dinov3-vit-l16 weights" in report
+
+
+def test_the_run_split_is_kept_or_the_missing_episodes_named(trained):
+    run, fs, anns, _, _ = trained
+    val = run.assets["split"]["val"]
+    without = {e: a for e, a in anns.items() if e != val[0]}
+    with pytest.raises(ValueError, match=rf"\[{val[0]}\] have no annotation"):
+        predict(run, fs, without, 4)
+    # Another store: its ids mean other episodes, so every labelled one is evaluated.
+    pred = predict(run, fs, without, 4, other_store=True)
+    evaluated = {e.episode for e in pred.episodes if e.split == "val"}
+    assert evaluated == set(without) and val[0] not in evaluated

@@ -33,6 +33,8 @@ def test_threshold_at_a_matched_false_positive_rate():
     assert np.mean(neg >= t) == pytest.approx(0.05)
     ties = M.threshold_at_fpr(np.r_[np.zeros(90), np.ones(10)], np.zeros(100, bool), 0.05)
     assert np.mean(np.r_[np.zeros(90), np.ones(10)] >= ties) <= 0.05
+    # Ten tied negatives at 1.0 are 10 %: the lowest threshold that keeps them out, just above.
+    assert ties == np.nextafter(1.0, np.inf)
 
 
 def test_sustained_alerts_and_onset_lead():
@@ -40,11 +42,20 @@ def test_sustained_alerts_and_onset_lead():
     t = np.arange(20) * 0.5
     p = (t >= 4.0).astype(float)
     (hit,) = M.onset_detection(t, p, [5.0], 0.5, min_samples=2)
-    assert hit == {"onset": 5.0, "lead_s": 0.5, "before": True}  # sustained from 4.5 s
+    # sustained from 4.5 s (sample 9)
+    assert hit == {"onset": 5.0, "lead_s": 0.5, "before": True, "alert_index": 9}
     (late,) = M.onset_detection(t, (t >= 6.0).astype(float), [5.0], 0.5, min_samples=2)
     assert late["lead_s"] == -1.5 and not late["before"]
     (miss,) = M.onset_detection(t, np.zeros(20), [5.0], 0.5)
-    assert np.isnan(miss["lead_s"]) and not miss["before"]
+    assert np.isnan(miss["lead_s"]) and not miss["before"] and miss["alert_index"] == -1
+    # An alert raised at 0.5 s, before the 2 s window opens, and still on belongs to no onset:
+    # no lead of "the window's length".
+    (old,) = M.onset_detection(t, (t >= 0.0).astype(float), [5.0], 0.5, window_s=2.0)
+    assert np.isnan(old["lead_s"]) and not old["before"]
+    # A second alert that begins inside the window is the one matched.
+    p2 = ((t < 1.5) | (t >= 4.0)).astype(float)
+    (again,) = M.onset_detection(t, p2, [5.0], 0.5, window_s=2.0)
+    assert again["lead_s"] == 0.5 and again["alert_index"] == 9
 
 
 def test_false_alarms_per_minute():
@@ -53,6 +64,9 @@ def test_false_alarms_per_minute():
     p[[10, 11, 50, 51, 52, 100]] = 1.0  # two sustained alarms and one blip
     alarms, minutes = M.false_alarms_per_minute(t, p, np.ones(240, bool), 0.5, min_samples=2)
     assert (alarms, minutes) == (2, 2.0)
+    exclude = np.zeros(240, bool)
+    exclude[51] = True  # the second alarm begins at sample 51 and was matched to an onset
+    assert M.false_alarms_per_minute(t, p, np.ones(240, bool), 0.5, 2, exclude=exclude)[0] == 1
 
 
 def test_value_order_correlation():
@@ -74,3 +88,11 @@ def test_bootstrap_ci_is_seeded_and_brackets_the_estimate():
     est, lo, hi = M.bootstrap_ci(per_episode, np.mean, n_boot=500)
     assert lo < est < hi and hi - lo < 0.1
     assert M.bootstrap_ci(per_episode, np.mean, n_boot=500) == (est, lo, hi)
+
+
+def test_bootstrap_leaves_out_undefined_draws_and_counts_them():
+    # The statistic is undefined (NaN) on a resample without the one positive episode.
+    items = [1.0] + [0.0] * 9
+    est, draws = M.bootstrap_draws(items, lambda s: np.mean(s) if max(s) else np.nan, n_boot=400)
+    # P(a resample of 10 misses item 0) = 0.9^10, about 35 %: about 260 of 400 draws count.
+    assert est == 0.1 and 200 < len(draws) < 320 and np.all(np.isfinite(draws))

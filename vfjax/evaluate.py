@@ -98,6 +98,7 @@ class EpisodeInfo:
     stages_done: int | None = None
     segments: list[tuple[float, float]] = field(default_factory=list)  # mistake segments, s
     takeover_starts: list[float] = field(default_factory=list)  # operator takeovers, s
+    annotated_mistakes: bool = False  # mistake intervals annotated (whatever the V_bin route)
 
     @property
     def rows(self) -> slice:
@@ -108,9 +109,13 @@ class EpisodeInfo:
         return [s for s, _ in self.segments]
 
     @property
+    def has_mistakes(self) -> bool:
+        return bool(self.segments) or self.annotated_mistakes or bool(self.takeover_starts)
+
+    @property
     def signature(self) -> str | None:
         if self.outcome == "success":
-            return "success-with-retry" if self.segments else "clean-success"
+            return "success-with-retry" if self.has_mistakes else "clean-success"
         if self.outcome == "failure":
             return "early-collapse" if (self.stages_done or 0) >= 1 else "stuck-scratching"
         return None
@@ -149,14 +154,30 @@ def _merge_segments(
     return [(float(s), float(e)) for s, e in merged]
 
 
-def mistake_segments(annotation, t: np.ndarray, takeover: np.ndarray, cfg: Config, end_s: float):
-    """The raw mistake events of an episode: annotated intervals, takeovers (if the labels use
-    them) and a single-point failure (from `t_fail` on); overlapping ones merged."""
+def mistake_segments(
+    annotation,
+    t: np.ndarray,
+    takeover: np.ndarray,
+    cfg: Config,
+    end_s: float,
+    n_stages: int | None = None,
+) -> list[tuple[float, float]]:
+    """The raw mistake events of an episode, by the same route as its `V_bin` labels: the
+    annotated intervals (interval route, when the episode has any), else for a failure the
+    single point (`[t_fail, end)`, or from the stage-derived `k_fail` sample when only the stage
+    is known); plus takeovers if the labels use them; overlapping ones merged."""
     from vfjax.annotations import takeover_segments
 
-    segments = [(iv.start_s, iv.end_s) for iv in annotation.intervals]
-    if annotation.t_fail is not None and not annotation.intervals:
-        segments.append((annotation.t_fail, end_s))
+    segments: list[tuple[float, float]] = []
+    if cfg.labels.vbin_route == "intervals" and annotation.intervals:
+        segments = [(iv.start_s, iv.end_s) for iv in annotation.intervals]
+    elif annotation.outcome == "failure":
+        if annotation.t_fail is not None:
+            segments.append((float(annotation.t_fail), end_s))
+        elif annotation.stages_done is not None and n_stages:
+            k_fail = int(annotation.stages_done) * len(t) // int(n_stages)  # labels.k_fail_index
+            if k_fail < len(t):
+                segments.append((float(t[k_fail]), end_s))
     if cfg.labels.use_takeovers and np.any(takeover):
         segments += takeover_segments(takeover, t, end_s)
     return _merge_segments(segments, gap=cfg.labels.lead_s)
@@ -193,6 +214,7 @@ def predict(
     chunk: int = 256,
     params=None,
     live_time: bool = False,
+    other_store: bool = False,
 ) -> Predictions:
     """Score every row of `store` with every member of `run` (`params`: the stacked best
     parameters, restored from the run when not given).
@@ -200,6 +222,10 @@ def predict(
     `live_time`: compute the paper's fraction-of-episode time feature as a live robot would
     have to, with the nominal horizon (`model.nominal_horizon_s`) in place of the episode's
     unknown length; how much that costs is the time-feature experiment's question.
+
+    The split is the run's own (its validation episodes, recorded at training), which must all
+    be present and labelled; `other_store`: the store is not the one the run was trained on, so
+    its episode ids mean other episodes and every labelled episode is evaluated ("val").
     """
     from vfjax.annotations import takeover_segments
     from vfjax.data import build_train_data, load_corpus
@@ -210,8 +236,27 @@ def predict(
     cfg = run.cfg
     arrays = store.load()
     corpus = load_corpus(store, arrays=arrays)
-    split = run.assets.get("split", {})
-    val_ids = [e for e in split.get("val", []) if e in annotations]
+    if other_store:
+        val_ids: list[int] = []
+    else:
+        val_ids = [int(e) for e in run.assets.get("split", {}).get("val", [])]
+        if not val_ids:
+            raise ValueError(
+                f"{run.run_dir}: assets.json records no validation episodes, so there is no "
+                "held-out set to evaluate on; pass --store to evaluate on another store"
+            )
+        in_store = {rec.episode for rec in corpus.episodes}
+        missing = sorted(set(val_ids) - in_store)
+        unlabelled = sorted((set(val_ids) & in_store) - set(annotations))
+        if missing or unlabelled:
+            raise ValueError(
+                f"{run.run_dir}: the run's validation episodes "
+                + (f"{missing} are not in the store {store.url}" if missing else "")
+                + ("; " if missing and unlabelled else "")
+                + (f"{unlabelled} have no annotation in the annotation directories given"
+                   if unlabelled else "")
+                + "; evaluate with the store and annotations the run was trained on"
+            )  # fmt: skip
     data, data_split = build_train_data(corpus, annotations, cfg, n_stages, val_episodes=val_ids)
     if live_time and cfg.model.time_features == "paper":
         horizon = np.full(len(corpus.timestamp), cfg.model.nominal_horizon_s, np.float32)
@@ -237,14 +282,23 @@ def predict(
     for i, rec in enumerate(corpus.episodes):
         sl = slice(rec.first_row, rec.first_row + rec.n_rows)
         ann = annotations.get(rec.episode)
-        name = (
-            "train" if rec.episode in train_set else "val" if rec.episode in val_set else "left_out"
-        )
+        if other_store:
+            name = "val" if ann is not None else "left_out"
+        else:
+            name = (
+                "train" if rec.episode in train_set
+                else "val" if rec.episode in val_set else "left_out"
+            )  # fmt: skip
         split_col[sl] = name
         labelled[sl] = ann is not None
         segments = (
             mistake_segments(
-                ann, corpus.timestamp[sl], corpus.takeover[sl], cfg, float(rec.duration_s)
+                ann,
+                corpus.timestamp[sl],
+                corpus.takeover[sl],
+                cfg,
+                float(rec.duration_s),
+                n_stages,
             )
             if ann is not None
             else []
@@ -267,6 +321,7 @@ def predict(
                 stages_done=ann.stages_done if ann is not None else None,
                 segments=segments,
                 takeover_starts=takeovers,
+                annotated_mistakes=bool(ann is not None and ann.intervals),
             )
         )
 
@@ -326,7 +381,9 @@ def write_predictions(pred: Predictions, path: Path) -> None:
 
 
 def _value(cols, rows: np.ndarray, success: np.ndarray, v_mc: np.ndarray) -> dict[str, float]:
-    if not rows.any():
+    """Value metrics over `rows`: a boolean mask or row indices (repeats count again, as a
+    bootstrap resample needs)."""
+    if not len(np.flatnonzero(rows) if rows.dtype == bool else rows):
         return {k: math.nan for k in ("mse", "mae", "mean_v_success", "mean_v_fail", "delta_v")}
     return M.value_metrics(v_mc[rows], cols["label_mc"][rows], success[rows])
 
@@ -342,24 +399,33 @@ def _episode_alert(ep: EpisodeInfo, t, p, threshold, sustain) -> float | None:
     return float(t[ep.rows][hits[0]]) if len(hits) else None
 
 
-def _onsets(eps, cols, p_fail, threshold, sustain, window_s):
+def _onsets(eps, cols, p_fail, threshold, sustain, window_s, takeovers=False):
+    """Onset detection over episodes: each episode's mistake onsets (or its takeover starts)."""
     out = []
     for ep in eps:
-        if ep.onsets:
+        onsets = ep.takeover_starts if takeovers else ep.onsets
+        if onsets:
             t = cols["timestamp"][ep.rows]
-            out += M.onset_detection(
-                t, p_fail[ep.rows], ep.onsets, threshold, min_samples=sustain, window_s=window_s
-            )
+            out += [
+                dict(o, episode=ep.episode)
+                for o in M.onset_detection(
+                    t, p_fail[ep.rows], onsets, threshold, min_samples=sustain, window_s=window_s
+                )
+            ]
     return out
 
 
-def _false_alarms(eps, cols, p_fail, threshold, sustain):
+def _false_alarms(eps, cols, p_fail, threshold, sustain, matched):
+    """Sustained alerts beginning on good frames, over the good frames' time; alerts matched to
+    an onset or a takeover (`matched`: episode -> sample indices) are early warnings, not false."""
     alarms, minutes = 0, 0.0
     for ep in eps:
         sl = ep.rows
         negative = (cols["mask_bin"][sl] > 0) & (cols["label_bin"][sl] >= 0.5)
+        exclude = np.zeros(ep.n_rows, bool)
+        exclude[list(matched.get(ep.episode, ()))] = True
         a, m = M.false_alarms_per_minute(
-            cols["timestamp"][sl], p_fail[sl], negative, threshold, sustain
+            cols["timestamp"][sl], p_fail[sl], negative, threshold, sustain, exclude=exclude
         )
         alarms, minutes = alarms + a, minutes + m
     return alarms, minutes
@@ -421,16 +487,14 @@ def evaluate(
     threshold = M.threshold_at_fpr(s, y, fpr) if len(s) else math.nan
     onsets = _onsets(eps, cols, p_fail, threshold, sustain, window_s)
     leads = [o["lead_s"] for o in onsets if np.isfinite(o["lead_s"])]
-    alarms, minutes = _false_alarms(eps, cols, p_fail, threshold, sustain)
     # The paper's Table IV: was the takeover itself (the operator's reaction) preceded by an alert?
-    takeovers = []
-    for e in eps:
-        if e.takeover_starts:
-            takeovers += M.onset_detection(
-                cols["timestamp"][e.rows], p_fail[e.rows], e.takeover_starts, threshold,
-                min_samples=sustain, window_s=window_s,
-            )  # fmt: skip
+    takeovers = _onsets(eps, cols, p_fail, threshold, sustain, window_s, takeovers=True)
     t_leads = [o["lead_s"] for o in takeovers if np.isfinite(o["lead_s"])]
+    matched: dict[int, set[int]] = {}
+    for o in onsets + takeovers:
+        if o["alert_index"] >= 0:
+            matched.setdefault(o["episode"], set()).add(o["alert_index"])
+    alarms, minutes = _false_alarms(eps, cols, p_fail, threshold, sustain, matched)
     detection = {
         "frames": int(scored.sum()),
         "positive_frames": int(y.sum()),
@@ -463,7 +527,7 @@ def evaluate(
     t = cols["timestamp"]
     flagged = {e.episode: _episode_alert(e, t, p_fail, threshold, sustain) for e in eps}
     failed = [e for e in eps if e.outcome == "failure"]
-    succeeded = [e for e in eps if e.outcome == "success" and not e.segments]
+    succeeded = [e for e in eps if e.outcome == "success" and not e.has_mistakes]
     times = [flagged[e.episode] / e.duration_s for e in failed if flagged[e.episode] is not None]
     episode_level = {
         "failed_episodes": len(failed),
@@ -481,16 +545,16 @@ def evaluate(
 
     def stat(name):
         def f(sample):
-            r = np.zeros_like(rows)
-            for e in sample:
-                r[e.rows] = True
+            # Row indices with repeats: an episode drawn twice weighs twice, as the bootstrap
+            # over episodes means it to.
+            r = np.concatenate([np.arange(e.first_row, e.first_row + e.n_rows) for e in sample])
             if name in ("mse", "mae", "delta_v"):
                 return _value(cols, r, success, v_mc)[name]
-            sc, pos = _detection_sets(cols, r)
+            sc = r[cols["mask_bin"][r] > 0]
             if name == "auroc":
-                return M.auroc(p_fail[sc], pos[sc])
+                return M.auroc(p_fail[sc], positive[sc])
             if name == "average_precision":
-                return M.average_precision(p_fail[sc], pos[sc])
+                return M.average_precision(p_fail[sc], positive[sc])
             o = _onsets(sample, cols, p_fail, threshold, sustain, window_s)
             return float(np.mean([x["before"] for x in o])) if o else math.nan
 
@@ -499,8 +563,9 @@ def evaluate(
     ci = {}
     if n_boot > 0 and len(eps) > 1:
         for name in ("mse", "mae", "delta_v", "auroc", "average_precision", "detected_before"):
-            est, lo, hi = M.bootstrap_ci(eps, stat(name), n_boot=n_boot, seed=seed)
-            ci[name] = {"estimate": est, "low": lo, "high": hi}
+            est, draws = M.bootstrap_draws(eps, stat(name), n_boot=n_boot, seed=seed)
+            lo, hi = np.quantile(draws, [0.025, 0.975]) if len(draws) else (math.nan, math.nan)
+            ci[name] = {"estimate": est, "low": lo, "high": hi, "valid_draws": len(draws)}
 
     members = []
     for m in range(len(pred.member_v_mc)):
@@ -605,6 +670,18 @@ def run_inputs(run: RunInfo, store_url=None, annotation_dirs=None, task_file=Non
     return fs, stages, anns
 
 
+def same_store(a: str | None, b: str | None) -> bool:
+    """Whether two store URLs (paths or file:// URLs) name the same store."""
+    if a is None or b is None:
+        return a == b
+
+    def norm(u: str) -> str:
+        u = str(u).removeprefix("file://")
+        return str(Path(u).resolve()) if "://" not in u else u.rstrip("/")
+
+    return norm(a) == norm(b)
+
+
 def evaluate_run(
     run_dir: Path,
     *,
@@ -623,8 +700,13 @@ def evaluate_run(
 
     run = load_run(run_dir)
     fs, stages, anns = run_inputs(run, store_url, annotation_dirs, task_file)
-    pred = predict(run, fs, anns, stages.n_stages)
+    other = store_url is not None and not same_store(store_url, run.store_url)
+    pred = predict(run, fs, anns, stages.n_stages, other_store=other)
     metrics = evaluate(pred, fpr=fpr, sustain=sustain, window_s=window_s, n_boot=n_boot)
+    metrics["split_source"] = (
+        "every labelled episode of a store the run was not trained on" if other
+        else "the run's own validation episodes, never trained on"
+    )  # fmt: skip
     metrics["run"] = str(run.run_dir)
     metrics["store"] = str(store_url or run.store_url)
     metrics["config"] = run.cfg.name

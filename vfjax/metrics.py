@@ -105,6 +105,13 @@ def sustained_alerts(alert: np.ndarray, min_samples: int) -> np.ndarray:
     return run >= min_samples
 
 
+def alert_starts(alert: np.ndarray, min_samples: int) -> np.ndarray:
+    """The samples where a sustained alert begins (the sample that completes each run): when a
+    live monitor using this rule would raise it."""
+    sustained = sustained_alerts(alert, min_samples)
+    return sustained & ~np.r_[False, sustained[:-1]]
+
+
 def onset_detection(
     t: np.ndarray,
     p_fail: np.ndarray,
@@ -114,27 +121,39 @@ def onset_detection(
     min_samples: int = 2,
     window_s: float = 10.0,
 ) -> list[dict[str, float]]:
-    """For each onset of one episode: the first sustained alert in `[onset - window_s, onset
-    + window_s]` and its lead (onset minus alert time; positive means before the onset)."""
+    """For each onset of one episode: the first sustained alert that *begins* in `[onset -
+    window_s, onset + window_s]`, and its lead (onset minus the alert's time; positive means
+    before the onset). An alert already raised before the window belongs to no onset (it is
+    a false alarm where it began on good frames); `alert_index` is the sample of the matched
+    alert, -1 when none."""
     t = np.asarray(t, float)
-    sustained = sustained_alerts(np.asarray(p_fail) >= threshold, min_samples)
+    starts = alert_starts(np.asarray(p_fail) >= threshold, min_samples)
     out = []
     for onset in onsets:
-        near = sustained & (t >= onset - window_s) & (t <= onset + window_s)
-        hits = np.flatnonzero(near)
+        hits = np.flatnonzero(starts & (t >= onset - window_s) & (t <= onset + window_s))
         lead = float(onset - t[hits[0]]) if len(hits) else float("nan")
-        out.append({"onset": float(onset), "lead_s": lead, "before": bool(len(hits) and lead > 0)})
+        out.append({
+            "onset": float(onset), "lead_s": lead, "before": bool(len(hits) and lead > 0),
+            "alert_index": int(hits[0]) if len(hits) else -1,
+        })  # fmt: skip
     return out
 
 
 def false_alarms_per_minute(
-    t: np.ndarray, p_fail: np.ndarray, negative: np.ndarray, threshold: float, min_samples: int = 2
+    t: np.ndarray,
+    p_fail: np.ndarray,
+    negative: np.ndarray,
+    threshold: float,
+    min_samples: int = 2,
+    exclude: np.ndarray | None = None,
 ) -> tuple[int, float]:
-    """(alarms, minutes): sustained-alert onsets that start on negative frames, and the
-    negative time they fall in."""
+    """(alarms, minutes): sustained alerts that begin on negative frames, and the negative time
+    they fall in. `exclude` marks alert samples attributed elsewhere (an early warning matched
+    to a mistake onset or a takeover), which are not counted as false."""
     t, negative = np.asarray(t, float), np.asarray(negative, bool)
-    sustained = sustained_alerts(np.asarray(p_fail) >= threshold, min_samples)
-    starts = sustained & ~np.r_[False, sustained[:-1]]
+    starts = alert_starts(np.asarray(p_fail) >= threshold, min_samples)
+    if exclude is not None:
+        starts &= ~np.asarray(exclude, bool)
     dt = np.median(np.diff(t)) if len(t) > 1 else 0.0
     return int(np.sum(starts & negative)), float(negative.sum() * dt / 60.0)
 
@@ -160,15 +179,12 @@ def conformal_threshold(calibration_negatives: np.ndarray, alpha: float = 0.05) 
     return float(np.nextafter(s[k - 1], np.inf)) if k <= n else float("inf")
 
 
-def bootstrap_ci(
-    per_episode: Sequence,
-    statistic: Callable[[list], float],
-    *,
-    n_boot: int = 1000,
-    level: float = 0.95,
-    seed: int = 0,
-) -> tuple[float, float, float]:
-    """(estimate, low, high): a percentile bootstrap over episodes (resampled with replacement)."""  # fmt: skip
+def bootstrap_draws(
+    per_episode: Sequence, statistic: Callable[[list], float], *, n_boot: int = 1000, seed: int = 0
+) -> tuple[float, np.ndarray]:
+    """(estimate, finite draws): the statistic on `n_boot` resamples of the episodes with
+    replacement; a draw where the statistic is undefined (a resample with no positive frame for
+    AUROC) is left out, so `len(draws)` says how many of `n_boot` counted."""
     items = list(per_episode)
     rng = np.random.default_rng(seed)
     est = float(statistic(items))
@@ -178,7 +194,20 @@ def bootstrap_ci(
         value = statistic(sample)
         if np.isfinite(value):
             draws.append(value)
-    if not draws:
+    return est, np.asarray(draws, float)
+
+
+def bootstrap_ci(
+    per_episode: Sequence,
+    statistic: Callable[[list], float],
+    *,
+    n_boot: int = 1000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """(estimate, low, high): a percentile bootstrap over episodes (resampled with replacement)."""  # fmt: skip
+    est, draws = bootstrap_draws(per_episode, statistic, n_boot=n_boot, seed=seed)
+    if not len(draws):
         return est, float("nan"), float("nan")
     lo, hi = np.quantile(draws, [(1 - level) / 2, (1 + level) / 2])
     return est, float(lo), float(hi)

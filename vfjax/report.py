@@ -172,7 +172,7 @@ def write_report(
     split_eps = [e for e in pred.episodes if e.split == metrics["split"] and e.outcome is not None]
     # Overlays: failures and mistakes first, they are what a reader checks.
     ordered = sorted(
-        split_eps, key=lambda e: (e.outcome == "success" and not e.segments, e.episode)
+        split_eps, key=lambda e: (e.outcome == "success" and not e.has_mistakes, e.episode)
     )
     plot_overlays(pred, ordered, thr, out_dir / "overlays.png")
     plot_signatures(pred, metrics, thr, out_dir / "signatures.png")
@@ -200,7 +200,9 @@ def write_report(
         f"Encoder: {metrics['encoder']}", "",
         f"Evaluated on the **{metrics['split']}** split: {n['evaluated']} episodes "
         f"({n['success']} successes, {n['failure']} failures, {n['rollout']} policy rollouts, "
-        f"{n['with_mistakes']} with a mistake segment), never seen in training. Members: "
+        f"{n['with_mistakes']} with a mistake segment): "
+        + metrics.get("split_source", "the run's validation episodes, never trained on")
+        + f". Members: "
         f"{metrics['n_members']}" + (" (the ensemble averages their probabilities)."
                                      if metrics["n_members"] > 1 else "."),
         "", "Brackets are 95 % bootstrap intervals over episodes "
@@ -236,9 +238,13 @@ def write_report(
         f"| flagged at all | {_fmt(d['detected_share'])} | the same, within {d['window_s']:.0f} s "
         "either side |",
         f"| median lead | {_fmt(d['median_lead_s'])} s | onset time minus the first sustained "
-        "alert (positive: the alert came first) |",
+        "alert that began within the window (positive: the alert came first) |",
+        f"| flagged before takeover | {_fmt(d['detected_before_takeover_share'])} | the paper's "
+        f"Table IV row: share of the {d['takeovers']} operator takeovers with a sustained alert "
+        f"before them; median lead {_fmt(d['median_takeover_lead_s'])} s |",
         f"| false alarms per minute | {_fmt(d['false_alarms_per_minute'])} | sustained alerts "
-        f"starting on good frames ({d['false_alarms']} in {_fmt(d['negative_minutes'])} min) |",
+        f"starting on good frames ({d['false_alarms']} in {_fmt(d['negative_minutes'])} min); "
+        "an alert matched to an onset or takeover is its early warning, not a false alarm |",
         f"| failed episodes flagged | {_fmt(el['failed_flagged_share'])} | episode level (as "
         f"SAFE reports it), of {el['failed_episodes']}; first alert at "
         f"{_fmt(el['mean_detection_time_frac'])} of the episode on average |",
