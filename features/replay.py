@@ -86,13 +86,19 @@ def replay(
                 if delay > 0:
                     time.sleep(delay)
             sent = time.perf_counter()
-            answer = client.infer(
-                {c: frames[c][k] for c in cameras},
-                cols["state"][i],
-                float(ts[i]),  # LeRobot's timestamp: what the store's rows, and training, saw
-                reset=k == 0,
-                episode_duration_s=duration if send_duration else None,
-            )
+            try:
+                answer = client.infer(
+                    {c: frames[c][k] for c in cameras},
+                    cols["state"][i],
+                    float(ts[i]),  # LeRobot's timestamp: what the store's rows, and training, saw
+                    reset=k == 0,
+                    episode_duration_s=duration if send_duration else None,
+                )
+            except Exception as e:  # an error reply, or the connection lost
+                raise ValueError(
+                    f"{dataset}: episode {episode}, tick {k} (frame {int(i)}, {ts[i]:.2f} s): "
+                    f"{uri} answered {type(e).__name__}: {e}; nothing written to {out}"
+                ) from e
             latency = 1e3 * (time.perf_counter() - sent)
             timing = answer["timing_ms"]
             values = (

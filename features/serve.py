@@ -22,6 +22,7 @@ was and every session goes on. A client that disconnects frees its session.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import json
 import logging
@@ -60,6 +61,7 @@ class BadRequest(ValueError):
 class ServeOptions:
     threshold: float | None = None  # overrides the export's alert threshold
     threshold_rule: str = "export"  # "export" (its alert.threshold), or "conformal"
+    sustain: int | None = None  # ticks in a row above the threshold to alert (export's default)
     duration_s: float | None = None  # nominal episode length for time_features "paper"
     max_message_bytes: int = 32 << 20  # larger requests get an error reply
     max_sessions: int = 32
@@ -143,6 +145,7 @@ class Session:
     total_ticks: int = 0
     last_t: float | None = None
     duration_s: float | None = None  # the episode's nominal length (time_features "paper")
+    above_run: int = 0  # consecutive ticks at or above the threshold (the sustained-alert rule)
     shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -150,14 +153,31 @@ class Session:
 
     def reset(self) -> None:
         self.feats, self.states, self.times = (deque(maxlen=self.seq_len) for _ in range(3))
-        self.tick, self.last_t, self.duration_s = 0, None, None
+        self.tick, self.last_t, self.duration_s, self.above_run = 0, None, None, 0
         self.shapes = {}
 
-    def window(self, items: deque) -> torch.Tensor:
-        """[1, seq_len, ...]: the last seq_len ticks, left-padded with the episode's first."""
-        rows = list(items)
+    def window(self, items: deque, new: torch.Tensor | None = None) -> torch.Tensor:
+        """[1, seq_len, ...]: the last seq_len ticks (with `new` appended, the session itself
+        left as it is), left-padded with the episode's first."""
+        rows = list(items) + ([] if new is None else [new])
+        rows = rows[-self.seq_len :]
         rows = [rows[0]] * (self.seq_len - len(rows)) + rows
         return torch.stack(rows)[None]
+
+
+@contextlib.contextmanager
+def _full_float32(device: torch.device):
+    """The head in full float32 even where the encoder may use TF32 (a process-wide switch;
+    every tick runs on the one worker thread, so switching it around the head is safe)."""
+    if device.type != "cuda":
+        yield
+        return
+    before = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = before
 
 
 def _sync(device: torch.device) -> None:
@@ -196,6 +216,13 @@ class Critic:
                 f"encoder resolution {encoder.resolution} px, the store's {c['encoder']['resolution']}"
             )
         self.threshold, self.threshold_source = self._threshold()
+        self.sustain = int(c["alert"].get("sustain_samples", 1))
+        if self.options.sustain is not None:
+            if self.options.sustain < 1:
+                raise ExportError(f"--sustain {self.options.sustain} must be >= 1")
+            self.sustain = int(self.options.sustain)
+        stored = c.get("features_dtype", "float32")
+        self.features_dtype = None if stored == "float32" else getattr(torch, stored)
         self._ids = itertools.count(1)
 
     def _threshold(self) -> tuple[float, str]:
@@ -268,6 +295,8 @@ class Critic:
             "time_note": self.time_note(),
             "threshold": self.threshold,
             "threshold_source": self.threshold_source,
+            "sustain": self.sustain,
+            "alert_rule": f"p_fail >= threshold for {self.sustain} tick(s) in a row",
             "encoder": encoder_provenance(self.encoder.info.to_json()),
             "store_encoder": c["encoder_provenance"],
             "compute": self.encoder.info.compute_dtype,
@@ -400,8 +429,26 @@ class Critic:
         _sync(dev)
         t_upload = time.perf_counter()
         feats = self.encoder.encode(frames)[0]  # [V * d], stays on the device
+        if self.features_dtype is not None:  # as stored for training (float16 by default)
+            feats = feats.to(self.features_dtype).to(feats.dtype)
         _sync(dev)
         t_encode = time.perf_counter()
+        # The window with this tick appended, the session untouched until the head has answered:
+        # a failure here (out of memory beside the policy, say) leaves it as it was.
+        empty: deque = deque()
+        window = (
+            session.window(empty if tick["fresh"] else session.feats, feats),
+            session.window(empty if tick["fresh"] else session.states, state),
+            session.window(empty if tick["fresh"] else session.times, tfeat),
+        )
+        with _full_float32(dev):
+            v_mc, v_bin = self.model(*window)
+        probs = torch.stack([torch.sigmoid(v_mc), torch.sigmoid(v_bin)]).reshape(2, -1).cpu()
+        t_head = time.perf_counter()
+        # Training's windows are `stride_s` apart; a tick much nearer or farther from the last
+        # one gives a window the model never saw. Said in the reply, not refused.
+        gap = None if tick["fresh"] or session.last_t is None else tick["t"] - session.last_t
+        off_stride = gap is not None and abs(gap - self.stride_s) > 0.25 * self.stride_s
         if tick["fresh"]:
             session.reset()
             session.duration_s = tick["duration"]
@@ -409,16 +456,13 @@ class Critic:
         session.states.append(state)
         session.times.append(tfeat)
         session.shapes = tick["shapes"]
-        window = (session.window(session.feats), session.window(session.states),
-                  session.window(session.times))  # fmt: skip
-        v_mc, v_bin = self.model(*window)
-        probs = torch.stack([torch.sigmoid(v_mc), torch.sigmoid(v_bin)]).reshape(2, -1).cpu()
-        t_head = time.perf_counter()
         session.tick += 1
         session.total_ticks += 1
         session.last_t = tick["t"]
         mc, binary = probs.numpy().astype(np.float64)
         p_fail = 1.0 - float(binary.mean())
+        above = p_fail >= self.threshold
+        session.above_run = session.above_run + 1 if above else 0
         reply = {
             "type": "value",
             "session": session.id,
@@ -427,9 +471,13 @@ class Critic:
             "v_mc": float(mc.mean()),
             "v_bin": float(binary.mean()),
             "p_fail": p_fail,
-            "alert": bool(p_fail >= self.threshold),
+            # The evaluated rule: at or above the threshold for `sustain` ticks in a row.
+            "alert": bool(session.above_run >= self.sustain),
+            "above_threshold": bool(above),
             "threshold": self.threshold,
+            "sustain": self.sustain,
             "window": min(session.tick, self.seq_len),
+            "off_stride": bool(off_stride),
             "timing_ms": {
                 "unpack": 1e3 * (t_unpack - t0),
                 "upload": 1e3 * (t_upload - t_unpack),
@@ -514,6 +562,9 @@ class CriticServer:
             # Above this the websocket layer itself closes the connection (1009); between the
             # server's limit and this, the session gets an error reply and goes on.
             max_size=4 * limit,
+            # A policy client waits for each answer: a short queue per connection bounds the
+            # memory a flood of large messages can hold (websockets' default is 16).
+            max_queue=4,
             compression=None,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]

@@ -84,6 +84,13 @@ def serve(
             "conformal."
         ),
     ] = "export",
+    sustain: Annotated[
+        int | None,
+        typer.Option(
+            help="Ticks in a row at or above the threshold before `alert` is set (default: the "
+            "export's, the rule its evaluation measured false alarms and leads with)."
+        ),
+    ] = None,
     duration_s: Annotated[
         float | None,
         typer.Option(
@@ -124,6 +131,8 @@ def serve(
         _fail(f"--threshold-rule must be export or conformal, got {threshold_rule!r}")
     if duration_s is not None and not duration_s > 0:
         _fail(f"--duration-s must be > 0, got {duration_s}")
+    if sustain is not None and sustain < 1:
+        _fail(f"--sustain must be >= 1, got {sustain}")
     if not max_message_mb > 0 or max_sessions < 1:
         _fail("--max-message-mb must be > 0 and --max-sessions >= 1")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -141,6 +150,7 @@ def serve(
         options = ServeOptions(
             threshold=threshold,
             threshold_rule=threshold_rule,
+            sustain=sustain,
             duration_s=duration_s,
             max_message_bytes=int(max_message_mb * (1 << 20)),
             max_sessions=max_sessions,
@@ -197,7 +207,7 @@ def replay(
         result = run_replay(
             dataset, episode, server, out, speed=speed, send_duration=send_duration, force=force
         )
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, RuntimeError) as e:  # RuntimeError: CriticError on connect
         _fail(str(e))
     typer.echo("\n".join(result.lines))
 

@@ -189,8 +189,9 @@ def test_vf_export_threshold_default_and_from_evaluation(run_dir, tmp_path):
     assert res.exit_code == 2 and "--force" in res.output
     (run_dir / "eval").mkdir(exist_ok=True)
     metrics = {
-        "alert": {"threshold": 0.37, "rule": "matched-fpr", "fpr": 0.05, "conformal_threshold": 0.6}
-    }
+        "alert": {"threshold": 0.37, "rule": "matched-fpr", "fpr": 0.05,
+                  "conformal_threshold": 0.6, "sustain_samples": 2}
+    }  # fmt: skip
     (run_dir / "eval" / "metrics.json").write_text(json.dumps(metrics))
     try:
         res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "a"), "--force"])
@@ -198,6 +199,11 @@ def test_vf_export_threshold_default_and_from_evaluation(run_dir, tmp_path):
         alert = json.loads((tmp_path / "a" / "config.json").read_text())["alert"]
         assert alert["threshold"] == 0.37 and alert["conformal_threshold"] == 0.6
         assert alert["threshold_source"] == "eval/metrics.json" and alert["fpr"] == 0.05
+        assert alert["sustain_samples"] == 2
+        # --force replaces an export, never a directory holding anything else (the run, say).
+        res = runner.invoke(app, ["export", str(run_dir), "--out", str(run_dir), "--force"])
+        assert res.exit_code == 2 and "other files than an export" in res.output
+        assert (run_dir / "config.json").is_file() and (run_dir / "checkpoints").is_dir()
     finally:
         (run_dir / "eval" / "metrics.json").unlink()
     res = runner.invoke(
@@ -240,7 +246,7 @@ def test_the_server_averages_an_ensemble_exports_members(run_dir, tmp_path):
     tiny = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2)
     model, info = load_model(None, random_init=True, config=dinov3_config("vit-s16", **tiny))
     encoder = ViewEncoder(model, info, export_views(config), 32)
-    critic = Critic(tmp_path / "ens", encoder, ServeOptions(threshold=0.0))
+    critic = Critic(tmp_path / "ens", encoder, ServeOptions(threshold=0.0, sustain=2))
     session = critic.new_session()
     rng = np.random.default_rng(0)
     for k in range(3):
@@ -255,5 +261,51 @@ def test_the_server_averages_an_ensemble_exports_members(run_dir, tmp_path):
         assert len(members["v_mc"]) == 2 and members["v_mc"][0] != members["v_mc"][1]
         assert reply["v_mc"] == pytest.approx(np.mean(members["v_mc"]), abs=1e-7)
         assert reply["p_fail"] == pytest.approx(np.mean(members["p_fail"]), abs=1e-7)
-        assert reply["alert"] and reply["window"] == k + 1
+        # Above a zero threshold on every tick; the alert needs two ticks in a row.
+        assert reply["above_threshold"] and reply["alert"] == (k >= 1)
+        assert reply["window"] == k + 1
     assert critic.metadata(session)["members"] == 2
+
+
+@pytest.mark.torch
+def test_a_tick_that_fails_in_the_head_leaves_the_session_as_it_was(run_dir, tmp_path):
+    pytest.importorskip("torch")
+    from features.dinov3 import ViewEncoder, dinov3_config, load_model
+    from features.serve import Critic, ServeOptions, export_views
+    from vfjax.client import pack
+
+    config = export_run(run_dir, tmp_path / "one")
+    tiny = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2)
+    model, info = load_model(None, random_init=True, config=dinov3_config("vit-s16", **tiny))
+    encoder = ViewEncoder(model, info, export_views(config), 32)
+    critic = Critic(tmp_path / "one", encoder, ServeOptions())
+    rng = np.random.default_rng(1)
+    cam = "observation.images.cam_high"
+    ticks = [
+        pack(
+            {
+                "images": {cam: rng.integers(0, 256, (40, 56, 3), np.uint8)},
+                "state": rng.normal(size=14).astype(np.float32),
+                "timestamp": 0.5 * k,
+            }
+        )
+        for k in range(3)
+    ]
+    clean = critic.new_session()
+    want = [critic.handle(clean, t) for t in ticks]
+    session = critic.new_session()
+    critic.handle(session, ticks[0]), critic.handle(session, ticks[1])
+    head = critic.model
+
+    def out_of_memory(*args):
+        raise RuntimeError("CUDA out of memory (simulated)")
+
+    critic.model = out_of_memory
+    reply = critic.handle(session, ticks[2])
+    assert reply["type"] == "error" and "out of memory" in reply["error"]
+    assert session.tick == 2 and len(session.feats) == 2 and session.last_t == 0.5
+    critic.model = head
+    again = critic.handle(session, ticks[2])  # the same tick, retried, is answered as if new
+    assert again["type"] == "value" and again["tick"] == 2
+    assert again["v_mc"] == pytest.approx(want[2]["v_mc"], abs=1e-6)
+    assert again["p_fail"] == pytest.approx(want[2]["p_fail"], abs=1e-6)

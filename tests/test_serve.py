@@ -106,6 +106,7 @@ def test_replayed_episode_matches_offline_evaluation_of_the_same_frames(chain):
     np.testing.assert_allclose(answers["v_mc"], v_mc, atol=2e-5)
     np.testing.assert_allclose(answers["p_fail"], p_fail, atol=2e-5)
     assert answers["frame_index"][:3] == [0, 5, 10] and set(answers["episode_index"]) == {2}
+    # The export has no evaluation: the default threshold 0.5, alerting on a single tick.
     assert answers["alert"] == [p >= 0.5 for p in answers["p_fail"]]
     assert Image.open(out / "monitor.png").size[0] > 600
     # The same replay again needs --force.

@@ -105,7 +105,11 @@ class CriticClient:
         # No size limit here: the server's replies are small, its limit is its own.
         self._connection = connect(uri, max_size=None, compression=None, open_timeout=timeout_s)
         self._ws = self._connection.__enter__()  # the context-manager form, on every version
-        self.metadata: dict[str, Any] = unpack(self._ws.recv(timeout=timeout_s))
+        first = unpack(self._ws.recv(timeout=timeout_s))
+        if isinstance(first, dict) and first.get("type") == "error":  # too many sessions, say
+            self._connection.__exit__(None, None, None)
+            raise CriticError(f"{uri}: {first.get('error', 'the server refused the session')}")
+        self.metadata: dict[str, Any] = first
 
     def send(self, message: dict[str, Any]) -> dict[str, Any]:
         """Send one request and return the reply as it came (errors included)."""

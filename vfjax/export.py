@@ -25,7 +25,6 @@ Like `vfjax.annotations`, this module imports no jax at its top level (the run i
 from __future__ import annotations
 
 import json
-import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -216,7 +215,10 @@ def flax_to_torch(params: Mapping, cfg: ModelConfig) -> dict[str, np.ndarray]:
             f"unmapped {unmapped[:5]}"
         )
     shapes = torch_shapes(cfg)
-    assert len(rows) == len(flat) == len(shapes), (len(rows), len(flat), len(shapes))
+    if not len(rows) == len(flat) == len(shapes):
+        raise ExportError(
+            f"key map has {len(rows)} entries, the parameters {len(flat)}, the twin {len(shapes)}"
+        )
     out = {}
     for name, path, transpose in rows:
         a = flat[path]
@@ -226,7 +228,8 @@ def flax_to_torch(params: Mapping, cfg: ModelConfig) -> dict[str, np.ndarray]:
                 f"{'/'.join(path)} -> {name}: shape {a.shape}, the twin expects {shapes[name]}"
             )
         out[name] = a
-    assert set(out) == set(shapes)
+    if set(out) != set(shapes):
+        raise ExportError(f"exported keys differ from the twin's: {sorted(set(out) ^ set(shapes))}")
     return out
 
 
@@ -287,6 +290,7 @@ def _alert(run_dir: Path) -> dict[str, Any]:
             "rule": "default",
             "fpr": None,
             "conformal_threshold": None,
+            "sustain_samples": 1,
             "threshold_source": "default",
         }
     try:
@@ -302,6 +306,7 @@ def _alert(run_dir: Path) -> dict[str, Any]:
         "rule": alert.get("rule", "matched-fpr"),
         "fpr": alert.get("fpr"),
         "conformal_threshold": None if conformal is None else float(conformal),
+        "sustain_samples": int(alert.get("sustain_samples", 1)),
         "threshold_source": str(path.relative_to(run_dir)),
     }
 
@@ -334,9 +339,15 @@ def export_run(
     meta = _store_meta(run_dir, assets)
     _check_widths(cfg.model, meta, run_dir)
     if out.exists() and any(out.iterdir()):
+        ours = {WEIGHTS_FILE, CONFIG_FILE, WEIGHTS_FILE + ".tmp", CONFIG_FILE + ".tmp"}
+        others = sorted(p.name for p in out.iterdir() if p.name not in ours)
+        if others:
+            raise ExportError(
+                f"{out} holds other files than an export ({', '.join(others[:5])}); "
+                "choose an empty or new directory"
+            )
         if not force:
-            raise ExportError(f"{out} exists; pass --force to overwrite it")
-        shutil.rmtree(out)
+            raise ExportError(f"{out} holds an export; pass --force to overwrite it")
     params = load_best_params(run_dir, cfg, n_members)
     tensors: dict[str, np.ndarray] = {}
     for j, m in enumerate(chosen):
@@ -345,7 +356,8 @@ def export_run(
         prefix = f"members.{j}." if ensemble else ""
         tensors |= {prefix + k: v for k, v in state.items()}
     n_keys = len(key_map(cfg.model)) * len(chosen)
-    assert len(tensors) == n_keys, (len(tensors), n_keys)
+    if len(tensors) != n_keys:
+        raise ExportError(f"{len(tensors)} tensors for {len(chosen)} member(s), expected {n_keys}")
     views = meta["views"]
     cameras = list(dict.fromkeys(v["camera"] for v in views))
     config = {
@@ -360,6 +372,8 @@ def export_run(
         "views": views,
         "cameras": cameras,
         "view_dim": int(meta["view_dim"]),
+        # Training saw the features as stored: the server rounds its CLS features the same way.
+        "features_dtype": str(meta.get("features_dtype", "float32")),
         "encoder": meta["encoder"],
         "encoder_provenance": encoder_provenance(meta["encoder"]),
         "alert": _alert(run_dir),
@@ -369,11 +383,14 @@ def export_run(
         "n_tensors": len(tensors),
         "run": {"dir": str(run_dir), "config_name": cfg.name, "task": assets.get("task")},
     }
+    # Both files written beside their final names, then renamed: a failure leaves the old
+    # export (or none), never half of one.
     out.mkdir(parents=True, exist_ok=True)
-    write_safetensors(
-        out / WEIGHTS_FILE, tensors, {"format": FORMAT, "members": json.dumps(chosen)}
-    )
-    (out / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+    tmp_w, tmp_c = out / (WEIGHTS_FILE + ".tmp"), out / (CONFIG_FILE + ".tmp")
+    write_safetensors(tmp_w, tensors, {"format": FORMAT, "members": json.dumps(chosen)})
+    tmp_c.write_text(json.dumps(config, indent=2) + "\n")
+    tmp_w.replace(out / WEIGHTS_FILE)
+    tmp_c.replace(out / CONFIG_FILE)
     return config
 
 
