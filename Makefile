@@ -4,6 +4,11 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 UV_VERSION := 0.13.8
 STAMP := $(VENV)/.setup-done
+# uv at the pinned version: on PATH, else as a module of python3; installed with pip if neither
+# (on a system Python that refuses pip installs (PEP 668), with --break-system-packages).
+HAVE_UV = { uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)" || python3 -m uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)"; }
+INSTALL_UV = $(HAVE_UV) || python3 -m pip install --quiet "uv==$(UV_VERSION)" || python3 -m pip install --quiet --break-system-packages "uv==$(UV_VERSION)"
+UV = $$(uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)" && echo uv || echo python3 -m uv)
 # Keep every step offline once installed: weights and data come from local paths only.
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
@@ -22,16 +27,17 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml uv.lock
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  need=""; for p in ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6; do dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; done; \
+	  python3 -m pip --version >/dev/null 2>&1 || $(HAVE_UV) || need="$$need python3-pip"; \
 	  if [ -n "$$need" ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need; fi; \
 	else echo "not root: skipping apt packages (ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6); install them yourself"; fi
-	@uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)" || python3 -m pip install --quiet "uv==$(UV_VERSION)"
-	uv sync --frozen --all-extras
+	@$(INSTALL_UV)
+	$(UV) sync --frozen --all-extras
 	@touch $@
 
 # Only the JAX side (train and evaluate on a precomputed feature store; no torch).
 setup-jax:
-	@uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)" || python3 -m pip install --quiet "uv==$(UV_VERSION)"
-	uv sync --frozen
+	@$(INSTALL_UV)
+	$(UV) sync --frozen
 
 test: setup
 	$(BIN)/pytest -q

@@ -1,12 +1,13 @@
 """A miniature `vf demo`, end to end: every artefact of the job exists and parses."""
 
 import json
+import re
 
 import matplotlib.image
 import pyarrow.parquet as pq
 import pytest
 
-from vfjax.demo import Demo, DemoSize, run_demo
+from vfjax.demo import Demo, DemoError, DemoSize, Step, run_demo
 
 
 @pytest.mark.slow
@@ -39,7 +40,43 @@ def test_a_miniature_demo_makes_every_artefact(tmp_path):
     assert answers.num_rows > 0
     for png in (out / "replay" / "monitor.png", out / "run" / "eval" / "signatures.png"):
         assert matplotlib.image.imread(png).ndim == 3
+    # Every file the report links or shows exists.
+    for target in re.findall(r"\]\(([^)#]+)\)", text):
+        if "://" not in target:
+            assert (out / target).exists(), target
     # Run again: every step is skipped, the report is rewritten.
     lines.clear()
     run_demo(Demo(out, size, log=lines.append))
     assert sum("skipped" in line for line in lines) == 9
+    # Training cut off after a checkpoint: it resumes, every later step runs again.
+    (out / "logs" / "train.done").unlink()
+    lines.clear()
+    run_demo(Demo(out, size, log=lines.append))
+    skipped = [line.split("]")[0][1:] for line in lines if "skipped" in line]
+    assert skipped == ["sim", "extract"]
+    assert any(line.startswith("[train] vf train") and line.endswith("--resume") for line in lines)
+
+
+def test_a_step_is_current_only_with_the_same_arguments(tmp_path):
+    demo = Demo(tmp_path)
+    (tmp_path / "logs").mkdir()
+    step = Step("eval", ["eval", "RUN", "--n-boot", "500"])
+    assert not demo.current(step)  # never ran
+    (tmp_path / "logs" / "eval.done").write_text("3.0\n" + json.dumps(step.args) + "\n")
+    assert demo.current(step)
+    assert not demo.current(Step("eval", ["eval", "RUN", "--n-boot", "50"]))  # other flags
+    (tmp_path / "logs" / "eval.done").write_text("3.0\n")  # an older demo's marker: no args
+    assert not demo.current(step)
+    # The replay's server port changes on every run and does not count.
+    replay = ["replay", "D", "--server", "ws://127.0.0.1:5001"]
+    (tmp_path / "logs" / "replay.done").write_text("1\n" + json.dumps(replay[:-1] + ["..."]))
+    assert demo.current(Step("replay", replay[:-1] + ["ws://127.0.0.1:6002"]))
+    demo.rerun = True  # an earlier step ran again: everything after it is stale
+    assert not demo.current(Step("replay", replay))
+
+
+def test_force_deletes_only_a_demo_directory(tmp_path):
+    (tmp_path / "thesis.tex").write_text("years of work")
+    with pytest.raises(DemoError, match="not a demo's"):
+        run_demo(Demo(tmp_path), force=True)
+    assert (tmp_path / "thesis.tex").read_text() == "years of work"

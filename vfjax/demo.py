@@ -12,8 +12,11 @@ a subprocess, with its output in `DIR/logs/STEP.log`:
     serve    vf serve     the live critic server (background), checked with GET /healthz
     replay   vf replay    one held-out episode streamed through the server at its real rate
 
-A step whose outputs already exist is skipped, so an interrupted demo continues where it stopped
-(`--force` starts over). `DIR/report.md` collects the results and links the step reports.
+A step that finished before with the same arguments is skipped (`logs/STEP.done` records its
+seconds and arguments), so an interrupted demo continues where it stopped: the step that was
+cut off continues (extraction and training resume) and every step after it runs again; a demo
+rerun with other flags redoes the steps whose arguments changed and all after them. `--force`
+starts over (it deletes only a directory that `vf demo` made). `DIR/report.md` collects the results and links the step reports.
 """
 
 from __future__ import annotations
@@ -74,21 +77,47 @@ class Demo:
         exe = shutil.which("vf", path=str(Path(sys.executable).parent)) or shutil.which("vf")
         return [exe] if exe else [sys.executable, "-m", "vfjax.cli"]
 
-    def run(self, step: Step, restart: list[str] | None = None) -> None:
-        """Run a step unless it finished before; `restart` is added to the arguments when an
-        unfinished earlier attempt left outputs behind (--resume or --force)."""
+    rerun: bool = False  # a step ran in this invocation: every later one must run again too
+
+    def current(self, step: Step) -> bool:
+        """Whether `step` finished before with these same arguments, nothing before it rerun."""
+        done = self.out / "logs" / f"{step.name}.done"
+        if self.rerun or not done.is_file():
+            return False
+        lines = done.read_text().splitlines()
+        try:
+            return len(lines) > 1 and json.loads(lines[1]) == _key(step.args)
+        except json.JSONDecodeError:
+            return False
+
+    def run(
+        self,
+        step: Step,
+        *,
+        output: Path | None = None,
+        resume: list[str] | None = None,
+        force: list[str] | None = None,
+    ) -> None:
+        """Run a step unless it finished before with the same arguments (and no step before it
+        ran again). Where an earlier attempt left `output` behind, the step continues it with
+        `resume` if it was cut off, or starts it over with `force` if its inputs or arguments
+        changed (a demo resumed with other flags)."""
         self.steps.append(step)
         logs = self.out / "logs"
         step.done = logs / f"{step.name}.done"
-        if restart and not step.done.exists():
-            step.args = [*step.args, *restart]
-        shown = "vf " + " ".join(_quote(a) for a in step.args)
-        if step.done.exists():
+        key = _key(step.args)
+        if self.current(step):
             step.skipped = True
             step.seconds = _seconds(step.done)
-            self.log(f"[{step.name}] done before, skipped: {shown}")
+            self.log(f"[{step.name}] done before, skipped: vf " + _shown(step.args))
             return
-        self.log(f"[{step.name}] {shown}")
+        if output is not None and output.exists():
+            stale = self.rerun or step.done.exists()  # done before, but with other inputs
+            extra = force if stale or resume is None else resume
+            step.args = [*step.args, *(extra or [])]
+        step.done.unlink(missing_ok=True)
+        self.rerun = True
+        self.log(f"[{step.name}] vf " + _shown(step.args))
         logs.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         with (logs / f"{step.name}.log").open("w") as f:
@@ -100,8 +129,18 @@ class Demo:
                 f"step {step.name} failed (exit {proc.returncode}); its log is "
                 f"{logs / (step.name + '.log')}:\n{tail}"
             )
-        step.done.write_text(f"{step.seconds:.1f}\n")
+        step.done.write_text(f"{step.seconds:.1f}\n{json.dumps(key)}\n")
         self.log(f"[{step.name}] {step.seconds:.0f} s")
+
+
+def _key(args: list[str]) -> list[str]:
+    """A step's arguments as recorded in its .done file: the server's port, which changes on
+    every run, left out."""
+    return ["..." if i and args[i - 1] == "--server" else a for i, a in enumerate(args)]
+
+
+def _shown(args: list[str]) -> str:
+    return " ".join(_quote(a) for a in args)
 
 
 class DemoError(RuntimeError):
@@ -129,14 +168,21 @@ def _wait_healthy(url: str, proc: subprocess.Popen, timeout_s: float, log_path: 
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < timeout_s:
         if proc.poll() is not None:
-            raise DemoError(f"the server exited ({proc.returncode}); see {log_path}")
+            tail = log_path.read_text()[-2000:] if log_path.is_file() else ""
+            raise DemoError(
+                f"step serve failed: the server exited ({proc.returncode}); its log is "
+                f"{log_path}:\n{tail}"
+            )
         try:
             with urllib.request.urlopen(url, timeout=2) as r:
                 if r.status == 200:
                     return
         except OSError:
             time.sleep(0.5)
-    raise DemoError(f"the server did not answer {url} within {timeout_s:.0f} s; see {log_path}")
+    raise DemoError(
+        f"step serve failed: the server did not answer {url} within {timeout_s:.0f} s; its log "
+        f"is {log_path}"
+    )
 
 
 def pick_replay_episode(metrics: dict) -> int | None:
@@ -149,29 +195,54 @@ def pick_replay_episode(metrics: dict) -> int | None:
     return None
 
 
+def _read_json(path: Path, step: str) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DemoError(f"after step {step}: cannot read {path} ({e}); rerun with --force") from e
+
+
+def _is_demo_dir(out: Path) -> bool:
+    """Empty, or what `vf demo` writes: --force may delete it, nothing else."""
+    return not any(out.iterdir()) or (out / "logs").is_dir() or (out / "report.md").is_file()
+
+
 def run_demo(demo: Demo, force: bool = False) -> Path:
     demo.shown_out = demo.shown_out or str(demo.out)
     out = demo.out.absolute()
     demo.out = out
+    if out.exists() and not out.is_dir():
+        raise DemoError(f"--out {out} is a file")
+    if out.exists() and not _is_demo_dir(out):
+        raise DemoError(
+            f"--out {out} holds files that are not a demo's (no logs/, no report.md); "
+            "choose a new or empty directory"
+        )
     if force and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    for partial in out.glob(".dataset.partial-*"):  # a simulation killed before it finished
+        shutil.rmtree(partial, ignore_errors=True)
+    from vfjax.run import has_checkpoint
+
     s = demo.size
     dataset, store, run_dir = out / "dataset", out / "store", out / "run"
     t_start = time.perf_counter()
     demo.run(Step("sim", ["sim", "--task", "transfer-cube", "--out", str(dataset),
                           "--episodes", str(s.episodes), "--height", str(s.height),
                           "--width", str(s.width)]),
-             restart=["--force"] if dataset.exists() else None)  # fmt: skip
+             output=dataset, force=["--force"])  # fmt: skip
     if demo.weights is None:
         enc = ["--random-init", "--size", demo.dinov3_size]
     elif demo.weights.is_file():  # Meta's .pth names no size; a Hugging Face folder does
         enc = ["--weights", str(demo.weights), "--size", demo.dinov3_size]
     else:
         enc = ["--weights", str(demo.weights)]
+    # An interrupted extraction resumes by itself when run again with the same arguments.
     demo.run(Step("extract", ["extract", f"{dataset}=rollout", "--out", str(store), *enc,
-                              "--resolution", str(s.resolution)]))  # fmt: skip
-    store_meta = json.loads((store / "meta.json").read_text())
+                              "--resolution", str(s.resolution)]),
+             output=store, resume=[], force=["--force"])  # fmt: skip
+    store_meta = _read_json(store / "meta.json", "extract")
     view_dim = store_meta["view_dim"]
     # Hold out one episode of each kind the simulator made (clean, retry, collapse, stuck,
     # takeover, expert), so that the report shows every signature; a seeded random split of a
@@ -183,12 +254,15 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
                             "--set", f"train.max_epochs={s.epochs}", "--set", "train.patience=10",
                             "--set", f"train.lr={s.lr}",
                             *[a for e in val for a in ("--val-episode", str(e))]]),
-             restart=(["--resume"] if (run_dir / "checkpoints").is_dir() else ["--force"])
-             if run_dir.exists() else None)  # fmt: skip
+             output=run_dir, force=["--force"],
+             # cut off after a checkpoint: continue it; before the first one: start over
+             resume=["--resume"] if has_checkpoint(run_dir) else ["--force"])  # fmt: skip
     demo.run(Step("eval", ["eval", str(run_dir), "--n-boot", str(s.n_boot)]))
-    metrics = json.loads((run_dir / "eval" / "metrics.json").read_text())
+    metrics = _read_json(run_dir / "eval" / "metrics.json", "eval")
     episode = pick_replay_episode(metrics)
     ep_table = store_meta["episodes"]
+    if episode is not None and episode not in ep_table["episode"]:
+        raise DemoError(f"{store / 'meta.json'}: no episode {episode}, which eval chose to replay")
     dataset_episode = (
         int(ep_table["episode_index"][ep_table["episode"].index(episode)])
         if episode is not None
@@ -203,7 +277,13 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
     demo.run(Step("export", ["export", str(run_dir), "--out", str(out / "export"), "--force"]))
 
     replay_dir = out / "replay"
-    if not (out / "logs" / "replay.done").exists():
+
+    def replay_step(server: str) -> Step:
+        return Step("replay", ["replay", str(dataset), "--episode", str(dataset_episode),
+                               "--out", str(replay_dir), "--force",
+                               "--speed", str(s.replay_speed), "--server", server])  # fmt: skip
+
+    if not demo.current(replay_step("...")):
         port = _free_port()
         serve = ["serve", str(out / "export"), "--host", "127.0.0.1", "--port", str(port)]
         if demo.weights:
@@ -218,10 +298,7 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
             seconds = time.perf_counter() - t0
             demo.steps.append(Step("serve", serve, out / "logs" / "serve.done", seconds))
             (out / "logs" / "serve.done").write_text(f"{seconds:.1f}\n{json.dumps(serve)}\n")
-            demo.run(Step("replay", ["replay", str(dataset), "--episode", str(dataset_episode),
-                                     "--out", str(replay_dir), "--force",
-                                     "--speed", str(s.replay_speed),
-                                     "--server", f"ws://127.0.0.1:{port}"]))  # fmt: skip
+            demo.run(replay_step(f"ws://127.0.0.1:{port}"))
         finally:
             proc.send_signal(signal.SIGINT)
             try:
@@ -234,9 +311,7 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
         args = json.loads(lines[1]) if len(lines) > 1 else ["serve", "..."]
         demo.steps.append(Step("serve", args, serve_done, _seconds(serve_done), skipped=True))
         demo.log("[serve] done before, skipped")
-        demo.run(Step("replay", ["replay", str(dataset), "--episode", str(dataset_episode),
-                                 "--out", str(replay_dir), "--force",
-                                 "--speed", str(s.replay_speed), "--server", "..."]))  # fmt: skip
+        demo.run(replay_step("..."))
     wall = time.perf_counter() - t_start
     total = sum(st.seconds or 0.0 for st in demo.steps)
     return write_demo_report(demo, metrics, episode, dataset_episode, total, wall)

@@ -82,9 +82,16 @@ def _history_csv(history: list[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
+def has_checkpoint(out: Path) -> bool:
+    """Whether a run directory holds a finished checkpoint: Orbax names one by its step, while
+    one cut off as it was written is a temporary directory that does not count."""
+    ckpt = Path(out) / "checkpoints"
+    return ckpt.is_dir() and any(p.is_dir() and p.name.isdigit() for p in ckpt.iterdir())
+
+
 def prepare_run_dir(out: Path, *, resume: bool, force: bool) -> bool:
     """Create or reuse `out`; returns whether there is a checkpoint to resume from."""
-    has_ckpt = (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir())
+    has_ckpt = has_checkpoint(out)
     if out.exists() and any(out.iterdir()):
         if force:
             shutil.rmtree(out)
