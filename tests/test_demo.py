@@ -69,8 +69,8 @@ def test_a_step_is_current_only_with_the_same_arguments(tmp_path):
     assert not demo.current(step)
     # The replay's server port changes on every run and does not count.
     replay = ["replay", "D", "--server", "ws://127.0.0.1:5001"]
-    (tmp_path / "logs" / "replay.done").write_text("1\n" + json.dumps(replay[:-1] + ["..."]))
-    assert demo.current(Step("replay", replay[:-1] + ["ws://127.0.0.1:6002"]))
+    (tmp_path / "logs" / "replay.done").write_text("1\n" + json.dumps([*replay[:-1], "..."]))
+    assert demo.current(Step("replay", [*replay[:-1], "ws://127.0.0.1:6002"]))
     demo.rerun = True  # an earlier step ran again: everything after it is stale
     assert not demo.current(Step("replay", replay))
 

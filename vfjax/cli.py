@@ -437,7 +437,11 @@ def eval_(
         float, typer.Option(help="Seconds either side of an onset in which an alert counts.")
     ] = 10.0,
     n_boot: Annotated[
-        int, typer.Option(help="Bootstrap resamples over episodes for the intervals (0: none).")
+        int,
+        typer.Option(
+            help="Bootstrap resamples over episodes for the intervals (0: none; a sweep uses at "
+            "most 200 per run)."
+        ),
     ] = 1000,
 ) -> None:
     """Evaluate a run: metrics.json, predictions.parquet and report.md with its figures."""
@@ -449,6 +453,10 @@ def eval_(
         _fail(f"--fpr must be in (0, 1), got {fpr}")
     if sustain < 1:
         _fail(f"--sustain must be >= 1, got {sustain}")
+    if not window > 0:
+        _fail(f"--window must be > 0 seconds, got {window}")
+    if n_boot < 0:
+        _fail(f"--n-boot must be >= 0, got {n_boot}")
     kwargs = dict(
         store_url=store, annotation_dirs=annotations, task_file=task_file, fpr=fpr,
         sustain=sustain, window_s=window,

@@ -780,8 +780,16 @@ def evaluate_sweep(sweep_dir: Path, *, n_boot: int = 200, **kwargs) -> tuple[lis
         raise ValueError(f"{sweep_dir}: a sweep directory with no runs in it")
     import csv
 
-    with (sweep_dir / "results.csv").open() as f:
-        results = {(r["group"], Path(r["run"]).name, int(r["slot"])): r for r in csv.DictReader(f)}
+    path = sweep_dir / "results.csv"
+    try:
+        with path.open() as f:
+            results = {
+                (r["group"], Path(r["run"]).name, int(r["slot"])): r for r in csv.DictReader(f)
+            }
+    except FileNotFoundError:
+        raise ValueError(f"{path}: missing; has the sweep finished its first epoch?") from None
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"{path}: not a vf sweep results table ({e!r})") from None
     rows = []
     for run_dir in runs:
         metrics, _ = evaluate_run(run_dir, n_boot=n_boot, **kwargs)
