@@ -2,7 +2,8 @@
 
 In one process, on the same random corpus (20,000 rows of 6 x 1024 features, windows of 16,
 batch 256): the vfjax epoch program (sampling, gathering, model, loss and AdamW under one
-`lax.scan`) in float32 and with bf16 matmuls; the PyTorch twin (`features.model_torch`) with the
+`lax.scan`) in float32 and with bf16 matmuls, each with the byte dropout draws (the default)
+and with flax's float32 ones; the PyTorch twin (`features.model_torch`) with the
 same loss and AdamW, eager float32, eager bf16 autocast and, with --compile, `torch.compile`.
 Also: model FLOPs per window (XLA's cost analysis of one training step), the achieved FLOP/s
 against a jitted 4096^2 matmul measured here, and the share of the step spent sampling and
@@ -19,10 +20,11 @@ import torch
 
 from features.model_torch import ValueFormerTorch
 from vfjax.config import get_config, override
-from vfjax.data import Corpus, EpisodeRecord, build_train_data
+from vfjax.data import Corpus, EpisodeRecord, build_train_data, features_for
 from vfjax.train import HParams, make_train
 
 ROWS, EP_LEN = 20_000, 160
+FEATURES_DTYPE = ["float16"]  # set by --features-dtype
 
 
 def corpus(cfg):
@@ -34,7 +36,9 @@ def corpus(cfg):
     )
     t = np.tile(np.arange(EP_LEN) * 0.5, n_ep).astype(np.float32)
     c = Corpus(
-        features=rng.normal(size=(ROWS, F)).astype(np.float32),
+        # float16, as `vf extract` stores features by default (--features-dtype float32 for
+        # the store's other choice); the PyTorch stack keeps them in float32.
+        features=rng.normal(size=(ROWS, F)).astype(FEATURES_DTYPE[0]),
         state=rng.normal(size=(ROWS, cfg.model.state_dim)).astype(np.float32),
         timestamp=t,
         takeover=np.zeros(ROWS, bool),
@@ -99,7 +103,8 @@ def sampling_share(cfg, data, trainer, hp, steps):
         def step(acc, k):
             rows = sample_rows(k, cdf, B)
             win = window_rows(rows, data.first_row[rows], S)
-            x = data.features[win].sum() + data.state[win].sum() + data.time[win].sum()
+            f = features_for(data.features[win], cfg.model)
+            x = f.sum() + data.state[win].sum() + data.time[win].sum()
             return acc + x + labels.v_mc[rows].sum(), None
 
         return jax.lax.scan(step, 0.0, jax.random.split(key, steps))[0]
@@ -146,6 +151,55 @@ def matmul_peak(dtype_in, out=jnp.float32, n=4096):
     return 2 * n**3 * 5 / (time.perf_counter() - t0)
 
 
+def _median_ms(f, *args, repeats=7):
+    f(*args).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f(*args).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def dropout_draws():
+    """ms for one 256 x 16 x 1024 dropout mask (the FFN's): flax's float32 Bernoulli, bytes
+    from 32-bit words (`byte_dropout`, the default), and JAX's own 8-bit bits."""
+    from vfjax.model import byte_dropout
+
+    x = jnp.ones((256, 16, 1024), jnp.float32)
+    key = jax.random.key(0)
+    bern = jax.jit(lambda k, x: jnp.where(jax.random.bernoulli(k, 0.8, x.shape), x / 0.8, 0).sum())
+    byte = jax.jit(lambda k, x: byte_dropout(k, x, 0.2).sum())
+    bits8 = jax.jit(
+        lambda k, x: jnp.where(jax.random.bits(k, x.shape, jnp.uint8) >= 51, x, 0).sum()
+    )
+    return {
+        "bernoulli float32": _median_ms(bern, key, x),
+        "bytes of 32-bit words": _median_ms(byte, key, x),
+        "jax.random.bits uint8": _median_ms(bits8, key, x),
+    }
+
+
+def weight_gradient_forms():
+    """ms for the vision projection's bf16 matmuls: the forward, its weight gradient x^T g, the
+    same in float32, and the weight gradient's shape in canonical form."""
+    bf, f32 = jnp.bfloat16, jnp.float32
+    k = jax.random.split(jax.random.key(0), 3)
+    x = jax.random.normal(k[0], (4096, 6144)).astype(bf)
+    w = jax.random.normal(k[1], (6144, 256)).astype(bf)
+    g = jax.random.normal(k[2], (4096, 256)).astype(bf)
+    mm = jax.jit(lambda a, b: jnp.matmul(a, b, preferred_element_type=f32))
+    wgrad = jax.jit(lambda a, b: jnp.matmul(a.T, b, preferred_element_type=f32))
+    wgrad32 = jax.jit(lambda a, b: a.astype(f32).T @ b.astype(f32))
+    xt = jnp.asarray(np.ascontiguousarray(np.asarray(x.astype(f32)).T)).astype(bf)
+    return {
+        "forward x @ w, bf16": _median_ms(mm, x, w),
+        "weight gradient x^T @ g, bf16": _median_ms(wgrad, x, g),
+        "weight gradient x^T @ g, float32": _median_ms(wgrad32, x, g),
+        "same shape canonical [6144,4096] @ g, bf16": _median_ms(mm, xt, g),
+    }
+
+
 def bench_torch(cfg, steps, mode):
     torch.manual_seed(0)
     m = cfg.model
@@ -188,11 +242,21 @@ def main():
     ap.add_argument(
         "--compile", action="store_true", help="also time torch.compile (slow cold start)"
     )
+    ap.add_argument(
+        "--no-flax-dropout",
+        action="store_true",
+        help="skip the variants with flax's float32 dropout draws (model.dropout_bits=32)",
+    )
+    ap.add_argument("--features-dtype", default="float16", choices=("float16", "float32"))
     args = ap.parse_args()
+    FEATURES_DTYPE[0] = args.features_dtype
     torch.set_num_threads(max(1, torch.get_num_threads()))
     base = get_config("paper-main")
     B = base.train.batch_size
-    print(f"devices: {jax.devices()}  torch threads: {torch.get_num_threads()}")
+    print(
+        f"devices: {jax.devices()}  torch threads: {torch.get_num_threads()}  "
+        f"JAX features held as {args.features_dtype}"
+    )
     print(
         f"shapes: batch {B}, seq_len {base.model.seq_len}, features {base.model.n_views} x {base.model.view_dim}"
     )
@@ -203,8 +267,16 @@ def main():
     print(
         f"jitted 4096^2 matmul peak: float32 {peak32 / 1e9:.0f} GFLOP/s, bf16-in/f32-out {peak16 / 1e9:.0f} GFLOP/s"
     )
-    for name, matmul in (("jax float32", "float32"), ("jax bf16 matmuls", "bfloat16")):
-        cfg = override(base, [f"model.matmul={matmul}"])
+    variants = (
+        ("jax float32", "float32", 8),
+        ("jax bf16 matmuls", "bfloat16", 8),
+        ("jax f32, flax drop", "float32", 32),  # dropout from float32 uniforms (nn.Dropout)
+        ("jax bf16, flax drop", "bfloat16", 32),
+    )
+    for name, matmul, bits in variants:
+        if bits == 32 and args.no_flax_dropout:
+            continue
+        cfg = override(base, [f"model.matmul={matmul}", f"model.dropout_bits={bits}"])
         step_s, compile_s, data, trainer, hp = bench_jax(cfg, args.steps)
         flops = step_flops(cfg)
         gather_s = sampling_share(cfg, data, trainer, hp, args.steps)
@@ -226,6 +298,12 @@ def main():
         step_s, compile_s = bench_torch(base, args.steps, mode)
         results[name] = B / step_s
         print(f"{name:18s} {B / step_s:7.0f} windows/s  (first step {compile_s:.1f} s)")
+    print("one dropout mask, 256 x 16 x 1024:")
+    for name, ms in dropout_draws().items():
+        print(f"  {name:44s} {ms:6.1f} ms")
+    print("the vision projection's matmuls, 4096 x 6144 x 256:")
+    for name, ms in weight_gradient_forms().items():
+        print(f"  {name:44s} {ms:6.1f} ms")
     fastest_torch = max(v for k, v in results.items() if k.startswith("torch"))
     fastest_jax = max(v for k, v in results.items() if k.startswith("jax"))
     print(f"fastest JAX / fastest PyTorch: {fastest_jax / fastest_torch:.2f}x")

@@ -90,6 +90,11 @@ def test_safetensors_written_by_hand_loads_with_safetensors(tmp_path):
     for k, v in tensors.items():
         np.testing.assert_array_equal(back[k], v)
     assert (tmp_path / "t.safetensors").stat().st_size % 8 == 0
+    # A file cut short is refused with the tensor named, not read as a shorter array.
+    raw = (tmp_path / "t.safetensors").read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(raw[:-8])
+    with pytest.raises(ExportError, match="spans bytes"):
+        read_safetensors(tmp_path / "cut.safetensors")
 
 
 def test_key_map_is_complete_and_transposes_the_kernels():

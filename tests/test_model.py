@@ -139,3 +139,27 @@ def test_bf16_matmuls_stay_close_to_float32_with_float32_gradients():
     for a, b in zip(jax.tree.leaves(g32), jax.tree.leaves(g16), strict=True):
         assert b.dtype == jnp.float32
         np.testing.assert_allclose(b, a, rtol=0.1, atol=0.05 * float(jnp.abs(a).max()) + 1e-6)
+
+
+def test_byte_dropout_rounds_the_rate_to_k_over_256_and_keeps_the_mean():
+    from vfjax.model import byte_dropout
+
+    x = jnp.ones((64, 1000), jnp.float32)
+    key = jax.random.key(3)
+    y = byte_dropout(key, x, 0.2)
+    dropped = float(jnp.mean(y == 0))
+    # 0.2 -> 51 / 256; kept values scaled by 256 / 205, so the mean stays 1.
+    assert dropped == pytest.approx(51 / 256, abs=0.005)
+    np.testing.assert_allclose(np.unique(np.asarray(y)), [0.0, 256 / 205], rtol=1e-6)
+    assert float(y.mean()) == pytest.approx(1.0, abs=0.01)
+    assert float(jnp.mean(byte_dropout(key, x, 0.4) == 0)) == pytest.approx(102 / 256, abs=0.005)
+    np.testing.assert_array_equal(byte_dropout(key, x, 0.2), y)  # a function of the key
+    assert not np.array_equal(byte_dropout(jax.random.key(4), x, 0.2), y)
+    np.testing.assert_array_equal(byte_dropout(key, x, 0.001), x)  # rounds to no dropout
+    # Odd sizes: the last word's spare bytes are dropped, every element gets a decision.
+    assert byte_dropout(key, jnp.ones((3, 5)), 0.5).shape == (3, 5)
+    # Under vmap each key gives the mask it gives alone (what a sweep's members rely on).
+    keys = jax.random.split(key, 3)
+    batched = jax.vmap(lambda k: byte_dropout(k, x, 0.2))(keys)
+    for i in range(3):
+        np.testing.assert_array_equal(batched[i], byte_dropout(keys[i], x, 0.2))

@@ -137,3 +137,21 @@ def test_bf16_matmuls_train_to_the_same_validation_error(toy, tmp_path):
         res = fit(cfg, data, split, n_train, members(0), tmp_path / matmul, log=lambda s: None)
         results[matmul] = res.best_val_mse[0]
     assert results["bfloat16"] == pytest.approx(results["float32"], rel=0.25, abs=2e-3)
+
+
+def test_float16_features_stay_float16_on_the_device_and_widen_exactly():
+    import dataclasses
+
+    from vfjax.data import features_for
+
+    corpus, anns = toy_corpus()
+    cfg = CFG
+    half = dataclasses.replace(corpus, features=corpus.features.astype(np.float16))
+    wide = dataclasses.replace(half, features=half.features.astype(np.float32))
+    d16, _ = build_train_data(half, anns, cfg, n_stages=4)
+    d32, _ = build_train_data(wide, anns, cfg, n_stages=4)
+    assert d16.features.dtype == jnp.float16 and d32.features.dtype == jnp.float32
+    rows = jnp.arange(len(corpus.features))
+    np.testing.assert_array_equal(features_for(d16.features[rows], cfg.model), d32.features[rows])
+    bf = dataclasses.replace(cfg.model, matmul="bfloat16")
+    assert features_for(d16.features[rows], bf).dtype == jnp.bfloat16

@@ -328,7 +328,11 @@ def test_missing_episodes_are_named_or_filled(v30, tmp_path):
     flag = np.asarray(side["takeover"])
     np.testing.assert_array_equal(w[ep > 0], np.where(flag[ep > 0], 9.0, 1.0))  # IWR fill
     assert np.all(np.isnan(np.asarray(side["v_mc"])[ep > 0]))
-    assert json.loads(W.summary_path(out).read_text())["filled_episodes"] == [1, 2]
+    summary = json.loads(W.summary_path(out).read_text())
+    assert summary["filled_episodes"] == [1, 2]
+    # The takeover episode (1) was filled: no critic-scored autonomous frame is left to summarise,
+    # and its IWR-filled frames do not pass for unmasked critic weights.
+    assert summary["n_autonomous_frames"] == 0 and summary["autonomous_weight"]["median"] is None
 
 
 def test_predictions_of_another_dataset_are_refused(v30, tmp_path):

@@ -93,6 +93,10 @@ class ModelConfig:
     # Dense layers' matmuls: "float32", or "bfloat16" inputs with float32 accumulation in the
     # forward and backward passes (parameters and activations stay float32).
     matmul: str = "float32"
+    # Dropout's random draws: 8 (one byte per decision, four from each threefry word: the rate is
+    # rounded to k / 256, 0.2 -> 0.1992; about five times cheaper) or 32 (flax's float32
+    # Bernoulli, the exact rate). docs/benchmarks.md has the measurement.
+    dropout_bits: int = 8
 
     def __post_init__(self):
         for name in ("n_views", "view_dim", "state_dim", "d_model", "n_layers", "n_heads"):
@@ -113,6 +117,7 @@ class ModelConfig:
             self.matmul in ("float32", "bfloat16"),
             f"model.matmul must be float32 or bfloat16, got {self.matmul!r}",
         )
+        _check(self.dropout_bits in (8, 32), "model.dropout_bits must be 8 or 32")
 
 
 @dataclass(frozen=True)

@@ -63,11 +63,24 @@ class Corpus:
             raise ValueError(f"corpus: the episode table covers {row} rows, the arrays {n}")
 
 
+def _feature_array(x) -> np.ndarray:
+    """Features in their stored precision if it is float16 or float32, else float32."""
+    x = np.asarray(x)
+    return x if x.dtype in (np.float16, np.float32) else x.astype(np.float32)
+
+
+def features_for(x: jax.Array, model_cfg) -> jax.Array:
+    """Gathered features in the precision the model's first matmul takes: bfloat16 for
+    `model.matmul=bfloat16` (what its matmul would round them to anyway), else float32 (exact
+    from float16)."""
+    return x.astype(jnp.bfloat16 if model_cfg.matmul == "bfloat16" else jnp.float32)
+
+
 @flax.struct.dataclass
 class TrainData:
     """Everything the jitted epoch reads, on the device; never vmapped over sweep members."""
 
-    features: jax.Array  # [n, F]
+    features: jax.Array  # [n, F], float16 or float32 as stored
     state: jax.Array  # [n, Q]
     time: jax.Array  # [n, T] time features
     first_row: jax.Array  # [n] int32: first row of the row's episode (window left-padding)
@@ -169,7 +182,9 @@ def build_train_data(
     val_rows[: len(val)] = val
     val_valid = np.arange(padded) < len(val)
     data = TrainData(
-        features=jnp.asarray(corpus.features, jnp.float32),
+        # As stored (float16 by default): half the device memory and half the bytes each
+        # step's gather moves; `features_for` widens a gathered batch exactly.
+        features=jnp.asarray(_feature_array(corpus.features)),
         state=jnp.asarray(corpus.state, jnp.float32),
         time=time_features(corpus.timestamp, duration, cfg.model),
         first_row=jnp.asarray(first_row),
@@ -221,7 +236,7 @@ def load_corpus(store, arrays: dict[str, np.ndarray] | None = None) -> Corpus:
     )
     takeover = arrays.get("intervention", np.zeros(store.n_rows, np.uint8)).astype(bool)
     return Corpus(
-        features=np.asarray(arrays["features"], np.float32),
+        features=_feature_array(arrays["features"]),
         state=np.asarray(arrays["state"], np.float32),
         timestamp=np.asarray(arrays["timestamp"], np.float32),
         takeover=takeover,

@@ -184,6 +184,7 @@ def mistake_segments(
 
 
 def _predict_fn(cfg: Config, chunk: int):
+    from vfjax.data import features_for
     from vfjax.model import ValueFormer, window_rows
 
     model = ValueFormer(cfg.model)
@@ -194,7 +195,8 @@ def _predict_fn(cfg: Config, chunk: int):
         def one(params):
             def step(_, r):
                 win = window_rows(r, first_row[r], S)
-                v_mc, v_bin = model.apply({"params": params}, features[win], state[win], time[win])
+                f = features_for(features[win], cfg.model)  # as training saw them
+                v_mc, v_bin = model.apply({"params": params}, f, state[win], time[win])
                 return None, (jax.nn.sigmoid(v_mc), jax.nn.sigmoid(v_bin))
 
             _, out = jax.lax.scan(step, None, rows_C.reshape(-1, chunk))
@@ -291,24 +293,17 @@ def predict(
             )  # fmt: skip
         split_col[sl] = name
         labelled[sl] = ann is not None
-        segments = (
-            mistake_segments(
-                ann,
-                corpus.timestamp[sl],
-                corpus.takeover[sl],
-                cfg,
-                float(rec.duration_s),
-                n_stages,
+        ts, flag, end = corpus.timestamp[sl], corpus.takeover[sl], float(rec.duration_s)
+        try:
+            segments = (
+                mistake_segments(ann, ts, flag, cfg, end, n_stages) if ann is not None else []
             )
-            if ann is not None
-            else []
-        )
-        takeovers = (
-            [s for s, _ in takeover_segments(corpus.takeover[sl], corpus.timestamp[sl],
-                                             float(rec.duration_s))]
-            if corpus.takeover[sl].any()
-            else []
-        )  # fmt: skip
+            takeovers = [s for s, _ in takeover_segments(flag, ts, end)] if flag.any() else []
+        except ValueError as e:
+            raise ValueError(
+                f"{store.url}: episode {rec.episode} (episode_index "
+                f"{ep_table['episode_index'][i]} of dataset {ep_table['dataset'][i]}): {e}"
+            ) from None
         episodes.append(
             EpisodeInfo(
                 episode=rec.episode,
@@ -615,6 +610,8 @@ def evaluate(
         "alert": {
             "threshold": threshold, "rule": "matched-fpr", "fpr": fpr,
             "conformal_threshold": conformal["threshold"], "sustain_samples": sustain,
+            # null above means: too few good frames to promise the rate (it would never alert)
+            "conformal_never_alerts": bool(np.isinf(conformal["threshold"])),
         },
     })  # fmt: skip
 

@@ -102,15 +102,33 @@ def read_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str,
     n = int(np.frombuffer(raw[:8], "<u8")[0])
     if 8 + n > len(raw):
         raise ExportError(f"{path}: header length {n} runs past the end of the file")
-    header = json.loads(raw[8 : 8 + n])
+    try:
+        header = json.loads(raw[8 : 8 + n])
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ExportError(f"{path}: the header is not JSON ({e})") from None
     metadata = header.pop("__metadata__", {})
     body = memoryview(raw)[8 + n :]
     out = {}
     for name, entry in header.items():
-        start, end = entry["data_offsets"]
-        dtype = np.dtype(_NP_DTYPES[entry["dtype"]]).newbyteorder("<")
+        try:
+            start, end = (int(x) for x in entry["data_offsets"])
+            shape = [int(x) for x in entry["shape"]]
+            tag = entry["dtype"]
+        except (KeyError, TypeError, ValueError):
+            raise ExportError(f"{path}: tensor {name!r} has a malformed header entry") from None
+        if tag not in _NP_DTYPES:
+            raise ExportError(
+                f"{path}: tensor {name!r} is {tag}; this reader takes {', '.join(_NP_DTYPES)}"
+            )
+        dtype = np.dtype(_NP_DTYPES[tag]).newbyteorder("<")
+        want = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if not 0 <= start <= end <= len(body) or end - start != want:
+            raise ExportError(
+                f"{path}: tensor {name!r} spans bytes [{start}, {end}) of a {len(body)}-byte "
+                f"body, its shape {shape} x {dtype.itemsize} bytes needs {want}"
+            )
         a = np.frombuffer(body[start:end], dtype=dtype)
-        out[name] = a.reshape(entry["shape"]).astype(dtype.newbyteorder("="))
+        out[name] = a.reshape(shape).astype(dtype.newbyteorder("="))
     return out, metadata
 
 

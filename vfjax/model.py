@@ -55,16 +55,67 @@ def _bf16_bwd(res, g):
 bf16_matmul.defvjp(_bf16_fwd, _bf16_bwd)
 
 
-def _bf16_dot_general(x, w, dimension_numbers, precision=None, preferred_element_type=None):
-    # What nn.Dense asks for: contract x's last axis with the kernel's first, no batch axes.
-    assert dimension_numbers == (((x.ndim - 1,), (0,)), ((), ())), dimension_numbers
-    return bf16_matmul(x, w)
+def byte_dropout(key: jax.Array, x: jax.Array, rate: float) -> jax.Array:
+    """Inverted dropout whose decisions are bytes: four from each 32-bit threefry word.
+
+    Flax's `nn.Dropout` draws one float32 uniform per element (one threefry call each), which
+    at the paper's shapes is a third of a training step on a CPU. Here an element is dropped
+    where its byte is below `round(rate * 256)`: the rate is rounded to k / 256 (0.2 -> 51 / 256
+    = 0.1992, 0.4 -> 0.3984) and the kept values are scaled by the exact 1 / keep probability,
+    so the expectation is unchanged. Threefry is counter-based, so under `vmap` each member's
+    mask equals its single run's.
+    """
+    threshold = round(rate * 256)
+    if threshold == 0:
+        return x
+    keep = 1.0 - threshold / 256.0
+    n = x.size
+    words = jax.random.bits(key, (-(-n // 4),), jnp.uint32)
+    b = jax.lax.bitcast_convert_type(words, jnp.uint8).reshape(-1)[:n].reshape(x.shape)
+    return jnp.where(b >= threshold, x / jnp.asarray(keep, x.dtype), jnp.zeros_like(x))
 
 
-def dense(cfg: ModelConfig, features: int, name: str) -> nn.Dense:
-    return nn.Dense(
-        features, name=name, dot_general=_bf16_dot_general if cfg.matmul == "bfloat16" else None
-    )
+class Dropout(nn.Module):
+    """`nn.Dropout` with the draw chosen by `model.dropout_bits` (8: `byte_dropout`; 32: flax's)."""
+
+    rate: float
+    bits: int = 8
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
+        if self.bits == 32:
+            return nn.Dropout(self.rate)(x, deterministic=deterministic)
+        if deterministic or self.rate == 0.0:
+            return x
+        return byte_dropout(self.make_rng("dropout"), x, self.rate)
+
+
+def dropout(cfg: ModelConfig, rate: float) -> Dropout:
+    return Dropout(rate, cfg.dropout_bits)
+
+
+class Bf16Dense(nn.Module):
+    """`nn.Dense` for `model.matmul=bfloat16`: the same parameters (names, shapes, initialisers,
+    float32) and `bf16_matmul`, without nn.Dense's promotion of the inputs to the kernel's
+    float32. The vision projection's bfloat16 features (`data.features_for`) then go straight
+    into the matmul instead of being widened to 100 MB of float32 and narrowed back, forward and
+    backward."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features), jnp.float32
+        )
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return bf16_matmul(x, kernel) + bias
+
+
+def dense(cfg: ModelConfig, features: int, name: str) -> nn.Module:
+    if cfg.matmul == "bfloat16":
+        return Bf16Dense(features, name=name)
+    return nn.Dense(features, name=name)
 
 
 def time_features(t_s: jax.Array, duration_s: jax.Array, cfg: ModelConfig) -> jax.Array:
@@ -111,7 +162,7 @@ class CausalSelfAttention(nn.Module):
         causal_SS = jnp.tril(jnp.ones((S, S), bool))  # query s attends to keys t <= s only
         logits_BHSS = jnp.where(causal_SS, logits_BHSS, jnp.finfo(logits_BHSS.dtype).min)
         attn_BHSS = jax.nn.softmax(logits_BHSS, axis=-1)
-        attn_BHSS = nn.Dropout(c.dropout)(attn_BHSS, deterministic=not train)
+        attn_BHSS = dropout(c, c.dropout)(attn_BHSS, deterministic=not train)
         out_BSHK = jnp.einsum("bhst,bthk->bshk", attn_BHSS, v_BSHK)
         return dense(c, D, "out_proj")(out_BSHK.reshape(B, S, D))
 
@@ -124,7 +175,7 @@ class EncoderLayer(nn.Module):
     @nn.compact
     def __call__(self, x_BSD: jax.Array, train: bool) -> jax.Array:
         c = self.cfg
-        drop = lambda y: nn.Dropout(c.dropout)(y, deterministic=not train)  # noqa: E731
+        drop = lambda y: dropout(c, c.dropout)(y, deterministic=not train)  # noqa: E731
         h = CausalSelfAttention(c, name="self_attn")(LayerNorm(name="norm1")(x_BSD), train)
         x_BSD = x_BSD + drop(h)
         h = dense(c, 4 * c.d_model, "linear1")(LayerNorm(name="norm2")(x_BSD))
@@ -142,7 +193,7 @@ class ValueHead(nn.Module):
         for i, width in enumerate((512, 256)):
             h = dense(self.cfg, width, f"fc{i}")(h)
             h = nn.gelu(LayerNorm(name=f"norm{i}")(h), approximate=False)
-            h = nn.Dropout(self.cfg.dropout)(h, deterministic=not train)
+            h = dropout(self.cfg, self.cfg.dropout)(h, deterministic=not train)
         return dense(self.cfg, 1, "out")(h)[..., 0]
 
 
@@ -195,7 +246,7 @@ class ValueFormer(nn.Module):
         h = x_BSD if all_positions else x_BSD[:, -1]
         h = LayerNorm(name="final_norm")(h)
         v_mc = ValueHead(c, name="mc_head")(h, train)
-        h_bin = nn.Dropout(c.bin_dropout)(h, deterministic=not train)
+        h_bin = dropout(c, c.bin_dropout)(h, deterministic=not train)
         v_bin = BinaryHead(c, name="bin_head")(h_bin)
         return v_mc, v_bin
 

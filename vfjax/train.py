@@ -23,7 +23,7 @@ import optax
 
 from vfjax import labels as L
 from vfjax.config import Config
-from vfjax.data import EVAL_CHUNK, TrainData, row_labels
+from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
 from vfjax.model import ValueFormer, init_params, window_rows
 from vfjax.sampler import row_probabilities, sample_rows
@@ -112,7 +112,7 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
 
     def gather(data: TrainData, rows: jax.Array):
         win = window_rows(rows, data.first_row[rows], S)  # [B, S]
-        return data.features[win], data.state[win], data.time[win]
+        return features_for(data.features[win], cfg.model), data.state[win], data.time[win]
 
     def init(hp: HParams) -> TrainState:
         key = jax.random.PRNGKey(hp.seed)

@@ -237,17 +237,21 @@ def p_eff(weight, takeover) -> float:
     return float(w[flag].sum() / total) if total > 0 else float("nan")
 
 
-def summarize(weight, takeover, params: WeightParams, episode=None) -> dict[str, Any]:
+def summarize(weight, takeover, params: WeightParams, episode=None, scored=None) -> dict[str, Any]:
     """What the paper reports for a weighted dataset, plus the counts behind it.
 
     `autonomous` means the frames the scheme acts on: autonomous frames of takeover episodes
-    (of every episode with `all_episodes`). `p_eff_iwr` is p_eff of IWR on the same frames, the
-    control the paper matches p_eff against.
+    (of every episode with `all_episodes`), and of those only the `scored` ones (the frames the
+    critic answered for; `--fill`ed episodes get the critic-free weight and would dilute the
+    masked share and the weight range). `p_eff` is over every frame, as training sees them.
+    `p_eff_iwr` is p_eff of IWR on the same frames, the control the paper matches p_eff against.
     """
     w = np.asarray(weight, dtype=np.float64)
     flag = _flag(takeover)
     in_to = takeover_episode(flag, episode)
     acts = (np.ones_like(flag) if params.all_episodes else in_to) & ~flag
+    if scored is not None:
+        acts &= np.asarray(scored, bool)
     _, starts = _segments(episode, len(flag))
     aw = w[acts]
     stats = (
@@ -517,7 +521,7 @@ def build_sidecar(joined: Joined, params: WeightParams, fill: bool = False) -> S
     summary = {
         "format": SIDECAR_FORMAT,
         "format_version": SIDECAR_VERSION,
-        **summarize(w, flag, params, ep),
+        **summarize(w, flag, params, ep, scored=cov),
         "hold": "causal",
         "n_filled_episodes": len(joined.missing),
         "filled_episodes": joined.missing,
