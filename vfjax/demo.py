@@ -16,7 +16,8 @@ A step that finished before with the same arguments is skipped (`logs/STEP.done`
 seconds and arguments), so an interrupted demo continues where it stopped: the step that was
 cut off continues (extraction and training resume) and every step after it runs again; a demo
 rerun with other flags redoes the steps whose arguments changed and all after them. `--force`
-starts over (it deletes only a directory that `vf demo` made). `DIR/report.md` collects the results and links the step reports.
+starts over (it deletes only a directory that `vf demo` made). `DIR/report.md` collects the
+results and links the step reports.
 """
 
 from __future__ import annotations
