@@ -59,7 +59,7 @@ def byte_dropout(key: jax.Array, x: jax.Array, rate: float) -> jax.Array:
     """Inverted dropout whose decisions are bytes: four from each 32-bit threefry word.
 
     Flax's `nn.Dropout` draws one float32 uniform per element (one threefry call each), which
-    at the paper's shapes is a third of a training step on a CPU. Here an element is dropped
+    at the paper's shapes is a sixth to a third of a training step on a CPU. Here one is dropped
     where its byte is below `round(rate * 256)`: the rate is rounded to k / 256 (0.2 -> 51 / 256
     = 0.1992, 0.4 -> 0.3984) and the kept values are scaled by the exact 1 / keep probability,
     so the expectation is unchanged. Threefry is counter-based, so under `vmap` each member's
