@@ -156,7 +156,7 @@ class Session:
         self.tick, self.last_t, self.duration_s, self.above_run = 0, None, None, 0
         self.shapes = {}
 
-    def window(self, items: deque, new: torch.Tensor | None = None) -> torch.Tensor:
+    def window(self, items, new: torch.Tensor | None = None) -> torch.Tensor:
         """[1, seq_len, ...]: the last seq_len ticks (with `new` appended, the session itself
         left as it is), left-padded with the episode's first."""
         rows = list(items) + ([] if new is None else [new])
@@ -435,11 +435,9 @@ class Critic:
         t_encode = time.perf_counter()
         # The window with this tick appended, the session untouched until the head has answered:
         # a failure here (out of memory beside the policy, say) leaves it as it was.
-        empty: deque = deque()
-        window = (
-            session.window(empty if tick["fresh"] else session.feats, feats),
-            session.window(empty if tick["fresh"] else session.states, state),
-            session.window(empty if tick["fresh"] else session.times, tfeat),
+        past = ((), (), ()) if tick["fresh"] else (session.feats, session.states, session.times)
+        window = tuple(
+            session.window(p, x) for p, x in zip(past, (feats, state, tfeat), strict=True)
         )
         with _full_float32(dev):
             v_mc, v_bin = self.model(*window)

@@ -378,7 +378,7 @@ def write_predictions(pred: Predictions, path: Path) -> None:
 def _value(cols, rows: np.ndarray, success: np.ndarray, v_mc: np.ndarray) -> dict[str, float]:
     """Value metrics over `rows`: a boolean mask or row indices (repeats count again, as a
     bootstrap resample needs)."""
-    if not len(np.flatnonzero(rows) if rows.dtype == bool else rows):
+    if not (rows.any() if rows.dtype == bool else len(rows)):
         return {k: math.nan for k in ("mse", "mae", "mean_v_success", "mean_v_fail", "delta_v")}
     return M.value_metrics(v_mc[rows], cols["label_mc"][rows], success[rows])
 
