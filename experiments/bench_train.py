@@ -3,8 +3,10 @@
 In one process, on the same random corpus (20,000 rows of 6 x 1024 features, windows of 16,
 batch 256): the vfjax epoch program (sampling, gathering, model, loss and AdamW under one
 `lax.scan`) in float32 and with bf16 matmuls, each with the byte dropout draws (the default)
-and with flax's float32 ones; the PyTorch twin (`features.model_torch`) with the
-same loss and AdamW, eager float32, eager bf16 autocast and, with --compile, `torch.compile`.
+and with flax's float32 ones, and with `train.windows_per_draw` K > 1 (windows sharing frames;
+`--windows-per-draw`); the PyTorch twin (`features.model_torch`, the paper's own stack) with
+the same loss and AdamW, eager float32, eager bf16 autocast, both again with the last layer run
+for the last token alone as vfjax runs it, and, with --compile, `torch.compile`.
 Also: model FLOPs per window (XLA's cost analysis of one training step), the achieved FLOP/s
 against a jitted 4096^2 matmul measured here, and the share of the step spent sampling and
 gathering. Run: `python experiments/bench_train.py [--steps 8] [--compile]`.
@@ -20,7 +22,7 @@ import torch
 
 from features.model_torch import ValueFormerTorch
 from vfjax.config import get_config, override
-from vfjax.data import Corpus, EpisodeRecord, build_train_data, features_for
+from vfjax.data import Corpus, EpisodeRecord, build_train_data
 from vfjax.train import HParams, make_train
 
 ROWS, EP_LEN = 20_000, 160
@@ -85,12 +87,10 @@ def bench_jax(cfg, steps, repeats=3):
 
 
 def sampling_share(cfg, data, trainer, hp, steps):
-    """Time of the epoch's sampling + window gathering alone, per step."""
+    """Time of the epoch's sampling + batch gathering alone (`Trainer.sample_batch`), per step."""
     from vfjax.data import row_labels
-    from vfjax.model import window_rows
-    from vfjax.sampler import row_probabilities, sample_rows
+    from vfjax.sampler import row_probabilities
 
-    B, S = cfg.train.batch_size, cfg.model.seq_len
     hp1 = jax.tree.map(lambda x: x[0], hp)
 
     @jax.jit
@@ -101,10 +101,8 @@ def sampling_share(cfg, data, trainer, hp, steps):
         )
 
         def step(acc, k):
-            rows = sample_rows(k, cdf, B)
-            win = window_rows(rows, data.first_row[rows], S)
-            f = features_for(data.features[win], cfg.model)
-            x = f.sum() + data.state[win].sum() + data.time[win].sum()
+            (f, index, state, time_f), rows = trainer.sample_batch(data, cdf, k)
+            x = f.sum() + state.sum() + time_f.sum() + (0 if index is None else index.sum())
             return acc + x + labels.v_mc[rows].sum(), None
 
         return jax.lax.scan(step, 0.0, jax.random.split(key, steps))[0]
@@ -116,26 +114,34 @@ def sampling_share(cfg, data, trainer, hp, steps):
 
 
 def step_flops(cfg):
-    """XLA's FLOP count of one training step's model: forward and backward of the loss on a batch."""
+    """XLA's FLOP count of one training step's model: forward and backward of the loss on a batch
+    (with `train.windows_per_draw` K > 1, on the batch's shared frames)."""
     from vfjax.losses import bin_loss, mc_loss
     from vfjax.model import ValueFormer, init_params
 
-    m, B = cfg.model, cfg.train.batch_size
+    m, B, K = cfg.model, cfg.train.batch_size, cfg.train.windows_per_draw
     model = ValueFormer(m)
     params = jax.eval_shape(lambda k: init_params(m, k), jax.random.PRNGKey(0))
+    F = m.n_views * m.view_dim
+    if K == 1:
+        frames, index = jax.ShapeDtypeStruct((B, m.seq_len, F), jnp.float32), None
+    else:
+        frames = jax.ShapeDtypeStruct((B // K * (m.seq_len + K - 1), F), jnp.float32)
+        index = jax.ShapeDtypeStruct((B, m.seq_len), jnp.int32)
     x = (
-        jax.ShapeDtypeStruct((B, m.seq_len, m.n_views * m.view_dim), jnp.float32),
         jax.ShapeDtypeStruct((B, m.seq_len, m.state_dim), jnp.float32),
         jax.ShapeDtypeStruct((B, m.seq_len, 2), jnp.float32),
     )
     target = jax.ShapeDtypeStruct((B,), jnp.float32)
 
-    def loss(params, f, s, t, v, key):
-        v_mc, v_bin = model.apply({"params": params}, f, s, t, train=True, rngs={"dropout": key})
+    def loss(params, f, index, s, t, v, key):
+        v_mc, v_bin = model.apply(
+            {"params": params}, f, s, t, train=True, frame_index=index, rngs={"dropout": key}
+        )
         return mc_loss(v_mc, v, v, 1.0) + bin_loss(v_bin, v, v)
 
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
-    lowered = jax.jit(jax.value_and_grad(loss)).lower(params, *x, target, key)
+    lowered = jax.jit(jax.value_and_grad(loss)).lower(params, frames, index, *x, target, key)
     cost = lowered.compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return float(cost["flops"])
@@ -181,8 +187,11 @@ def dropout_draws():
 
 
 def weight_gradient_forms():
-    """ms for the vision projection's bf16 matmuls: the forward, its weight gradient x^T g, the
-    same in float32, and the weight gradient's shape in canonical form."""
+    """ms for the vision projection's bf16 matmuls: the forward, its weight gradient x^T g as
+    written, the same in float32, the weight gradient's shape in canonical form, and the form
+    `bf16_matmul`'s gradient uses ((g^T x)^T with g^T materialised by `model._transposed`)."""
+    from vfjax.model import _transposed
+
     bf, f32 = jnp.bfloat16, jnp.float32
     k = jax.random.split(jax.random.key(0), 3)
     x = jax.random.normal(k[0], (4096, 6144)).astype(bf)
@@ -197,15 +206,42 @@ def weight_gradient_forms():
         "weight gradient x^T @ g, bf16": _median_ms(wgrad, x, g),
         "weight gradient x^T @ g, float32": _median_ms(wgrad32, x, g),
         "same shape canonical [6144,4096] @ g, bf16": _median_ms(mm, xt, g),
+        "(g^T x)^T, g^T materialised (vfjax), bf16": _median_ms(
+            jax.jit(lambda a, b: jax.lax.optimization_barrier(mm(_transposed(b), a)).T), x, g
+        ),
     }
+
+
+def torch_last_token_forward(model, features, state, time_f):
+    """The twin's forward with its last layer run for the last token alone (as vfjax does): the
+    same outputs as `model(features, state, time_f)`, fewer FLOPs; the fair PyTorch baseline
+    for that lever."""
+    nn = torch.nn
+    S = features.shape[1]
+    x = model.vision_proj(features) + model.state_proj(state) + model.time_proj(time_f)
+    x = x + model.pos_embed[:S]
+    mask = nn.Transformer.generate_square_subsequent_mask(S, device=x.device, dtype=x.dtype)
+    *body, last = model.layers
+    for layer in body:
+        x = layer(x, src_mask=mask, is_causal=True)
+    h = last.norm1(x)
+    a = last.self_attn(h[:, -1:], h, h, need_weights=False)[0]
+    x = x[:, -1:] + last.dropout1(a)
+    ff = last.linear2(last.dropout(last.activation(last.linear1(last.norm2(x)))))
+    x = x + last.dropout2(ff)
+    h = model.final_norm(x[:, -1])
+    return model.mc_head(h), model.bin_head(model.bin_drop(h))
 
 
 def bench_torch(cfg, steps, mode):
     torch.manual_seed(0)
     m = cfg.model
     model = ValueFormerTorch(vars(m) | {})
+    forward = model
+    if mode.endswith("last"):
+        forward = lambda *x: torch_last_token_forward(model, *x)  # noqa: E731
     if mode == "compile":
-        model = torch.compile(model)
+        model = forward = torch.compile(model)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.05)
     B, S, F = cfg.train.batch_size, m.seq_len, m.n_views * m.view_dim
     feats = torch.randn(ROWS, F)
@@ -217,8 +253,8 @@ def bench_torch(cfg, steps, mode):
         rows = torch.randint(S, ROWS, (B,), generator=gen)
         win = rows[:, None] + torch.arange(1 - S, 1)
         v, vb = torch.rand(B), (torch.rand(B) > 0.05).float()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
-            v_mc, v_bin = model(feats[win], state[win], tfeat[win])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode.startswith("bf16")):
+            v_mc, v_bin = forward(feats[win], state[win], tfeat[win])
         alpha = torch.clamp((vb == 0).sum() / (vb == 1).sum().clamp(min=1), 0.1, 10.0)
         loss = bce(v_mc.float(), v) + bce(v_bin.float(), vb, pos_weight=alpha)
         opt.zero_grad(set_to_none=True)
@@ -248,6 +284,13 @@ def main():
         help="skip the variants with flax's float32 dropout draws (model.dropout_bits=32)",
     )
     ap.add_argument("--features-dtype", default="float16", choices=("float16", "float32"))
+    ap.add_argument(
+        "--windows-per-draw",
+        type=int,
+        nargs="*",
+        default=[4, 16],
+        help="also time train.windows_per_draw=K (windows sharing frames), float32 and bf16",
+    )
     args = ap.parse_args()
     FEATURES_DTYPE[0] = args.features_dtype
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -267,16 +310,22 @@ def main():
     print(
         f"jitted 4096^2 matmul peak: float32 {peak32 / 1e9:.0f} GFLOP/s, bf16-in/f32-out {peak16 / 1e9:.0f} GFLOP/s"
     )
-    variants = (
-        ("jax float32", "float32", 8),
-        ("jax bf16 matmuls", "bfloat16", 8),
-        ("jax f32, flax drop", "float32", 32),  # dropout from float32 uniforms (nn.Dropout)
-        ("jax bf16, flax drop", "bfloat16", 32),
-    )
-    for name, matmul, bits in variants:
+    variants = [
+        ("jax float32", "float32", 8, 1),
+        ("jax bf16 matmuls", "bfloat16", 8, 1),
+        ("jax f32, flax drop", "float32", 32, 1),  # dropout from float32 uniforms (nn.Dropout)
+        ("jax bf16, flax drop", "bfloat16", 32, 1),
+    ]
+    for k in args.windows_per_draw:
+        variants += [(f"jax f32, {k} win/draw", "float32", 8, k)]
+        variants += [(f"jax bf16, {k} win/draw", "bfloat16", 8, k)]
+    for name, matmul, bits, k in variants:
         if bits == 32 and args.no_flax_dropout:
             continue
-        cfg = override(base, [f"model.matmul={matmul}", f"model.dropout_bits={bits}"])
+        cfg = override(
+            base,
+            [f"model.matmul={matmul}", f"model.dropout_bits={bits}", f"train.windows_per_draw={k}"],
+        )
         step_s, compile_s, data, trainer, hp = bench_jax(cfg, args.steps)
         flops = step_flops(cfg)
         gather_s = sampling_share(cfg, data, trainer, hp, args.steps)
@@ -291,6 +340,8 @@ def main():
     for name, mode in (
         ("torch eager f32", "eager"),
         ("torch eager bf16", "bf16"),
+        ("torch f32, last token", "eager-last"),  # the last layer for the last token, as vfjax
+        ("torch bf16, last token", "bf16-last"),
         ("torch.compile", "compile"),
     ):
         if mode == "compile" and not args.compile:
@@ -304,9 +355,19 @@ def main():
     print("the vision projection's matmuls, 4096 x 6144 x 256:")
     for name, ms in weight_gradient_forms().items():
         print(f"  {name:44s} {ms:6.1f} ms")
-    fastest_torch = max(v for k, v in results.items() if k.startswith("torch"))
-    fastest_jax = max(v for k, v in results.items() if k.startswith("jax"))
-    print(f"fastest JAX / fastest PyTorch: {fastest_jax / fastest_torch:.2f}x")
+    paper_torch = max(v for k, v in results.items() if k.startswith("torch") and "last" not in k)
+    any_torch = max(v for k, v in results.items() if k.startswith("torch"))
+    jax_paper = max(v for k, v in results.items() if k.startswith("jax") and "win/draw" not in k)
+    print(f"fastest JAX / fastest PyTorch as the paper's stack: {jax_paper / paper_torch:.2f}x")
+    print(
+        f"fastest JAX / fastest PyTorch, last-token variants included: {jax_paper / any_torch:.2f}x"
+    )
+    shared = [v for k, v in results.items() if "win/draw" in k]
+    if shared:
+        print(
+            f"fastest JAX with windows sharing frames / the same two: "
+            f"{max(shared) / paper_torch:.2f}x, {max(shared) / any_torch:.2f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -1,12 +1,22 @@
 """ValueFormer's architecture against Table I, and its causality."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from vfjax.config import ModelConfig, get_config
-from vfjax.model import ValueFormer, count_params, init_params, time_dim, time_features, window_rows
+from vfjax.model import (
+    ValueFormer,
+    count_params,
+    init_params,
+    shared_windows,
+    time_dim,
+    time_features,
+    window_rows,
+)
 
 
 def block_counts(params):
@@ -163,3 +173,56 @@ def test_byte_dropout_rounds_the_rate_to_k_over_256_and_keeps_the_mean():
     batched = jax.vmap(lambda k: byte_dropout(k, x, 0.2))(keys)
     for i in range(3):
         np.testing.assert_array_equal(batched[i], byte_dropout(keys[i], x, 0.2))
+
+
+@pytest.mark.parametrize("matmul", ["float32", "bfloat16"])
+def test_last_layer_for_the_last_token_alone_equals_the_full_layer(matmul):
+    # Training and evaluation run the last layer for the last position only (its heads read
+    # nothing else); the result must be the full layer's last position.
+    cfg = dataclasses.replace(tiny(), matmul=matmul, n_layers=2)
+    model = ValueFormer(cfg)
+    params = init_params(cfg, jax.random.key(0))
+    x = inputs(cfg, jax.random.key(1), batch=4)
+    v_mc, v_bin = model.apply({"params": params}, *x)
+    all_mc, all_bin = model.apply({"params": params}, *x, all_positions=True)
+    np.testing.assert_allclose(v_mc, all_mc[:, -1], atol=2e-5)
+    np.testing.assert_allclose(v_bin, all_bin[:, -1], atol=2e-5)
+
+
+def test_shared_windows_equal_the_windows_they_stand_for():
+    # Episodes of 1, 3, 5, 40 and 16 samples: shorter than the window, than the draw, and
+    # longer than both, so ends wrap once, several times or not at all.
+    lens = [3, 5, 40, 16, 1]
+    starts = np.cumsum([0, *lens[:-1]])
+    first = np.repeat(starts, lens)
+    last = first + np.repeat(lens, lens) - 1
+    rows = jnp.arange(len(first))
+    for S, K in [(16, 16), (4, 8), (16, 4), (1, 3), (5, 1)]:
+        frames, index, ends = shared_windows(rows, jnp.asarray(first), jnp.asarray(last), S, K)
+        assert frames.shape == (len(first) * (S + K - 1),) and index.shape == (len(first) * K, S)
+        np.testing.assert_array_equal(frames[index], window_rows(ends, jnp.asarray(first)[ends], S))
+        ends = np.asarray(ends).reshape(-1, K)
+        # The K windows of a draw are consecutive ends of the draw's own episode...
+        assert np.all(first[ends] == first[:, None])
+        np.testing.assert_array_equal(ends[:, 0], rows)
+        # ...and with one draw per row every end of an episode is covered equally often.
+        counts = np.bincount(ends.ravel(), minlength=len(first))
+        for s, n in zip(starts, lens, strict=True):
+            assert len(set(counts[s : s + n])) == 1, (S, K, counts[s : s + n])
+
+
+def test_frame_index_input_equals_the_gathered_windows():
+    cfg = tiny()
+    model = ValueFormer(cfg)
+    params = init_params(cfg, jax.random.key(0))
+    S, K = cfg.seq_len, 3
+    frames_all, state, tfeat = inputs(cfg, jax.random.key(2), batch=1)
+    store = frames_all[0]  # one episode of S rows
+    first, last = jnp.zeros(2, jnp.int32), jnp.full(2, S - 1, jnp.int32)
+    frames, index, ends = shared_windows(jnp.array([2, S - 2]), first, last, S, K)
+    win = window_rows(ends, first[:1].repeat(len(ends)), S)
+    st, tf = state[0][win], tfeat[0][win]
+    shared = model.apply({"params": params}, store[frames], st, tf, frame_index=index)
+    plain = model.apply({"params": params}, store[win], st, tf)
+    for a, b in zip(shared, plain, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-5)

@@ -155,3 +155,37 @@ def test_float16_features_stay_float16_on_the_device_and_widen_exactly():
     np.testing.assert_array_equal(features_for(d16.features[rows], cfg.model), d32.features[rows])
     bf = dataclasses.replace(cfg.model, matmul="bfloat16")
     assert features_for(d16.features[rows], bf).dtype == jnp.bfloat16
+
+
+def test_windows_sharing_frames_are_the_windows_of_their_label_rows(toy):
+    # train.windows_per_draw=K: the batch's shared frames, read through the frame index, are
+    # exactly the windows ending at the rows whose labels the loss reads.
+    from vfjax.data import features_for
+    from vfjax.model import window_rows
+
+    data, _, n_train = toy
+    S = CFG.model.seq_len
+    cfg = override(CFG, ["train.windows_per_draw=4"])
+    trainer = make_train(cfg, data, n_train)
+    p = row_probabilities(data.group, data.is_train, data.takeover, jnp.float32(0.2))
+    (feats, index, state, tfeat), rows = trainer.sample_batch(
+        data, jnp.cumsum(p), jax.random.key(3)
+    )
+    B = cfg.train.batch_size
+    assert rows.shape == (B,) and index.shape == (B, S)
+    assert feats.shape[0] == B // 4 * (S + 3)
+    assert bool(jnp.all(data.is_train[rows]))
+    win = window_rows(rows, data.first_row[rows], S)
+    np.testing.assert_array_equal(feats[index], features_for(data.features[win], cfg.model))
+    np.testing.assert_array_equal(state, data.state[win])
+    np.testing.assert_array_equal(tfeat, data.time[win])
+    # Four consecutive ends of one episode per draw (wrapping to its start past its end).
+    ends = np.asarray(rows).reshape(-1, 4)
+    first, last = np.asarray(data.first_row)[ends], np.asarray(data.last_row)[ends]
+    assert np.all(first == first[:, :1])
+    n_ep = last - first + 1
+    np.testing.assert_array_equal(
+        (ends - first) % n_ep, (ends[:, :1] - first + np.arange(4)) % n_ep
+    )
+    with pytest.raises(ValueError, match=r"multiple of train\.windows_per_draw"):
+        override(CFG, ["train.windows_per_draw=3"])

@@ -140,9 +140,22 @@ class TrainConfig:
     # (one after another inside the same compiled program; on a CPU one member already fills
     # the cores, and batched matmuls are slower), "auto" (map on a single CPU device, else vmap).
     members: str = "auto"
+    # Windows per sampler draw. 1: the paper's sampler, every window of a batch drawn on its
+    # own. K > 1: each draw is a window end r and the batch holds the K consecutive windows
+    # ending at r..r+K-1 (wrapping to the episode's start past its end, so every window of an
+    # episode keeps its share of the draws), batch_size / K draws a step; the K windows share
+    # S + K - 1 frames, so the vision projection, half the model's FLOPs, runs on those frames
+    # once instead of K * S times. docs/training.md has what it costs and saves.
+    windows_per_draw: int = 1
 
     def __post_init__(self):
         _check(self.lr > 0.0, "train.lr must be > 0")
+        _check(self.windows_per_draw >= 1, "train.windows_per_draw must be >= 1")
+        _check(
+            self.batch_size % self.windows_per_draw == 0,
+            f"train.batch_size ({self.batch_size}) must be a multiple of train.windows_per_draw "
+            f"({self.windows_per_draw})",
+        )
         _check(self.members in ("auto", "vmap", "map"), "train.members must be auto, vmap or map")
         _check(self.weight_decay >= 0.0, "train.weight_decay must be >= 0")
         _check(self.batch_size >= 1, "train.batch_size must be >= 1")

@@ -84,6 +84,7 @@ class TrainData:
     state: jax.Array  # [n, Q]
     time: jax.Array  # [n, T] time features
     first_row: jax.Array  # [n] int32: first row of the row's episode (window left-padding)
+    last_row: jax.Array  # [n] int32: last row of the row's episode
     row_episode: jax.Array  # [n] int32: index into `episodes`
     row_k: jax.Array  # [n] int32: sample index within its episode
     group: jax.Array  # [n] int32: sampler group (index into GROUPS)
@@ -145,6 +146,7 @@ def build_train_data(
     row_episode = np.zeros(n, np.int32)
     row_k = np.zeros(n, np.int32)
     first_row = np.zeros(n, np.int32)
+    last_row = np.zeros(n, np.int32)
     group = np.zeros(n, np.int32)
     is_train = np.zeros(n, bool)
     is_val = np.zeros(n, bool)
@@ -153,6 +155,7 @@ def build_train_data(
     for ep in corpus.episodes:
         rows = slice(ep.first_row, ep.first_row + ep.n_rows)
         first_row[rows] = ep.first_row
+        last_row[rows] = ep.first_row + ep.n_rows - 1
         row_k[rows] = np.arange(ep.n_rows)
         duration[rows] = ep.duration_s
         if ep.episode not in annotations:
@@ -181,13 +184,15 @@ def build_train_data(
     val_rows = np.zeros(padded, np.int32)
     val_rows[: len(val)] = val
     val_valid = np.arange(padded) < len(val)
+    features = jnp.asarray(_feature_array(corpus.features))
     data = TrainData(
         # As stored (float16 by default): half the device memory and half the bytes each
         # step's gather moves; `features_for` widens a gathered batch exactly.
-        features=jnp.asarray(_feature_array(corpus.features)),
+        features=features,
         state=jnp.asarray(corpus.state, jnp.float32),
         time=time_features(corpus.timestamp, duration, cfg.model),
         first_row=jnp.asarray(first_row),
+        last_row=jnp.asarray(last_row),
         row_episode=jnp.asarray(row_episode),
         row_k=jnp.asarray(row_k),
         group=jnp.asarray(group),

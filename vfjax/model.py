@@ -45,10 +45,34 @@ def _bf16_fwd(x, w):
     return _bf16_dot(x, w), (x, w)
 
 
+def _transposed(a: jax.Array) -> jax.Array:
+    """`a.T` of a 2-D array, materialised row-major on a CPU.
+
+    XLA's CPU backend runs a bf16-in/f32-out dot on its fast path (YNNPACK, the AMX units) only
+    when both operands are in canonical form; given `a.T` it folds the transpose into the dot's
+    dimension numbers and then widens both operands to float32 instead (a weight gradient
+    `x^T g` of the vision projection: 80 ms against 21 ms with this). An index gather is a
+    transpose XLA does not fold; elsewhere the plain transpose is kept.
+    """
+    if jax.default_backend() != "cpu":
+        return a.T
+    n, d = a.shape
+    i = jax.lax.optimization_barrier(jnp.arange(n * d, dtype=jnp.int32))
+    return a.reshape(-1)[(i % n) * d + i // n].reshape(d, n)
+
+
 def _bf16_bwd(res, g):
     x, w = res
-    gx = _bf16_dot(g, w.T)
-    gw = _bf16_dot(x.reshape(-1, x.shape[-1]).T, g.reshape(-1, g.shape[-1]))
+    bf = jnp.bfloat16
+    gx = _bf16_dot(g, _transposed(w.astype(bf)))
+    x2 = x.reshape(-1, x.shape[-1]).astype(bf)
+    g2 = g.reshape(-1, g.shape[-1]).astype(bf)
+    # Transpose the narrower operand: x^T g, or (g^T x)^T with the final (small) transpose
+    # kept out of the dot behind a barrier.
+    if x2.shape[1] <= g2.shape[1]:
+        gw = _bf16_dot(_transposed(x2), g2)
+    else:
+        gw = jax.lax.optimization_barrier(_bf16_dot(_transposed(g2), x2)).T
     return gx.astype(x.dtype), gw.astype(w.dtype)
 
 
@@ -148,35 +172,109 @@ def window_rows(row: jax.Array, first_row: jax.Array, seq_len: int) -> jax.Array
     return jnp.maximum(row[..., None] + offsets, first_row[..., None])
 
 
-class CausalSelfAttention(nn.Module):
+def shared_windows(
+    row: jax.Array, first_row: jax.Array, last_row: jax.Array, seq_len: int, k: int
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The `k` consecutive windows ending at `row`..`row + k - 1` of each draw, and the frames
+    they share.
+
+    `row`, `first_row` and `last_row` are `[G]`. Window ends past the episode's last row wrap to
+    its first rows (end `last + 1` is `first`, and so on, modulo the episode's length), so that
+    with uniform draws every end of an episode is covered by the same number of them; windows
+    are left-padded with the episode's first frame as in `window_rows`. Returns
+
+    - `frames [G * (seq_len + k - 1)]`: store rows of each draw's shared frames;
+    - `index [G * k, seq_len]`: for each window, its samples' positions in `frames`, so that
+      `frames[index]` equals `window_rows(ends, first_row)` row for row;
+    - `ends [G * k]`: each window's last row (where its labels are read).
+    """
+    S, M = seq_len, seq_len + k - 1
+    r, first, last = row[:, None], first_row[:, None], last_row[:, None]
+    n_ep = last - first + 1
+    wrap = lambda v: first + (v - last - 1) % n_ep  # noqa: E731  (a virtual row past the end)
+    v_end = r + jnp.arange(k)  # [G, k] virtual ends
+    wrapped = v_end > last
+    ends = jnp.where(wrapped, wrap(v_end), v_end)
+    v = r - S + 1 + jnp.arange(M)  # [G, M] virtual rows of the shared frames
+    frames = jnp.where(v > last, wrap(v), jnp.maximum(v, first))
+    # Window j's sample o sits at virtual row v_end_j - S + 1 + o, block position j + o, except
+    # where a wrapped window is left-padded: there it takes the block's last copy of the
+    # episode's first frame at or before its end (virtual row last + 1 + c * n_ep).
+    c = jnp.where(wrapped, (v_end - last - 1) // n_ep, 0)
+    pad_at = jnp.where(wrapped, last + c * n_ep - r + S, 0)  # [G, k]
+    pos = jnp.maximum(jnp.arange(k)[:, None] + jnp.arange(S), pad_at[..., None])  # [G, k, S]
+    index = (jnp.arange(row.shape[0])[:, None, None] * M + pos).reshape(-1, S)
+    return frames.reshape(-1), index, ends.reshape(-1)
+
+
+class QKVProj(nn.Module):
+    """The fused q/k/v projection (`in_proj`, `[D, 3D]` as nn.Dense would hold it), able to
+    project queries for the window's last position only while keys and values cover it all."""
+
     cfg: ModelConfig
 
     @nn.compact
-    def __call__(self, x_BSD: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x_BSD: jax.Array, last_query_only: bool):
+        D = x_BSD.shape[-1]
+        # The same parameters (names, shapes, initialisers) as nn.Dense(3 * D, name="in_proj").
+        w = self.param("kernel", nn.initializers.lecun_normal(), (D, 3 * D), jnp.float32)
+        b = self.param("bias", nn.initializers.zeros_init(), (3 * D,), jnp.float32)
+        if self.cfg.matmul == "bfloat16":
+            mm = bf16_matmul
+        else:
+            mm = jnp.matmul
+        if not last_query_only:
+            qkv = mm(x_BSD, w) + b
+            return qkv[..., :D], qkv[..., D:]
+        q = mm(x_BSD[:, -1:], w[:, :D]) + b[:D]
+        return q, mm(x_BSD, w[:, D:]) + b[D:]
+
+
+class CausalSelfAttention(nn.Module):
+    """Causal multi-head self-attention. With `last_query_only` only the window's last position
+    is a query (it sees every key, so no mask): what the last layer of a window whose heads read
+    only the last token needs, for about a third of the body's FLOPs less."""
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, x_BSD: jax.Array, train: bool, last_query_only: bool = False) -> jax.Array:
         c = self.cfg
         B, S, D = x_BSD.shape
         H, K = c.n_heads, c.d_model // c.n_heads
-        qkv = dense(c, 3 * D, "in_proj")(x_BSD).reshape(B, S, 3, H, K)
-        q_BSHK, k_BSHK, v_BSHK = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        q, kv = QKVProj(c, name="in_proj")(x_BSD, last_query_only)
+        Sq = q.shape[1]
+        q_BSHK = q.reshape(B, Sq, H, K)
+        kv = kv.reshape(B, S, 2, H, K)
+        k_BSHK, v_BSHK = kv[:, :, 0], kv[:, :, 1]
         logits_BHSS = jnp.einsum("bshk,bthk->bhst", q_BSHK, k_BSHK) / jnp.sqrt(jnp.float32(K))
-        causal_SS = jnp.tril(jnp.ones((S, S), bool))  # query s attends to keys t <= s only
-        logits_BHSS = jnp.where(causal_SS, logits_BHSS, jnp.finfo(logits_BHSS.dtype).min)
+        if not last_query_only:
+            causal_SS = jnp.tril(jnp.ones((S, S), bool))  # query s attends to keys t <= s only
+            logits_BHSS = jnp.where(causal_SS, logits_BHSS, jnp.finfo(logits_BHSS.dtype).min)
         attn_BHSS = jax.nn.softmax(logits_BHSS, axis=-1)
         attn_BHSS = dropout(c, c.dropout)(attn_BHSS, deterministic=not train)
         out_BSHK = jnp.einsum("bhst,bthk->bshk", attn_BHSS, v_BSHK)
-        return dense(c, D, "out_proj")(out_BSHK.reshape(B, S, D))
+        return dense(c, D, "out_proj")(out_BSHK.reshape(B, Sq, D))
 
 
 class EncoderLayer(nn.Module):
-    """Pre-norm: x + drop(attn(norm1(x))), then x + drop(ffn(norm2(x))); GELU, FFN 4 x d_model."""
+    """Pre-norm: x + drop(attn(norm1(x))), then x + drop(ffn(norm2(x))); GELU, FFN 4 x d_model.
+
+    With `last_only` it returns the last position alone, `[B, 1, D]`, computed from keys and
+    values over the whole window: equal to the last position of the full layer.
+    """
 
     cfg: ModelConfig
 
     @nn.compact
-    def __call__(self, x_BSD: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x_BSD: jax.Array, train: bool, last_only: bool = False) -> jax.Array:
         c = self.cfg
         drop = lambda y: dropout(c, c.dropout)(y, deterministic=not train)  # noqa: E731
-        h = CausalSelfAttention(c, name="self_attn")(LayerNorm(name="norm1")(x_BSD), train)
+        h = CausalSelfAttention(c, name="self_attn")(
+            LayerNorm(name="norm1")(x_BSD), train, last_query_only=last_only
+        )
+        if last_only:
+            x_BSD = x_BSD[:, -1:]
         x_BSD = x_BSD + drop(h)
         h = dense(c, 4 * c.d_model, "linear1")(LayerNorm(name="norm2")(x_BSD))
         h = dense(c, c.d_model, "linear2")(drop(nn.gelu(h, approximate=False)))
@@ -219,11 +317,15 @@ class ValueFormer(nn.Module):
         time_BST: jax.Array,
         train: bool = False,
         all_positions: bool = False,
+        frame_index: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """(`V_mc` logit, `V_bin` logit), each `[B]` (or `[B, S]` with `all_positions`).
 
         `all_positions` applies the final norm and the heads to every position; position s then
         sees only samples 0..s of the window, which is how the causality test reads it.
+        With `frame_index [B, S]`, `features` are `[N, F]` frames that windows share (see
+        `shared_windows`): each is projected once and the windows read the projections; the
+        same result as passing `features[frame_index]`.
         """
         c = self.cfg
         if features_BSF.shape[-1] != c.n_views * c.view_dim:
@@ -231,18 +333,23 @@ class ValueFormer(nn.Module):
                 f"features have width {features_BSF.shape[-1]}, the model expects "
                 f"{c.n_views} views x {c.view_dim} = {c.n_views * c.view_dim}"
             )
-        S = features_BSF.shape[1]
+        S = state_BSQ.shape[1]
         if S > c.seq_len:
             raise ValueError(f"window of {S} samples is longer than seq_len {c.seq_len}")
+        vision = dense(c, c.d_model, "vision_proj")(features_BSF)
+        if frame_index is not None:
+            vision = vision[frame_index]
         x_BSD = (
-            dense(c, c.d_model, "vision_proj")(features_BSF)
+            vision
             + dense(c, c.d_model, "state_proj")(state_BSQ)
             + dense(c, c.d_model, "time_proj")(time_BST)
         )
         pos_SD = self.param("pos_embed", nn.initializers.normal(0.02), (c.seq_len, c.d_model))
         x_BSD = x_BSD + pos_SD[:S]
         for i in range(c.n_layers):
-            x_BSD = EncoderLayer(c, name=f"layers_{i}")(x_BSD, train)
+            # Only the last token reaches the heads, so the last layer computes that one alone.
+            last_only = not all_positions and i == c.n_layers - 1
+            x_BSD = EncoderLayer(c, name=f"layers_{i}")(x_BSD, train, last_only=last_only)
         h = x_BSD if all_positions else x_BSD[:, -1]
         h = LayerNorm(name="final_norm")(h)
         v_mc = ValueHead(c, name="mc_head")(h, train)

@@ -25,7 +25,7 @@ from vfjax import labels as L
 from vfjax.config import Config
 from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
-from vfjax.model import ValueFormer, init_params, window_rows
+from vfjax.model import ValueFormer, init_params, shared_windows, window_rows
 from vfjax.sampler import row_probabilities, sample_rows
 
 
@@ -82,6 +82,7 @@ class Trainer:
     init: Any
     epoch: Any
     evaluate: Any
+    sample_batch: Any  # (data, cdf, key) -> (model inputs, label rows): what a step gathers
     steps_per_epoch: int
     n_val: int
 
@@ -109,10 +110,25 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
     steps_per_epoch = max(1, -(-n_train_rows // B))
     n_val = int(data.val_rows.shape[0])
     clip = cfg.train.pos_weight_clip
+    K = cfg.train.windows_per_draw
 
     def gather(data: TrainData, rows: jax.Array):
         win = window_rows(rows, data.first_row[rows], S)  # [B, S]
         return features_for(data.features[win], cfg.model), data.state[win], data.time[win]
+
+    def sample_batch(data: TrainData, cdf: jax.Array, key: jax.Array):
+        """((features, frame index or None, state, time), label rows) of one training batch."""
+        if K == 1:
+            rows = sample_rows(key, cdf, B)
+            feats, state, tfeat = gather(data, rows)
+            return (feats, None, state, tfeat), rows
+        draws = sample_rows(key, cdf, B // K)
+        frames, index, ends = shared_windows(
+            draws, data.first_row[draws], data.last_row[draws], S, K
+        )
+        win = window_rows(ends, data.first_row[ends], S)
+        feats = features_for(data.features[frames], cfg.model)
+        return (feats, index, data.state[win], data.time[win]), ends
 
     def init(hp: HParams) -> TrainState:
         key = jax.random.PRNGKey(hp.seed)
@@ -126,9 +142,15 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
         )
 
     def loss_fn(params, batch, key, hp: HParams):
-        feats, state, tfeat, lab = batch
+        feats, index, state, tfeat, lab = batch
         v_mc, v_bin = model.apply(
-            {"params": params}, feats, state, tfeat, train=True, rngs={"dropout": key}
+            {"params": params},
+            feats,
+            state,
+            tfeat,
+            train=True,
+            frame_index=index,
+            rngs={"dropout": key},
         )
         l_mc = mc_loss(v_mc, lab.v_mc, lab.weight, hp.w_fail)
         l_bin = bin_loss(v_bin, lab.v_bin, lab.bin_mask, clip)
@@ -142,8 +164,8 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
 
         def step(state: TrainState, _):
             k_sample, k_drop = jax.random.split(jax.random.fold_in(state.key, state.step))
-            rows = sample_rows(k_sample, cdf, B)
-            batch = (*gather(data, rows), jax.tree.map(lambda x: x[rows], labels))
+            inputs, rows = sample_batch(data, cdf, k_sample)
+            batch = (*inputs, jax.tree.map(lambda x: x[rows], labels))
             (loss, (l_mc, l_bin)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
                 state.params, batch, k_drop, hp
             )
@@ -186,5 +208,10 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
         }
 
     return Trainer(
-        init=init, epoch=epoch, evaluate=evaluate, steps_per_epoch=steps_per_epoch, n_val=n_val
+        init=init,
+        epoch=epoch,
+        evaluate=evaluate,
+        sample_batch=sample_batch,
+        steps_per_epoch=steps_per_epoch,
+        n_val=n_val,
     )
