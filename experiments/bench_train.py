@@ -123,10 +123,11 @@ def step_flops(cfg):
     model = ValueFormer(m)
     params = jax.eval_shape(lambda k: init_params(m, k), jax.random.PRNGKey(0))
     F = m.n_views * m.view_dim
+    fdt = jnp.bfloat16 if m.matmul == "bfloat16" else jnp.float32  # as `features_for` gives
     if K == 1:
-        frames, index = jax.ShapeDtypeStruct((B, m.seq_len, F), jnp.float32), None
+        frames, index = jax.ShapeDtypeStruct((B, m.seq_len, F), fdt), None
     else:
-        frames = jax.ShapeDtypeStruct((B // K * (m.seq_len + K - 1), F), jnp.float32)
+        frames = jax.ShapeDtypeStruct((B // K * (m.seq_len + K - 1), F), fdt)
         index = jax.ShapeDtypeStruct((B, m.seq_len), jnp.int32)
     x = (
         jax.ShapeDtypeStruct((B, m.seq_len, m.state_dim), jnp.float32),
@@ -231,6 +232,21 @@ def torch_last_token_forward(model, features, state, time_f):
     x = x + last.dropout2(ff)
     h = model.final_norm(x[:, -1])
     return model.mc_head(h), model.bin_head(model.bin_drop(h))
+
+
+def last_token_check(cfg) -> float:
+    """Largest difference between `torch_last_token_forward` and the twin's forward (eval)."""
+    m = cfg.model
+    model = ValueFormerTorch(vars(m)).eval()
+    g = torch.Generator().manual_seed(0)
+    x = (
+        torch.randn(4, m.seq_len, m.n_views * m.view_dim, generator=g),
+        torch.randn(4, m.seq_len, m.state_dim, generator=g),
+        torch.rand(4, m.seq_len, 2, generator=g),
+    )
+    with torch.no_grad():
+        a, b = model(*x), torch_last_token_forward(model, *x)
+    return max(float((u - v).abs().max()) for u, v in zip(a, b, strict=True))
 
 
 def bench_torch(cfg, steps, mode):
@@ -349,6 +365,7 @@ def main():
         step_s, compile_s = bench_torch(base, args.steps, mode)
         results[name] = B / step_s
         print(f"{name:18s} {B / step_s:7.0f} windows/s  (first step {compile_s:.1f} s)")
+    print(f"torch last-token forward vs the twin's own, max |diff|: {last_token_check(base):.1e}")
     print("one dropout mask, 256 x 16 x 1024:")
     for name, ms in dropout_draws().items():
         print(f"  {name:44s} {ms:6.1f} ms")

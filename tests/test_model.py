@@ -190,7 +190,7 @@ def test_last_layer_for_the_last_token_alone_equals_the_full_layer(matmul):
 
 
 def test_shared_windows_equal_the_windows_they_stand_for():
-    # Episodes of 1, 3, 5, 40 and 16 samples: shorter than the window, than the draw, and
+    # Episodes of 3, 5, 40, 16 and 1 samples: shorter than the window, than the draw, and
     # longer than both, so ends wrap once, several times or not at all.
     lens = [3, 5, 40, 16, 1]
     starts = np.cumsum([0, *lens[:-1]])
@@ -226,3 +226,24 @@ def test_frame_index_input_equals_the_gathered_windows():
     plain = model.apply({"params": params}, store[win], st, tf)
     for a, b in zip(shared, plain, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize("width_in, width_out", [(16, 4), (4, 16)])
+def test_bf16_matmul_gradients_equal_the_rounded_float32_ones_also_under_vmap(width_in, width_out):
+    # Both forms of the weight gradient (the narrower operand transposed: x^T g, or (g^T x)^T)
+    # against float32 math on bf16-rounded inputs; member i of a vmap equals its own call.
+    from vfjax.model import bf16_matmul
+
+    k1, k2 = jax.random.split(jax.random.key(0))
+    x = jax.random.normal(k1, (3, 8, 5, width_in))
+    w = jax.random.normal(k2, (3, width_in, width_out))
+    bf = lambda a: a.astype(jnp.bfloat16).astype(jnp.float32)  # noqa: E731
+    loss = lambda x, w: jnp.sum(jnp.sin(bf16_matmul(x, w)))  # noqa: E731
+    ref = lambda x, w: jnp.sum(jnp.sin(bf(x) @ bf(w)))  # noqa: E731
+    gx, gw = jax.vmap(jax.grad(loss, argnums=(0, 1)))(x, w)
+    for i in range(3):
+        rx, rw = jax.grad(ref, argnums=(0, 1))(x[i], w[i])
+        np.testing.assert_allclose(gx[i], rx, rtol=0.02, atol=0.02 * float(jnp.abs(rx).max()))
+        np.testing.assert_allclose(gw[i], rw, rtol=0.02, atol=0.02 * float(jnp.abs(rw).max()))
+        one = jax.grad(loss, argnums=(0, 1))(x[i], w[i])
+        np.testing.assert_allclose(one[1], gw[i], rtol=1e-6, atol=1e-6)

@@ -189,3 +189,22 @@ def test_windows_sharing_frames_are_the_windows_of_their_label_rows(toy):
     )
     with pytest.raises(ValueError, match=r"multiple of train\.windows_per_draw"):
         override(CFG, ["train.windows_per_draw=3"])
+
+
+def test_an_epoch_with_windows_sharing_frames_trains_alike_mapped_and_vmapped(toy):
+    from vfjax.run import members_epoch
+
+    data, _, n_train = toy
+    cfg = override(CFG, ["train.windows_per_draw=4"])
+    trainer = make_train(cfg, data, n_train)
+    hp = stack_members([HParams.from_config(cfg, seed=s) for s in (0, 1)])
+    out = {}
+    for strategy in ("map", "vmap"):
+        epoch = jax.jit(members_epoch(trainer, strategy))
+        state, first = epoch(jax.jit(jax.vmap(trainer.init))(hp), hp, data)
+        for _ in range(2):
+            state, last = epoch(state, hp, data)
+        out[strategy] = (first, last)
+    first, last = out["map"]
+    assert np.all(np.isfinite(last["loss"])) and np.all(last["loss"] < first["loss"])
+    np.testing.assert_allclose(out["vmap"][1]["val_mse"], last["val_mse"], rtol=1e-4)

@@ -142,10 +142,11 @@ class TrainConfig:
     members: str = "auto"
     # Windows per sampler draw. 1: the paper's sampler, every window of a batch drawn on its
     # own. K > 1: each draw is a window end r and the batch holds the K consecutive windows
-    # ending at r..r+K-1 (wrapping to the episode's start past its end, so every window of an
-    # episode keeps its share of the draws), batch_size / K draws a step; the K windows share
-    # S + K - 1 frames, so the vision projection, half the model's FLOPs, runs on those frames
-    # once instead of K * S times. docs/training.md has what it costs and saves.
+    # ending at r..r+K-1 (wrapping to the episode's start past its end), batch_size / K draws
+    # a step; the K windows share S + K - 1 frames, so the vision projection, half the model's
+    # FLOPs, runs on those frames once instead of K * S times. The groups keep their shares,
+    # but the ends after r follow the episode, not the sampler's weights within it: the
+    # takeover cap holds only for the drawn ends. docs/training.md has what it costs and saves.
     windows_per_draw: int = 1
 
     def __post_init__(self):

@@ -54,9 +54,9 @@ def _transposed(a: jax.Array) -> jax.Array:
     `x^T g` of the vision projection: 80 ms against 21 ms with this). An index gather is a
     transpose XLA does not fold; elsewhere the plain transpose is kept.
     """
-    if jax.default_backend() != "cpu":
-        return a.T
     n, d = a.shape
+    if jax.default_backend() != "cpu" or n * d >= 2**31:  # int32 indices (x64 is off)
+        return a.T
     i = jax.lax.optimization_barrier(jnp.arange(n * d, dtype=jnp.int32))
     return a.reshape(-1)[(i % n) * d + i // n].reshape(d, n)
 
