@@ -184,11 +184,10 @@ def build_train_data(
     val_rows = np.zeros(padded, np.int32)
     val_rows[: len(val)] = val
     val_valid = np.arange(padded) < len(val)
-    features = jnp.asarray(_feature_array(corpus.features))
     data = TrainData(
         # As stored (float16 by default): half the device memory and half the bytes each
         # step's gather moves; `features_for` widens a gathered batch exactly.
-        features=features,
+        features=jnp.asarray(_feature_array(corpus.features)),
         state=jnp.asarray(corpus.state, jnp.float32),
         time=time_features(corpus.timestamp, duration, cfg.model),
         first_row=jnp.asarray(first_row),

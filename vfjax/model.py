@@ -51,7 +51,7 @@ def _transposed(a: jax.Array) -> jax.Array:
     XLA's CPU backend runs a bf16-in/f32-out dot on its fast path (YNNPACK, the AMX units) only
     when both operands are in canonical form; given `a.T` it folds the transpose into the dot's
     dimension numbers and then widens both operands to float32 instead (a weight gradient
-    `x^T g` of the vision projection: 80 ms against 21 ms with this). An index gather is a
+    `x^T g` of the vision projection: 80-89 ms against 20 ms with this). An index gather is a
     transpose XLA does not fold; elsewhere the plain transpose is kept.
     """
     n, d = a.shape
@@ -233,7 +233,7 @@ class QKVProj(nn.Module):
 class CausalSelfAttention(nn.Module):
     """Causal multi-head self-attention. With `last_query_only` only the window's last position
     is a query (it sees every key, so no mask): what the last layer of a window whose heads read
-    only the last token needs, for about a third of the body's FLOPs less."""
+    only the last token needs (of a 2-layer body's FLOPs, about two fifths fewer)."""
 
     cfg: ModelConfig
 
