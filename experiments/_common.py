@@ -90,6 +90,18 @@ def inputs(args):
     return fs, cfg, stages, anns
 
 
+def run_assets(args, fs, stages, annotations=None) -> dict[str, Any]:
+    """The assets a run records (as `vf train` writes them): store, encoder, task and the
+    annotation directories (`annotations`, else `--annotations`, else none)."""
+    dirs = annotations if annotations is not None else args.annotations
+    return {
+        "store": {"url": str(args.store)},
+        "encoder": fs.provenance(),
+        "task": stages.name,
+        "annotations": [str(a) for a in dirs] if dirs else None,
+    }
+
+
 def fresh(out: Path) -> Path:
     if out.exists():
         shutil.rmtree(out)

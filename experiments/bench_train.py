@@ -213,30 +213,10 @@ def weight_gradient_forms():
     }
 
 
-def torch_last_token_forward(model, features, state, time_f):
-    """The twin's forward with its last layer run for the last token alone (as vfjax does): the
-    same outputs as `model(features, state, time_f)`, fewer FLOPs; the fair PyTorch baseline
-    for that lever."""
-    nn = torch.nn
-    S = features.shape[1]
-    x = model.vision_proj(features) + model.state_proj(state) + model.time_proj(time_f)
-    x = x + model.pos_embed[:S]
-    mask = nn.Transformer.generate_square_subsequent_mask(S, device=x.device, dtype=x.dtype)
-    *body, last = model.layers
-    for layer in body:
-        x = layer(x, src_mask=mask, is_causal=True)
-    h = last.norm1(x)
-    a = last.self_attn(h[:, -1:], h, h, need_weights=False)[0]
-    x = x[:, -1:] + last.dropout1(a)
-    ff = last.linear2(last.dropout(last.activation(last.linear1(last.norm2(x)))))
-    x = x + last.dropout2(ff)
-    h = model.final_norm(x[:, -1])
-    return model.mc_head(h), model.bin_head(model.bin_drop(h))
-
-
 def last_token_check(cfg) -> float:
-    """Largest difference between `torch_last_token_forward` and the twin's forward (eval)."""
+    """Largest difference between the twin's `last_token_only` forward and its full one (eval)."""
     m = cfg.model
+    torch.manual_seed(0)
     model = ValueFormerTorch(vars(m)).eval()
     g = torch.Generator().manual_seed(0)
     x = (
@@ -245,7 +225,7 @@ def last_token_check(cfg) -> float:
         torch.rand(4, m.seq_len, 2, generator=g),
     )
     with torch.no_grad():
-        a, b = model(*x), torch_last_token_forward(model, *x)
+        a, b = model(*x), model(*x, last_token_only=True)
     return max(float((u - v).abs().max()) for u, v in zip(a, b, strict=True))
 
 
@@ -253,11 +233,9 @@ def bench_torch(cfg, steps, mode):
     torch.manual_seed(0)
     m = cfg.model
     model = ValueFormerTorch(vars(m) | {})
-    forward = model
-    if mode.endswith("last"):
-        forward = lambda *x: torch_last_token_forward(model, *x)  # noqa: E731
+    last = mode.endswith("last")
     if mode == "compile":
-        model = forward = torch.compile(model)
+        model = torch.compile(model)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.05)
     B, S, F = cfg.train.batch_size, m.seq_len, m.n_views * m.view_dim
     feats = torch.randn(ROWS, F)
@@ -270,7 +248,7 @@ def bench_torch(cfg, steps, mode):
         win = rows[:, None] + torch.arange(1 - S, 1)
         v, vb = torch.rand(B), (torch.rand(B) > 0.05).float()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode.startswith("bf16")):
-            v_mc, v_bin = forward(feats[win], state[win], tfeat[win])
+            v_mc, v_bin = model(feats[win], state[win], tfeat[win], last_token_only=last)
         alpha = torch.clamp((vb == 0).sum() / (vb == 1).sum().clamp(min=1), 0.1, 10.0)
         loss = bce(v_mc.float(), v) + bce(v_bin.float(), vb, pos_weight=alpha)
         opt.zero_grad(set_to_none=True)

@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Clock, fresh, inputs, parser, stratified_val, table, write_report
+from _common import Clock, fresh, inputs, parser, run_assets, stratified_val, table, write_report
 
 from vfjax.data import load_corpus, store_annotations
 from vfjax.evaluate import evaluate, evaluate_sweep, load_run, members_subset, predict, run_inputs
@@ -100,8 +100,7 @@ def main(argv=None):
     val = stratified_val(fs, manual, args.val_fraction)
     run_sweep(
         spec, cfg, load_corpus(fs), manual, stages.n_stages, out / "sweep", val_episodes=val,
-        assets={"store": {"url": str(args.store)}, "encoder": fs.provenance(),
-                "task": stages.name, "annotations": [str(d) for d in full_dirs]},
+        assets=run_assets(args, fs, stages, annotations=full_dirs),
     )  # fmt: skip
     # Evaluation against the full truth (the assets name the full annotation directories).
     _, sweep_report = evaluate_sweep(out / "sweep", n_boot=0)

@@ -15,7 +15,17 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Clock, fmt, fresh, inputs, parser, stratified_val, table, write_report
+from _common import (
+    Clock,
+    fmt,
+    fresh,
+    inputs,
+    parser,
+    run_assets,
+    stratified_val,
+    table,
+    write_report,
+)
 from sweeps import SWEEPS
 
 from vfjax.data import load_corpus
@@ -41,9 +51,7 @@ def main(argv=None):
     val = stratified_val(fs, anns, args.val_fraction)
     trained = run_sweep(
         spec, cfg, load_corpus(fs), anns, stages.n_stages, out / "sweep", val_episodes=val,
-        assets={"store": {"url": str(args.store)}, "encoder": fs.provenance(),
-                "task": stages.name,
-                "annotations": [str(a) for a in args.annotations] if args.annotations else None},
+        assets=run_assets(args, fs, stages),
     )  # fmt: skip
     rows, sweep_report = evaluate_sweep(out / "sweep", n_boot=0)
     by_shape = {r["shape"]: r for r in rows if not r["ensemble_of_run"]}

@@ -21,7 +21,16 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Clock, fresh, inputs, parser, stratified_val, table, write_report
+from _common import (
+    Clock,
+    fresh,
+    inputs,
+    parser,
+    run_assets,
+    stratified_val,
+    table,
+    write_report,
+)
 
 from vfjax.config import override
 from vfjax.data import build_train_data, load_corpus, n_train_rows
@@ -38,8 +47,7 @@ def main(argv=None):
     out = fresh(args.out)
     fs, cfg, stages, anns = inputs(args)
     corpus = load_corpus(fs)
-    assets = {"store": {"url": str(args.store)}, "encoder": fs.provenance(), "task": stages.name,
-              "annotations": [str(a) for a in args.annotations] if args.annotations else None}  # fmt: skip
+    assets = run_assets(args, fs, stages)
     rows, results = [], {}
     val = stratified_val(fs, anns, args.val_fraction)
     for choice in ("paper", "horizon", "seconds"):

@@ -68,15 +68,29 @@ class ValueFormerTorch(nn.Module):
         self.bin_head = BinaryHead(d)
 
     def forward(
-        self, features: torch.Tensor, state: torch.Tensor, time: torch.Tensor
+        self,
+        features: torch.Tensor,
+        state: torch.Tensor,
+        time: torch.Tensor,
+        last_token_only: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(`V_mc` logit, `V_bin` logit) of the last sample of each window, `[B]` each."""
+        """(`V_mc` logit, `V_bin` logit) of the last sample of each window, `[B]` each.
+
+        `last_token_only` runs the last layer for the last position alone, as vfjax trains (the
+        same outputs, fewer FLOPs); the default is the paper's stack as it is.
+        """
         S = features.shape[1]
         x = self.vision_proj(features) + self.state_proj(state) + self.time_proj(time)
         x = x + self.pos_embed[:S]
         mask = nn.Transformer.generate_square_subsequent_mask(S, device=x.device, dtype=x.dtype)
-        for layer in self.layers:
+        *body, last = self.layers
+        for layer in body if last_token_only else self.layers:
             x = layer(x, src_mask=mask, is_causal=True)
+        if last_token_only:
+            h = last.norm1(x)
+            x = x[:, -1:] + last.dropout1(last.self_attn(h[:, -1:], h, h, need_weights=False)[0])
+            ff = last.linear2(last.dropout(last.activation(last.linear1(last.norm2(x)))))
+            x = x + last.dropout2(ff)
         h = self.final_norm(x[:, -1])
         return self.mc_head(h), self.bin_head(self.bin_drop(h))
 

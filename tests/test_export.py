@@ -161,6 +161,11 @@ def test_jax_and_torch_agree_on_a_trained_checkpoint(run_dir, tmp_path):
             j_mc, j_bin = model.apply({"params": params}, *map(jnp.asarray, x))
             with torch.inference_mode():
                 t_mc, t_bin = twin(*(torch.from_numpy(a) for a in x))
+                # The twin's last-token form (the training benchmark's PyTorch baseline for
+                # vfjax's lever) gives the same outputs.
+                l_mc, l_bin = twin(*(torch.from_numpy(a) for a in x), last_token_only=True)
+            np.testing.assert_allclose(l_mc.numpy(), t_mc.numpy(), atol=1e-5)
+            np.testing.assert_allclose(l_bin.numpy(), t_bin.numpy(), atol=1e-5)
             for a, b in ((j_mc, t_mc), (j_bin, t_bin)):
                 a, b = np.asarray(a), b.numpy()
                 assert np.max(np.abs(a - b)) <= 1e-5, np.max(np.abs(a - b))
