@@ -38,7 +38,13 @@ from features.serve import Critic, CriticServer, ServeOptions
 from features.views import ALOHA_VIEWS
 from vfjax.client import CriticClient
 from vfjax.config import get_config, override
-from vfjax.export import CONFIG_FILE, FORMAT, FORMAT_VERSION, WEIGHTS_FILE, write_safetensors
+from vfjax.formats.export import (
+    CONFIG_FILE,
+    FORMAT,
+    FORMAT_VERSION,
+    WEIGHTS_FILE,
+    write_safetensors,
+)
 
 p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 p.add_argument("--size", default="vit-s16")

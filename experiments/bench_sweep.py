@@ -8,18 +8,13 @@ the per-member throughput. Run: `python experiments/bench_sweep.py [--members 5 
 """
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import jax
-
-sys.path.insert(0, str(Path(__file__).parent))
 from bench_train import corpus
 
-from vfjax.config import get_config
+from vfjax.config import ABLATION_SHAPES, get_config
 from vfjax.data import build_train_data
-from vfjax.labels import ABLATION_SHAPES
 from vfjax.run import members_epoch
 from vfjax.sweep import member_hparams
 from vfjax.train import make_train, stack_members

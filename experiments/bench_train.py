@@ -46,7 +46,7 @@ def corpus(cfg):
         takeover=np.zeros(ROWS, bool),
         episodes=records,
     )
-    from vfjax.annotations import EpisodeAnnotation
+    from vfjax.formats.annotations import EpisodeAnnotation
 
     anns = {
         e: EpisodeAnnotation(e, "failure", stages_done=2, t_fail=40.0) if e % 10 == 0
@@ -171,7 +171,7 @@ def _median_ms(f, *args, repeats=7):
 def dropout_draws():
     """ms for one 256 x 16 x 1024 dropout mask (the FFN's): flax's float32 Bernoulli, bytes
     from 32-bit words (`byte_dropout`, the default), and JAX's own 8-bit bits."""
-    from vfjax.model import byte_dropout
+    from vfjax.ops import byte_dropout
 
     x = jnp.ones((256, 16, 1024), jnp.float32)
     key = jax.random.key(0)
@@ -190,8 +190,8 @@ def dropout_draws():
 def weight_gradient_forms():
     """ms for the vision projection's bf16 matmuls: the forward, its weight gradient x^T g as
     written, the same in float32, the weight gradient's shape in canonical form, and the form
-    `bf16_matmul`'s gradient uses ((g^T x)^T with g^T materialised by `model._transposed`)."""
-    from vfjax.model import _transposed
+    `bf16_matmul`'s gradient uses ((g^T x)^T with g^T materialised by `model.transposed`)."""
+    from vfjax.ops import transposed
 
     bf, f32 = jnp.bfloat16, jnp.float32
     k = jax.random.split(jax.random.key(0), 3)
@@ -208,7 +208,7 @@ def weight_gradient_forms():
         "weight gradient x^T @ g, float32": _median_ms(wgrad32, x, g),
         "same shape canonical [6144,4096] @ g, bf16": _median_ms(mm, xt, g),
         "(g^T x)^T, g^T materialised (vfjax), bf16": _median_ms(
-            jax.jit(lambda a, b: jax.lax.optimization_barrier(mm(_transposed(b), a)).T), x, g
+            jax.jit(lambda a, b: jax.lax.optimization_barrier(mm(transposed(b), a)).T), x, g
         ),
     }
 

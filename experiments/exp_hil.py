@@ -22,11 +22,18 @@ import shutil
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import Clock, fresh, inputs, parser, run_assets, stratified_val, table, write_report
-
 from vfjax.data import load_corpus, store_annotations
 from vfjax.evaluate import evaluate, evaluate_sweep, load_run, members_subset, predict, run_inputs
+from vfjax.pipeline import (
+    Clock,
+    fresh,
+    inputs,
+    parser,
+    run_assets,
+    stratified_val,
+    table,
+    write_report,
+)
 from vfjax.sweep import Group, Sweep, run_sweep
 
 PAPER = {  # Table IV: manual only, manual + intervention single, ensemble

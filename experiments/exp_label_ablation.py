@@ -12,10 +12,10 @@ numbers.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (
+from vfjax.data import load_corpus
+from vfjax.evaluate import evaluate_sweep
+from vfjax.pipeline import (
     Clock,
     fmt,
     fresh,
@@ -26,11 +26,8 @@ from _common import (
     table,
     write_report,
 )
-from sweeps import SWEEPS
-
-from vfjax.data import load_corpus
-from vfjax.evaluate import evaluate_sweep
 from vfjax.sweep import run_sweep
+from vfjax.sweeps import SWEEPS
 
 # Table III (held-out rollouts; legacy four-view single-head recipe, ViT-L/16).
 PAPER = {

@@ -18,10 +18,11 @@ the simulator's time limit, 36 s).
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (
+from vfjax.config import override
+from vfjax.data import build_train_data, load_corpus, n_train_rows
+from vfjax.evaluate import evaluate, load_run, predict, run_inputs
+from vfjax.pipeline import (
     Clock,
     fresh,
     inputs,
@@ -31,10 +32,6 @@ from _common import (
     table,
     write_report,
 )
-
-from vfjax.config import override
-from vfjax.data import build_train_data, load_corpus, n_train_rows
-from vfjax.evaluate import evaluate, load_run, predict, run_inputs
 from vfjax.run import fit
 from vfjax.train import HParams, stack_members
 

@@ -15,12 +15,14 @@ is as good after the same number of epochs.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax
 import numpy as np
-from _common import (
+
+from vfjax.config import override
+from vfjax.data import build_train_data, load_corpus, n_train_rows
+from vfjax.evaluate import evaluate, load_run, predict, run_inputs
+from vfjax.pipeline import (
     Clock,
     fresh,
     inputs,
@@ -30,10 +32,6 @@ from _common import (
     table,
     write_report,
 )
-
-from vfjax.config import override
-from vfjax.data import build_train_data, load_corpus, n_train_rows
-from vfjax.evaluate import evaluate, load_run, predict, run_inputs
 from vfjax.run import fit, load_best_params
 from vfjax.train import HParams, stack_members
 

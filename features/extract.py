@@ -20,7 +20,10 @@ import numpy as np
 import torch
 
 from features.dinov3 import ViewEncoder
-from features.lerobot_io import (
+from features.store_writer import AlreadyComplete, ArrayDef, StoreWriter
+from features.video import VideoMismatch, decode_episode
+from features.views import ViewSet
+from vfjax.formats.lerobot import (
     STATE_KEY,
     TOLERANCE_S,
     DatasetError,
@@ -32,10 +35,7 @@ from features.lerobot_io import (
     open_dataset,
     sample_indices,
 )
-from features.store_writer import AlreadyComplete, ArrayDef, StoreWriter
-from features.video import VideoMismatch, decode_episode
-from features.views import ViewSet
-from vfjax.store import (
+from vfjax.formats.store import (
     FEATURE_DTYPES,
     FEATURES_CHUNK_ROWS,
     FORMAT,
@@ -365,7 +365,7 @@ def extract(
     try:
         writer = StoreWriter(url, header, arrays, capacity, options.force)
     except AlreadyComplete:
-        from vfjax.store import open_store
+        from vfjax.formats.store import open_store
 
         report = Report(url, open_store(url).meta, already_complete=True)
         report.lines = [

@@ -125,7 +125,7 @@ def load_exported(
 
     from safetensors.torch import load_file
 
-    from vfjax.export import WEIGHTS_FILE, load_export_config
+    from vfjax.formats.export import WEIGHTS_FILE, load_export_config
 
     config = load_export_config(directory)
     if config["ensemble"]:

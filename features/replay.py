@@ -17,9 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from features.lerobot_io import TOLERANCE_S, DatasetError, FrameTables, open_dataset, sample_indices
 from features.video import VideoMismatch, decode_episode
 from vfjax.client import CriticClient
+from vfjax.formats.lerobot import (
+    TOLERANCE_S,
+    DatasetError,
+    FrameTables,
+    open_dataset,
+    sample_indices,
+)
 
 ANSWER_COLUMNS = (
     "index", "episode_index", "frame_index", "timestamp", "v_mc", "v_bin", "p_fail", "alert",

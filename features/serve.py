@@ -5,7 +5,7 @@ msgpack-numpy messages (`vfjax.client` defines the wire format), one metadata me
 connect, an HTTP health check (`GET /healthz`) on the same port.
 
 Each connection is a session with its own rolling window of the last `seq_len` ticks, left-padded
-with the episode's first tick until it fills (what `vfjax.model.window_rows` does to the store's
+with the episode's first tick until it fills (what `vfjax.windows.window_rows` does to the store's
 rows in training). A tick crops the views, encodes every view in one batched forward pass whose
 features stay on the device, appends them to the window and runs the head; the answer carries
 `v_mc`, `v_bin`, `p_fail = 1 - v_bin`, whether `p_fail` crosses the alert threshold, and the
@@ -43,9 +43,9 @@ import torch
 from features.dinov3 import ViewEncoder, load_model
 from features.model_torch import load_exported
 from features.views import View, ViewSet
-from vfjax.client import pack, unpack
-from vfjax.export import ExportError, load_export_config
-from vfjax.store import encoder_provenance
+from vfjax.formats.export import ExportError, load_export_config
+from vfjax.formats.store import encoder_provenance
+from vfjax.formats.wire import pack, unpack
 
 log = logging.getLogger("vfjax.serve")
 PROTOCOL = "vfjax-critic"

@@ -1,4 +1,4 @@
-"""The resumable writer of the feature store (format: vfjax/store.py, docs/feature_store.md).
+"""The resumable writer of the feature store (format: vfjax/formats/store.py, docs/feature_store.md).
 
 Protocol. A fresh store gets `journal/plan.json` (the run's settings) first, then its arrays at
 the planned size. Episodes are written in plan order, each to the rows after the previous one;
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import tensorstore as ts
 
-from vfjax.store import (
+from vfjax.formats.store import (
     EPISODE_COLUMNS,
     EPISODE_MARKERS,
     JOURNAL_PREFIX,

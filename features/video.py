@@ -13,7 +13,7 @@ from __future__ import annotations
 import av
 import numpy as np
 
-from features.lerobot_io import VideoSegment
+from vfjax.formats.lerobot import VideoSegment
 
 
 class VideoMismatch(ValueError):

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vfjax.annotations import (
+from vfjax.formats.annotations import (
     AnnotationError,
     EpisodeAnnotation,
     EpisodeInfo,
@@ -24,7 +24,7 @@ from vfjax.annotations import (
     takeover_segments,
     write_annotations,
 )
-from vfjax.stages import get_task, load_task
+from vfjax.formats.stages import get_task, load_task
 
 SANDWICH = get_task("sandwich")
 EPISODES = {

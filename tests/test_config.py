@@ -84,7 +84,7 @@ def test_overrides_parse_to_the_field_type_and_revalidate():
 
 
 def test_label_config_becomes_traced_parameters():
-    p = LabelConfig(shape="c-late", vbin_route="intervals").params()
+    p = L.LabelParams.from_config(LabelConfig(shape="c-late", vbin_route="intervals"))
     assert int(p.shape) == L.SHAPE_NAMES.index("c-late")
     assert bool(p.use_intervals) and bool(p.use_takeovers)
     np.testing.assert_allclose(float(p.gamma), 0.99)

@@ -7,7 +7,7 @@ import matplotlib.image
 import pyarrow.parquet as pq
 import pytest
 
-from vfjax.demo import Demo, DemoError, DemoSize, Step, run_demo
+from vfjax.cli.demo import Demo, DemoError, DemoSize, Step, run_demo
 
 
 @pytest.mark.slow

@@ -148,7 +148,7 @@ def test_a_resampled_episode_counts_as_often_as_it_is_drawn():
 
 
 def test_onsets_follow_the_binary_labels_route():
-    from vfjax.annotations import EpisodeAnnotation, Interval
+    from vfjax.formats.annotations import EpisodeAnnotation, Interval
 
     t = np.arange(20) * 0.5
     none = np.zeros(20, bool)
@@ -168,7 +168,7 @@ def test_onsets_follow_the_binary_labels_route():
 
 
 def test_mistake_events_merge_an_interval_and_its_takeover():
-    from vfjax.annotations import EpisodeAnnotation, Interval
+    from vfjax.formats.annotations import EpisodeAnnotation, Interval
 
     cfg = get_config("paper-hil")
     t = np.arange(20) * 0.5

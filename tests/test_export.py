@@ -14,19 +14,12 @@ from typer.testing import CliRunner
 from vfjax.cli import app
 from vfjax.config import get_config, override
 from vfjax.data import build_train_data, n_train_rows
-from vfjax.export import (
-    ExportError,
-    export_run,
-    flax_to_torch,
-    key_map,
-    read_safetensors,
-    torch_shapes,
-    torch_to_flax,
-    write_safetensors,
-)
-from vfjax.model import ValueFormer, init_params, time_dim, window_rows
+from vfjax.export import export_run, flax_to_torch, key_map, torch_shapes, torch_to_flax
+from vfjax.formats.export import ExportError, read_safetensors, write_safetensors
+from vfjax.model import ValueFormer, init_params, time_dim
 from vfjax.run import fit, load_best_params
 from vfjax.train import HParams, stack_members
+from vfjax.windows import window_rows
 
 CFG = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.003"])
 STORE_META = {
@@ -250,7 +243,7 @@ def test_the_server_averages_an_ensemble_exports_members(run_dir, tmp_path):
     pytest.importorskip("torch")
     from features.dinov3 import ViewEncoder, dinov3_config, load_model
     from features.serve import Critic, ServeOptions, export_views
-    from vfjax.client import pack
+    from vfjax.formats.wire import pack
 
     config = export_run(run_dir, tmp_path / "ens", ensemble=True)
     tiny = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2)
@@ -282,7 +275,7 @@ def test_a_tick_that_fails_in_the_head_leaves_the_session_as_it_was(run_dir, tmp
     pytest.importorskip("torch")
     from features.dinov3 import ViewEncoder, dinov3_config, load_model
     from features.serve import Critic, ServeOptions, export_views
-    from vfjax.client import pack
+    from vfjax.formats.wire import pack
 
     config = export_run(run_dir, tmp_path / "one")
     tiny = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2)

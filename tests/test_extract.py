@@ -17,10 +17,10 @@ import tiny_lerobot as tiny  # noqa: E402
 
 from features.dinov3 import ViewEncoder, dinov3_config, load_model  # noqa: E402
 from features.extract import DatasetSpec, Options, extract  # noqa: E402
-from features.lerobot_io import DatasetError, EpisodeError, FrameTables, open_dataset  # noqa: E402
 from features.video import decode_episode  # noqa: E402
 from features.views import View, ViewSet  # noqa: E402
-from vfjax.store import IncompleteStoreError, open_store  # noqa: E402
+from vfjax.formats.lerobot import DatasetError, EpisodeError, FrameTables, open_dataset  # noqa: E402
+from vfjax.formats.store import IncompleteStoreError, open_store  # noqa: E402
 
 G1 = "datasets/g1_pick_bottle_v21"
 HIGH = "observation.images.cam_high"
@@ -292,8 +292,8 @@ def test_video_disagreeing_with_the_parquet_stops_then_resumes_skipping(tmp_path
 def test_the_pytorch_side_imports_no_jax(shared_dir):
     """transformers imports jax when it is installed; features/ must stop it (docs/design.md)."""
     code = (
-        "import sys; import features.extract_cli, features.extract, features.dinov3; "
-        f"from features.lerobot_io import open_dataset; open_dataset({str(shared_dir / G1)!r}); "
+        "import sys; import vfjax.cli.extract, features.extract, features.dinov3; "
+        f"from vfjax.formats.lerobot import open_dataset; open_dataset({str(shared_dir / G1)!r}); "
         "print(sorted(m for m in ('jax', 'flax', 'optax', 'orbax', 'tensorflow') if m in sys.modules))"
     )
     out = subprocess.run(

@@ -17,7 +17,7 @@ import tiny_lerobot as tiny  # noqa: E402
 
 from features.views import ALOHA_VIEWS, load_views  # noqa: E402
 from vfjax.cli import app  # noqa: E402
-from vfjax.store import EPISODE_MARKERS, IncompleteStoreError, open_store  # noqa: E402
+from vfjax.formats.store import EPISODE_MARKERS, IncompleteStoreError, open_store  # noqa: E402
 
 runner = CliRunner()
 G1 = "datasets/g1_pick_bottle_v21"

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from vfjax import labels as L
 from vfjax import labels_np
+from vfjax.config import ABLATION_SHAPES
 
 GAMMA = 0.99
 PAD = 256  # every property test pads to this length, so each jitted function compiles once
@@ -101,7 +102,7 @@ def test_flat_zero_is_zero_on_failures_and_the_success_curve_on_successes():
 
 
 def test_shape_registry_has_the_five_shapes_and_the_baseline_in_order():
-    assert L.ABLATION_SHAPES == ("mc-smooth", "outcome-scaled", "cliff", "c-linear", "c-late")
+    assert ABLATION_SHAPES == ("mc-smooth", "outcome-scaled", "cliff", "c-linear", "c-late")
     assert L.SHAPE_NAMES[-1] == "flat-zero"
     with pytest.raises(ValueError, match="did you mean 'cliff'"):
         L.shape_index("clif")
@@ -177,7 +178,7 @@ def test_one_compiled_program_holds_every_shape():
 
 def test_vmap_over_label_parameters_matches_separate_runs():
     ep = L.synthetic_episode(120, 6, 2)
-    names = L.ABLATION_SHAPES
+    names = ABLATION_SHAPES
     params = jax.tree.map(
         lambda *xs: jnp.stack(xs),
         *[
@@ -308,7 +309,7 @@ def test_takeover_targets_match_the_segment_by_segment_transcription(flags, stri
 
 
 def test_labels_from_an_annotation_row():
-    from vfjax.annotations import EpisodeAnnotation, Interval
+    from vfjax.formats.annotations import EpisodeAnnotation, Interval
 
     t = np.arange(30) * 0.5
     ann = EpisodeAnnotation(

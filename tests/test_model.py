@@ -8,15 +8,8 @@ import numpy as np
 import pytest
 
 from vfjax.config import ModelConfig, get_config
-from vfjax.model import (
-    ValueFormer,
-    count_params,
-    init_params,
-    shared_windows,
-    time_dim,
-    time_features,
-    window_rows,
-)
+from vfjax.model import ValueFormer, count_params, init_params, time_dim, time_features
+from vfjax.windows import shared_windows, window_rows
 
 
 def block_counts(params):
@@ -152,7 +145,7 @@ def test_bf16_matmuls_stay_close_to_float32_with_float32_gradients():
 
 
 def test_byte_dropout_rounds_the_rate_to_k_over_256_and_keeps_the_mean():
-    from vfjax.model import byte_dropout
+    from vfjax.ops import byte_dropout
 
     x = jnp.ones((64, 1000), jnp.float32)
     key = jax.random.key(3)
@@ -232,7 +225,7 @@ def test_frame_index_input_equals_the_gathered_windows():
 def test_bf16_matmul_gradients_equal_the_rounded_float32_ones_also_under_vmap(width_in, width_out):
     # Both forms of the weight gradient (the narrower operand transposed: x^T g, or (g^T x)^T)
     # against float32 math on bf16-rounded inputs; member i of a vmap equals its own call.
-    from vfjax.model import bf16_matmul
+    from vfjax.ops import bf16_matmul
 
     k1, k2 = jax.random.split(jax.random.key(0))
     x = jax.random.normal(k1, (3, 8, 5, width_in))

@@ -20,7 +20,8 @@ import tiny_lerobot as tiny  # noqa: E402
 from test_extract_cli import VIEWS_TOML  # noqa: E402
 
 from vfjax.cli import app  # noqa: E402
-from vfjax.client import CriticClient, CriticError, health, pack, unpack  # noqa: E402
+from vfjax.client import CriticClient, CriticError, health  # noqa: E402
+from vfjax.formats.wire import pack, unpack  # noqa: E402
 
 runner = CliRunner()
 CAMERA = "observation.images.cam_high"
@@ -36,7 +37,7 @@ def run(*args):
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):
     from features.serve import Critic, CriticServer, ServeOptions, build_encoder
-    from vfjax.export import load_export_config
+    from vfjax.formats.export import load_export_config
 
     tmp = tmp_path_factory.mktemp("serve")
     (tmp / "views.toml").write_text(VIEWS_TOML)
@@ -65,9 +66,10 @@ def offline_values(tmp, episode):
     import jax.numpy as jnp
 
     from vfjax.config import config_from_dict
-    from vfjax.model import ValueFormer, time_features, window_rows
+    from vfjax.formats.store import open_store
+    from vfjax.model import ValueFormer, time_features
     from vfjax.run import load_best_params
-    from vfjax.store import open_store
+    from vfjax.windows import window_rows
 
     cfg = config_from_dict(json.loads((tmp / "run" / "config.json").read_text()))
     params = jax.tree.map(lambda x: x[0], load_best_params(tmp / "run", cfg))

@@ -1,4 +1,4 @@
-"""`vf sim` end to end: a tiny simulated dataset, read back with lerobot and vfjax.annotations.
+"""`vf sim` end to end: a tiny simulated dataset, read back with lerobot and vfjax.formats.annotations.
 
 One dataset per task is generated once per session (six episodes, one of each kind, 64x80 px
 cameras); every test reads it. Physics, rendering and lerobot's writer are the real ones.
@@ -24,8 +24,8 @@ import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
 from features.sim import generate
-from vfjax import annotations as A
-from vfjax.stages import get_task
+from vfjax.formats import annotations as A
+from vfjax.formats.stages import get_task
 
 ONE_OF_EACH = "expert=1,clean=1,retry=1,collapse=1,stuck=1,takeover=1"
 HW = (64, 80)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from vfjax.stages import (
+from vfjax.formats.stages import (
     TASKS,
     PhraseRule,
     StageMatchError,

@@ -1,7 +1,7 @@
 """The feature store's format and completion protocol: the writer's journal, the reader's checks.
 
 These tests write synthetic rows through `features.store_writer` (tensorstore and numpy only,
-no torch) and read them back with `vfjax.store`.
+no torch) and read them back with `vfjax.formats.store`.
 """
 
 import json
@@ -13,7 +13,7 @@ import pytest
 import tensorstore as ts
 
 from features.store_writer import AlreadyComplete, ArrayDef, StoreWriter
-from vfjax import store as S
+from vfjax.formats import store as S
 
 ARRAYS = {
     "features": ArrayDef("float16", 6, 4),
@@ -195,7 +195,7 @@ def test_killed_mid_episode_rows_are_rewritten(tmp_path):
 
 
 def test_the_reader_imports_neither_torch_nor_jax():
-    code = "import sys, vfjax.store; print(sorted(m for m in ('torch', 'jax', 'transformers', 'lerobot') if m in sys.modules))"
+    code = "import sys, vfjax.formats.store; print(sorted(m for m in ('torch', 'jax', 'transformers', 'lerobot') if m in sys.modules))"
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 from toy import toy_corpus
 
-from vfjax.config import get_config, override
+from vfjax.config import ABLATION_SHAPES, get_config, override
 from vfjax.data import build_train_data, n_train_rows
-from vfjax.labels import ABLATION_SHAPES
 from vfjax.run import fit
 from vfjax.sweep import Group, Sweep, member_hparams, run_sweep
 from vfjax.train import stack_members
@@ -114,8 +113,7 @@ def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
 
 
 def test_named_sweeps_are_well_formed():
-    sys.path.insert(0, str(ROOT / "experiments"))
-    from sweeps import SWEEPS
+    from vfjax.sweeps import SWEEPS
 
     assert {"label-ablation", "seq-len", "seeds", "hil-grid"} <= set(SWEEPS)
     for sweep in SWEEPS.values():

@@ -161,7 +161,7 @@ def test_windows_sharing_frames_are_the_windows_of_their_label_rows(toy):
     # train.windows_per_draw=K: the batch's shared frames, read through the frame index, are
     # exactly the windows ending at the rows whose labels the loss reads.
     from vfjax.data import features_for
-    from vfjax.model import window_rows
+    from vfjax.windows import window_rows
 
     data, _, n_train = toy
     S = CFG.model.seq_len

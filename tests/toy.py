@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from vfjax.annotations import EpisodeAnnotation
 from vfjax.data import Corpus, EpisodeRecord
+from vfjax.formats.annotations import EpisodeAnnotation
 
 
 def toy_corpus(n_episodes=24, n_views=2, view_dim=32, state_dim=14, n_stages=4, seed=0):
@@ -54,7 +54,7 @@ def toy_corpus(n_episodes=24, n_views=2, view_dim=32, state_dim=14, n_stages=4, 
 def toy_store(url, corpus, *, fps=30.0, stride_s=0.5, encoder=None):
     """Write `corpus` as a real feature store (features.store_writer: tensorstore, no torch)."""
     from features.store_writer import ArrayDef, StoreWriter
-    from vfjax import store as S
+    from vfjax.formats import store as S
 
     n_views = 2
     width = corpus.features.shape[1]

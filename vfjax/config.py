@@ -1,7 +1,8 @@
 """Frozen, validated configuration and the registry of named configurations.
 
 Static settings (shapes, counts, file layout) live here; values that a sweep varies are copied
-into small pytrees (e.g. `vfjax.labels.LabelParams`) so that changing them never recompiles.
+into small pytrees (e.g. `vfjax.labels.LabelParams.from_config`) so that changing them never
+recompiles. A leaf module: it imports nothing of vfjax, so `vf config` answers without jax.
 Each field's comment is its documentation; `vf config show NAME` prints a whole configuration.
 """
 
@@ -15,7 +16,19 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from vfjax.labels import SHAPE_NAMES, LabelParams
+# The label shapes, in the order that is part of the contract: a shape's index is what sweeps
+# trace and checkpoints record. `vfjax.labels.SHAPES` maps each name to its function (and checks
+# at import that its keys are these, in this order). The last is the naive baseline.
+SHAPE_NAMES: tuple[str, ...] = (
+    "mc-smooth",
+    "outcome-scaled",
+    "cliff",
+    "c-linear",
+    "c-late",
+    "flat-zero",
+)
+# The five shapes of the paper's labeling-scheme comparison (Table III), without the baseline.
+ABLATION_SHAPES: tuple[str, ...] = SHAPE_NAMES[:5]
 
 
 def _check(ok: bool, message: str) -> None:
@@ -27,7 +40,7 @@ def _check(ok: bool, message: str) -> None:
 class LabelConfig:
     """The per-frame targets (paper: stage-aware labels, the sharp target, takeovers)."""
 
-    shape: str = "mc-smooth"  # failure shape of V_mc: one of vfjax.labels.SHAPE_NAMES
+    shape: str = "mc-smooth"  # failure shape of V_mc: one of SHAPE_NAMES
     gamma: float = 0.99  # horizon discount per sample (paper: 0.99 in all experiments)
     rho: float = 0.25  # C-late: share of the pre-failure window that diverges (paper: 0.25)
     vbin_route: str = "single-point"  # V_bin from "single-point" t_fail or mistake "intervals"
@@ -54,25 +67,6 @@ class LabelConfig:
         _check(0.0 <= self.takeover_weight, "labels.takeover_weight must be >= 0")
         _check(0.0 <= self.takeover_severity <= 1.0, "labels.takeover_severity must be in [0, 1]")
         _check(self.dip_ramp_s >= 0.0, "labels.dip_ramp_s must be >= 0")
-
-    def params(self, **overrides) -> LabelParams:
-        """The traced form of these settings, for `vfjax.labels.episode_labels`.
-
-        `overrides` replace `LabelParams.create` arguments (a sweep member's label values).
-        """
-        values = dict(
-            shape=self.shape,
-            gamma=self.gamma,
-            rho=self.rho,
-            lead_s=self.lead_s,
-            ambiguous_s=self.ambiguous_s,
-            takeover_weight=self.takeover_weight,
-            takeover_severity=self.takeover_severity,
-            dip_ramp_s=self.dip_ramp_s,
-            use_intervals=self.vbin_route == "intervals",
-            use_takeovers=self.use_takeovers,
-        )
-        return LabelParams.create(**(values | overrides))
 
 
 @dataclass(frozen=True)
@@ -175,7 +169,7 @@ class DataConfig:
     """How samples are drawn from episodes (paper: every 15 frames at 30 fps)."""
 
     stride_s: float = 0.5  # seconds between samples
-    task: str = "sandwich"  # stage vocabulary for free-text reasons (vfjax.stages.TASKS)
+    task: str = "sandwich"  # stage vocabulary for free-text reasons (vfjax.formats.stages.TASKS)
 
     def __post_init__(self):
         _check(self.stride_s > 0.0, f"data.stride_s must be > 0, got {self.stride_s}")

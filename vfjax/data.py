@@ -224,7 +224,7 @@ def describe(split: Split) -> str:
 
 
 def load_corpus(store, arrays: dict[str, np.ndarray] | None = None) -> Corpus:
-    """A `vfjax.store.FeatureStore` read into host memory as a `Corpus` (`arrays`: the store's
+    """A `vfjax.formats.store.FeatureStore` read into host memory as a `Corpus` (`arrays`: the store's
     arrays when the caller has loaded them already)."""
     arrays = store.load() if arrays is None else arrays
     ep = store.episodes
@@ -258,7 +258,7 @@ def store_annotations(store, task, annotation_dirs: Sequence | None = None):
     """
     from pathlib import Path
 
-    from vfjax.annotations import EpisodeInfo, read_annotations
+    from vfjax.formats.annotations import EpisodeInfo, read_annotations
 
     sources = store.meta["sources"]
     if annotation_dirs is not None and len(annotation_dirs) != len(sources):

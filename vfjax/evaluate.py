@@ -166,7 +166,7 @@ def mistake_segments(
     annotated intervals (interval route, when the episode has any), else for a failure the
     single point (`[t_fail, end)`, or from the stage-derived `k_fail` sample when only the stage
     is known); plus takeovers if the labels use them; overlapping ones merged."""
-    from vfjax.annotations import takeover_segments
+    from vfjax.formats.annotations import takeover_segments
 
     segments: list[tuple[float, float]] = []
     if cfg.labels.vbin_route == "intervals" and annotation.intervals:
@@ -185,7 +185,8 @@ def mistake_segments(
 
 def _predict_fn(cfg: Config, chunk: int):
     from vfjax.data import features_for
-    from vfjax.model import ValueFormer, window_rows
+    from vfjax.model import ValueFormer
+    from vfjax.windows import window_rows
 
     model = ValueFormer(cfg.model)
     S = cfg.model.seq_len
@@ -229,8 +230,8 @@ def predict(
     be present and labelled; `other_store`: the store is not the one the run was trained on, so
     its episode ids mean other episodes and every labelled episode is evaluated ("val").
     """
-    from vfjax.annotations import takeover_segments
     from vfjax.data import build_train_data, load_corpus
+    from vfjax.formats.annotations import takeover_segments
     from vfjax.labels import Labels
     from vfjax.model import time_features
     from vfjax.run import load_best_params
@@ -275,8 +276,9 @@ def predict(
     v_mc, v_bin = np.asarray(v_mc)[:, :n], np.asarray(v_bin)[:, :n]
 
     from vfjax.data import row_labels
+    from vfjax.labels import LabelParams
 
-    lab: Labels = jax.device_get(jax.jit(row_labels)(data, cfg.labels.params()))
+    lab: Labels = jax.device_get(jax.jit(row_labels)(data, LabelParams.from_config(cfg.labels)))
     train_set, val_set = set(data_split.train), set(data_split.val)
     ep_table = store.episodes
     episodes, split_col = [], np.empty(n, object)
@@ -649,8 +651,8 @@ def _conformal(eps, cols, p_fail, alpha, seed):
 def run_inputs(run: RunInfo, store_url=None, annotation_dirs=None, task_file=None):
     """(store, stages, annotations) of a run: its own store and task unless given others."""
     from vfjax.data import store_annotations
-    from vfjax.stages import get_task, load_task
-    from vfjax.store import open_store
+    from vfjax.formats.stages import get_task, load_task
+    from vfjax.formats.store import open_store
 
     url = store_url or run.store_url
     if url is None:
@@ -738,7 +740,7 @@ def evaluate_run(
 def hparam_text(name: str, value) -> str:
     """A member's hyperparameter as a reader wants it (label shapes by name)."""
     if name == "label_shape":
-        from vfjax.labels import SHAPE_NAMES
+        from vfjax.config import SHAPE_NAMES
 
         return SHAPE_NAMES[int(value)]
     return str(value)

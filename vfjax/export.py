@@ -1,8 +1,7 @@
 """Export a run's inference parameters for the PyTorch twin: `model.safetensors` + `config.json`.
 
-numpy only (vfjax never imports torch). The safetensors file is written by hand: an 8-byte
-little-endian header length, a JSON header giving each tensor's dtype, shape and byte range,
-then the raw little-endian bytes. Parameter names are `features.model_torch.ValueFormerTorch`'s;
+The files' format (safetensors by hand, the config schema, the reader) is
+`vfjax.formats.export`; this module is the JAX core's side of it. Parameter names are `features.model_torch.ValueFormerTorch`'s;
 `key_map` is the one explicit map from Flax paths to them, with the transposes spelled out
 (Flax's Dense kernel is `[in, out]`, torch's Linear weight `[out, in]`). Key counts and shapes
 are asserted on the way out.
@@ -16,10 +15,6 @@ configuration (architecture, time-feature choice, nominal horizon), the views, t
 record from the feature store, the stride, the state width, the alert threshold (copied from
 `RUN/eval/metrics.json` when evaluation wrote one, else 0.5 with `"threshold_source":
 "default"`), and the exported members' hyperparameters.
-
-Like `vfjax.annotations`, this module imports no jax at its top level (the run is read inside
-`export_run`), so the PyTorch side reads exports through `load_export_config` and
-`read_safetensors` without pulling in jax.
 """
 
 from __future__ import annotations
@@ -31,106 +26,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from vfjax.formats.export import (
+    CONFIG_FILE,
+    DEFAULT_THRESHOLD,
+    FORMAT,
+    FORMAT_VERSION,
+    WEIGHTS_FILE,
+    ExportError,
+    write_safetensors,
+)
+
 if TYPE_CHECKING:
     from vfjax.config import Config, ModelConfig
-
-FORMAT = "vfjax-critic-export"
-FORMAT_VERSION = 1
-WEIGHTS_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
-DEFAULT_THRESHOLD = 0.5
-
-# numpy dtype -> safetensors dtype tag (the format's own names).
-_ST_DTYPES = {
-    "float32": "F32",
-    "float16": "F16",
-    "float64": "F64",
-    "int64": "I64",
-    "int32": "I32",
-    "int16": "I16",
-    "int8": "I8",
-    "uint8": "U8",
-    "bool": "BOOL",
-}
-_NP_DTYPES = {v: k for k, v in _ST_DTYPES.items()}
-
-
-class ExportError(ValueError):
-    """A run that cannot be exported, or an export that cannot be read."""
-
-
-# ------------------------------------------------------------------------------ safetensors
-
-
-def write_safetensors(
-    path: str | Path, tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str] | None = None
-) -> None:
-    """Write `tensors` (name -> array) as a safetensors file, atomically."""
-    header: dict[str, Any] = {}
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
-    blobs, offset = [], 0
-    for name in sorted(tensors):
-        a = np.asarray(tensors[name])
-        if a.dtype.name not in _ST_DTYPES:
-            raise ExportError(f"tensor {name!r}: dtype {a.dtype} has no safetensors tag")
-        data = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
-        header[name] = {
-            "dtype": _ST_DTYPES[a.dtype.name],
-            "shape": list(a.shape),
-            "data_offsets": [offset, offset + len(data)],
-        }
-        blobs.append(data)
-        offset += len(data)
-    text = json.dumps(header, separators=(",", ":")).encode("utf-8")
-    text += b" " * (-len(text) % 8)  # the data starts 8-byte aligned
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as f:
-        f.write(np.uint64(len(text)).astype("<u8").tobytes())
-        f.write(text)
-        for data in blobs:
-            f.write(data)
-    tmp.replace(path)
-
-
-def read_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """(name -> array, metadata) of a safetensors file; checks the byte ranges."""
-    raw = Path(path).read_bytes()
-    if len(raw) < 8:
-        raise ExportError(f"{path}: too short for a safetensors file")
-    n = int(np.frombuffer(raw[:8], "<u8")[0])
-    if 8 + n > len(raw):
-        raise ExportError(f"{path}: header length {n} runs past the end of the file")
-    try:
-        header = json.loads(raw[8 : 8 + n])
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ExportError(f"{path}: the header is not JSON ({e})") from None
-    metadata = header.pop("__metadata__", {})
-    body = memoryview(raw)[8 + n :]
-    out = {}
-    for name, entry in header.items():
-        try:
-            start, end = (int(x) for x in entry["data_offsets"])
-            shape = [int(x) for x in entry["shape"]]
-            tag = entry["dtype"]
-        except (KeyError, TypeError, ValueError):
-            raise ExportError(f"{path}: tensor {name!r} has a malformed header entry") from None
-        if tag not in _NP_DTYPES:
-            raise ExportError(
-                f"{path}: tensor {name!r} is {tag}; this reader takes {', '.join(_NP_DTYPES)}"
-            )
-        dtype = np.dtype(_NP_DTYPES[tag]).newbyteorder("<")
-        want = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        if not 0 <= start <= end <= len(body) or end - start != want:
-            raise ExportError(
-                f"{path}: tensor {name!r} spans bytes [{start}, {end}) of a {len(body)}-byte "
-                f"body, its shape {shape} x {dtype.itemsize} bytes needs {want}"
-            )
-        a = np.frombuffer(body[start:end], dtype=dtype)
-        out[name] = a.reshape(shape).astype(dtype.newbyteorder("="))
-    return out, metadata
-
 
 # ------------------------------------------------------------------------------- key map
 
@@ -289,7 +196,7 @@ def _store_meta(run_dir: Path, assets: dict[str, Any]) -> dict[str, Any]:
     url = store.get("url")
     if not url:
         raise ExportError(f"{run_dir}/assets.json records no feature store")
-    from vfjax.store import StoreError, open_store
+    from vfjax.formats.store import StoreError, open_store
 
     try:
         return open_store(url).meta
@@ -341,8 +248,8 @@ def export_run(
 
     Returns the exported config.json as a dict.
     """
+    from vfjax.formats.store import encoder_provenance
     from vfjax.run import load_best_params
-    from vfjax.store import encoder_provenance
 
     run_dir, out = Path(run_dir).absolute(), Path(out)
     cfg, assets = load_run_config(run_dir)
@@ -427,19 +334,3 @@ def _check_widths(model: ModelConfig, meta: dict[str, Any], run_dir: Path) -> No
             f"{run_dir}: the store has {got[0]} views x {got[1]} dims and state {got[2]}, the "
             f"model {want[0]} x {want[1]} and state {want[2]}"
         )
-
-
-def load_export_config(directory: str | Path) -> dict[str, Any]:
-    """An export's config.json, checked for its format tag and version."""
-    path = Path(directory) / CONFIG_FILE
-    if not path.is_file():
-        raise ExportError(f"{directory}: not an export (no {CONFIG_FILE}); run `vf export` first")
-    config = json.loads(path.read_text())
-    if config.get("format") != FORMAT or config.get("format_version") != FORMAT_VERSION:
-        raise ExportError(
-            f"{path}: format {config.get('format')!r} version {config.get('format_version')!r}, "
-            f"this vfjax reads {FORMAT!r} version {FORMAT_VERSION}"
-        )
-    if not (Path(directory) / WEIGHTS_FILE).is_file():
-        raise ExportError(f"{directory}: no {WEIGHTS_FILE}")
-    return config

@@ -22,11 +22,14 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Callable
+from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from vfjax.config import SHAPE_NAMES, LabelConfig
 
 Array = jax.Array
 
@@ -97,9 +100,8 @@ SHAPES: dict[str, ShapeFn] = {
     "c-late": _c_late,
     "flat-zero": _flat_zero,
 }
-SHAPE_NAMES: tuple[str, ...] = tuple(SHAPES)
-# The five shapes of the paper's labeling-scheme comparison (Table III), without the baseline.
-ABLATION_SHAPES: tuple[str, ...] = SHAPE_NAMES[:5]
+if tuple(SHAPES) != SHAPE_NAMES:  # the names are the configuration's, the functions these
+    raise ImportError(f"vfjax.labels.SHAPES {tuple(SHAPES)} != vfjax.config.SHAPE_NAMES")
 
 
 def shape_index(name: str) -> int:
@@ -152,33 +154,45 @@ class LabelParams:
     use_takeovers: Array  # bool: add takeover-derived segments (False ignores the flag)
 
     @classmethod
-    def create(
-        cls,
-        shape: str | int = "mc-smooth",
-        gamma: float = 0.99,
-        rho: float = 0.25,
-        lead_s: float = 1.5,
-        ambiguous_s: float = 5.0,
-        takeover_weight: float = 0.5,
-        takeover_severity: float = 0.5,
-        dip_ramp_s: float = 1.0,
-        use_intervals: bool = False,
-        use_takeovers: bool = True,
-    ) -> LabelParams:
+    def from_config(cls, cfg: LabelConfig, **overrides: Any) -> LabelParams:
+        """The traced form of a `LabelConfig`; `overrides` replace fields by LabelParams'
+        names (a sweep member's label values)."""
+        values = dict(
+            shape=cfg.shape,
+            gamma=cfg.gamma,
+            rho=cfg.rho,
+            lead_s=cfg.lead_s,
+            ambiguous_s=cfg.ambiguous_s,
+            takeover_weight=cfg.takeover_weight,
+            takeover_severity=cfg.takeover_severity,
+            dip_ramp_s=cfg.dip_ramp_s,
+            use_intervals=cfg.vbin_route == "intervals",
+            use_takeovers=cfg.use_takeovers,
+        )
+        unknown = set(overrides) - set(values)
+        if unknown:
+            raise ValueError(f"unknown label value(s) {sorted(unknown)} (known: {sorted(values)})")
+        values |= overrides
+        shape = values["shape"]
         index = shape_index(shape) if isinstance(shape, str) else int(shape)
         f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(
             shape=jnp.asarray(index, jnp.int32),
-            gamma=f32(gamma),
-            rho=f32(rho),
-            lead_s=f32(lead_s),
-            ambiguous_s=f32(ambiguous_s),
-            takeover_weight=f32(takeover_weight),
-            takeover_severity=f32(takeover_severity),
-            dip_ramp_s=f32(dip_ramp_s),
-            use_intervals=jnp.asarray(use_intervals, bool),
-            use_takeovers=jnp.asarray(use_takeovers, bool),
+            gamma=f32(values["gamma"]),
+            rho=f32(values["rho"]),
+            lead_s=f32(values["lead_s"]),
+            ambiguous_s=f32(values["ambiguous_s"]),
+            takeover_weight=f32(values["takeover_weight"]),
+            takeover_severity=f32(values["takeover_severity"]),
+            dip_ramp_s=f32(values["dip_ramp_s"]),
+            use_intervals=jnp.asarray(values["use_intervals"], bool),
+            use_takeovers=jnp.asarray(values["use_takeovers"], bool),
         )
+
+    @classmethod
+    def create(cls, **values: Any) -> LabelParams:
+        """By LabelParams' field names; any left out take `LabelConfig`'s defaults."""
+        return cls.from_config(LabelConfig(), **values)
 
 
 @flax.struct.dataclass
@@ -350,7 +364,7 @@ def inputs_from_annotation(
     duration: float | None = None,
     length: int | None = None,
 ) -> EpisodeInputs:
-    """Padded inputs of one episode from its `vfjax.annotations.EpisodeAnnotation`.
+    """Padded inputs of one episode from its `vfjax.formats.annotations.EpisodeAnnotation`.
 
     `t` are the episode's sample times (the feature store's `timestamp` rows, from 0).
     """

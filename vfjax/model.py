@@ -20,83 +20,10 @@ import jax
 import jax.numpy as jnp
 
 from vfjax.config import ModelConfig
+from vfjax.ops import bf16_matmul, byte_dropout
 
 # torch's LayerNorm epsilon (flax defaults to 1e-6): the exported twin must compute the same.
 LayerNorm = functools.partial(nn.LayerNorm, epsilon=1e-5)
-
-
-@jax.custom_vjp
-def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
-    """`x @ w` with bfloat16 inputs and float32 accumulation, forward and backward.
-
-    Plain `dtype=bfloat16` layers run bf16-in/bf16-out matmuls, which take a slow path on these
-    CPUs; bf16-in/f32-out ones use the AMX units. The custom gradient keeps the backward matmuls
-    on the same fast path (docs/benchmarks.md).
-    """
-    return _bf16_dot(x, w)
-
-
-def _bf16_dot(x, w):
-    bf = jnp.bfloat16
-    return jnp.matmul(x.astype(bf), w.astype(bf), preferred_element_type=jnp.float32)
-
-
-def _bf16_fwd(x, w):
-    return _bf16_dot(x, w), (x, w)
-
-
-def _transposed(a: jax.Array) -> jax.Array:
-    """`a.T` of a 2-D array, materialised row-major on a CPU.
-
-    XLA's CPU backend runs a bf16-in/f32-out dot on its fast path (YNNPACK, the AMX units) only
-    when both operands are in canonical form; given `a.T` it folds the transpose into the dot's
-    dimension numbers and then widens both operands to float32 instead (a weight gradient
-    `x^T g` of the vision projection: 80-89 ms against 20 ms with this). An index gather is a
-    transpose XLA does not fold; elsewhere the plain transpose is kept.
-    """
-    n, d = a.shape
-    if jax.default_backend() != "cpu" or n * d >= 2**31:  # int32 indices (x64 is off)
-        return a.T
-    i = jax.lax.optimization_barrier(jnp.arange(n * d, dtype=jnp.int32))
-    return a.reshape(-1)[(i % n) * d + i // n].reshape(d, n)
-
-
-def _bf16_bwd(res, g):
-    x, w = res
-    bf = jnp.bfloat16
-    gx = _bf16_dot(g, _transposed(w.astype(bf)))
-    x2 = x.reshape(-1, x.shape[-1]).astype(bf)
-    g2 = g.reshape(-1, g.shape[-1]).astype(bf)
-    # Transpose the narrower operand: x^T g, or (g^T x)^T with the final (small) transpose
-    # kept out of the dot behind a barrier.
-    if x2.shape[1] <= g2.shape[1]:
-        gw = _bf16_dot(_transposed(x2), g2)
-    else:
-        gw = jax.lax.optimization_barrier(_bf16_dot(_transposed(g2), x2)).T
-    return gx.astype(x.dtype), gw.astype(w.dtype)
-
-
-bf16_matmul.defvjp(_bf16_fwd, _bf16_bwd)
-
-
-def byte_dropout(key: jax.Array, x: jax.Array, rate: float) -> jax.Array:
-    """Inverted dropout whose decisions are bytes: four from each 32-bit threefry word.
-
-    Flax's `nn.Dropout` draws one float32 uniform per element (one threefry call each), which
-    at the paper's shapes is a sixth to a third of a training step on a CPU. Here one is dropped
-    where its byte is below `round(rate * 256)`: the rate is rounded to k / 256 (0.2 -> 51 / 256
-    = 0.1992, 0.4 -> 0.3984) and the kept values are scaled by the exact 1 / keep probability,
-    so the expectation is unchanged. Threefry is counter-based, so under `vmap` each member's
-    mask equals its single run's.
-    """
-    threshold = round(rate * 256)
-    if threshold == 0:
-        return x
-    keep = 1.0 - threshold / 256.0
-    n = x.size
-    words = jax.random.bits(key, (-(-n // 4),), jnp.uint32)
-    b = jax.lax.bitcast_convert_type(words, jnp.uint8).reshape(-1)[:n].reshape(x.shape)
-    return jnp.where(b >= threshold, x / jnp.asarray(keep, x.dtype), jnp.zeros_like(x))
 
 
 class Dropout(nn.Module):
@@ -161,50 +88,6 @@ def time_features(t_s: jax.Array, duration_s: jax.Array, cfg: ModelConfig) -> ja
 
 def time_dim(cfg: ModelConfig) -> int:
     return 1 if cfg.time_features == "seconds" else 2
-
-
-def window_rows(row: jax.Array, first_row: jax.Array, seq_len: int) -> jax.Array:
-    """Store rows of the causal window ending at `row`, left-padded with the episode's first frame.
-
-    `row` and `first_row` may carry any batch shape; the result adds a trailing `seq_len` axis.
-    """
-    offsets = jnp.arange(1 - seq_len, 1)
-    return jnp.maximum(row[..., None] + offsets, first_row[..., None])
-
-
-def shared_windows(
-    row: jax.Array, first_row: jax.Array, last_row: jax.Array, seq_len: int, k: int
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The `k` consecutive windows ending at `row`..`row + k - 1` of each draw, and the frames
-    they share.
-
-    `row`, `first_row` and `last_row` are `[G]`. Window ends past the episode's last row wrap to
-    its first rows (end `last + 1` is `first`, and so on, modulo the episode's length), so that
-    with uniform draws every end of an episode is covered by the same number of them; windows
-    are left-padded with the episode's first frame as in `window_rows`. Returns
-
-    - `frames [G * (seq_len + k - 1)]`: store rows of each draw's shared frames;
-    - `index [G * k, seq_len]`: for each window, its samples' positions in `frames`, so that
-      `frames[index]` equals `window_rows(ends, first_row)` row for row;
-    - `ends [G * k]`: each window's last row (where its labels are read).
-    """
-    S, M = seq_len, seq_len + k - 1
-    r, first, last = row[:, None], first_row[:, None], last_row[:, None]
-    n_ep = last - first + 1
-    wrap = lambda v: first + (v - last - 1) % n_ep  # noqa: E731  (a virtual row past the end)
-    v_end = r + jnp.arange(k)  # [G, k] virtual ends
-    wrapped = v_end > last
-    ends = jnp.where(wrapped, wrap(v_end), v_end)
-    v = r - S + 1 + jnp.arange(M)  # [G, M] virtual rows of the shared frames
-    frames = jnp.where(v > last, wrap(v), jnp.maximum(v, first))
-    # Window j's sample o sits at virtual row v_end_j - S + 1 + o, block position j + o, except
-    # where a wrapped window is left-padded: there it takes the block's last copy of the
-    # episode's first frame at or before its end (virtual row last + 1 + c * n_ep).
-    c = jnp.where(wrapped, (v_end - last - 1) // n_ep, 0)
-    pad_at = jnp.where(wrapped, last + c * n_ep - r + S, 0)  # [G, k]
-    pos = jnp.maximum(jnp.arange(k)[:, None] + jnp.arange(S), pad_at[..., None])  # [G, k, S]
-    index = (jnp.arange(row.shape[0])[:, None, None] * M + pos).reshape(-1, S)
-    return frames.reshape(-1), index, ends.reshape(-1)
 
 
 class QKVProj(nn.Module):

@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from vfjax import labels as L
+from vfjax.config import ABLATION_SHAPES
 
 # The paper's label figures draw failures at the patty, cheese and lettuce stages of the
 # six-stage sandwich task (stages done 1, 2 and 4).
@@ -51,7 +52,7 @@ def plot_label_shapes(out: str | Path, frames: int = 133, n_stages: int = 6, gam
     ax.legend()
 
     panels = [axes[0, 2], axes[0, 3], axes[1, 0], axes[1, 1], axes[1, 2]]
-    for ax, shape in zip(panels, L.ABLATION_SHAPES, strict=True):
+    for ax, shape in zip(panels, ABLATION_SHAPES, strict=True):
         ax.plot(k, _curve(frames, n_stages, None, shape, gamma), "k--", lw=1, label="success")
         for stage, done in FAILURE_STAGES.items():
             v = _curve(frames, n_stages, done, shape, gamma)

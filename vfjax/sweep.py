@@ -5,7 +5,7 @@ overrides: model size, `seq_len`, batch) and lists members that differ only in `
 learning rate, weight decay, `w_fail`, `beta`, takeover share, and the label settings: shape
 index, `gamma`, ...). Each group trains with `vfjax.run.fit`, in chunks of at most `chunk`
 members (to fit memory), with the member axis sharded over the available devices. Named sweeps
-live in `experiments/sweeps.py`.
+live in `vfjax/sweeps.py`.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from typing import Any
 
 import jax
 
-from vfjax.config import Config, override
+from vfjax.config import SHAPE_NAMES, Config, override
 from vfjax.data import build_train_data, n_train_rows
-from vfjax.labels import SHAPE_NAMES, LabelParams
+from vfjax.labels import LabelParams
 from vfjax.run import fit
 from vfjax.train import HParams, stack_members
 
@@ -52,7 +52,7 @@ def member_hparams(cfg: Config, values: dict[str, Any]) -> HParams:
     unknown = set(other) - {"seed", "lr", "weight_decay", "w_fail", "beta", "takeover_share"}
     if unknown:
         raise ValueError(f"unknown sweep value(s) {sorted(unknown)}")
-    labels = cfg.labels.params(**label_kw)
+    labels = LabelParams.from_config(cfg.labels, **label_kw)
     return HParams.from_config(cfg, labels=labels, **other)
 
 

@@ -25,8 +25,9 @@ from vfjax import labels as L
 from vfjax.config import Config
 from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
-from vfjax.model import ValueFormer, init_params, shared_windows, window_rows
+from vfjax.model import ValueFormer, init_params
 from vfjax.sampler import row_probabilities, sample_rows
+from vfjax.windows import shared_windows, window_rows
 
 
 @flax.struct.dataclass
@@ -61,7 +62,7 @@ class HParams:
             w_fail=f32(values["w_fail"]),
             beta=f32(values["beta"]),
             takeover_share=f32(values["takeover_share"]),
-            labels=overrides.get("labels", cfg.labels.params()),
+            labels=overrides.get("labels", L.LabelParams.from_config(cfg.labels)),
         )
 
 

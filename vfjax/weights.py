@@ -36,7 +36,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 SCHEMES = ("iwr", "vf-mask", "soft", "awr")
-TAKEOVER_KEYS = ("intervention", "is_intervention")  # as in features/lerobot_io.py
+TAKEOVER_KEYS = ("intervention", "is_intervention")  # as in vfjax/formats/lerobot.py
 FRAME_KEYS = ("index", "episode_index", "frame_index")  # how a LeRobot frame table is keyed
 PREDICTION_COLUMNS = (
     "episode", "dataset", "episode_index", "index", "frame_index", "takeover", "v_mc", "v_bin",

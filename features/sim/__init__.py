@@ -6,7 +6,7 @@ physics.py   a plan through the physics: the policy's (end-effector) pass, the r
 truth.py     ground truth from the recorded physics: stages, mistakes, t_fail, intervals
 episodes.py  the episode kinds and how their plans are drawn
 writer.py    the LeRobot dataset (lerobot's writer) and the annotation tables beside it
-generate.py  one dataset from a seed; `vf sim` (features/sim_cli.py) calls it
+generate.py  one dataset from a seed; `vf sim` (vfjax/cli/sim.py) calls it
 
 docs/sim.md describes the data and every choice.
 """

@@ -29,7 +29,7 @@ def generate(
     progress: Callable[[int, int, str], None] | None = None,
 ) -> dict:
     """Simulate and write `episodes` episodes; returns the report (also in sim.json)."""
-    from vfjax.stages import get_task
+    from vfjax.formats.stages import get_task
 
     spec = scene.get_task(task)
     if round(50 / fps) * fps != 50:

@@ -267,7 +267,7 @@ def episode_truth(
     clean_times: list[float | None] | None = None,
 ) -> Truth:
     """The annotations of one episode. `match(reason) -> stages_done` is the task's keyword
-    matcher (vfjax.stages): every failure reason is checked against it here. clean_times: when
+    matcher (vfjax.formats.stages): every failure reason is checked against it here. clean_times: when
     the unperturbed plan reaches each stage, if known (bounds an unexplained failure's time)."""
     stage = stage_signal(rp.reward)
     duration = len(stage) * scene.DT

@@ -4,7 +4,7 @@ truth in the project's annotation formats, beside it in DATASET/annotations/.
 DATASET/
   meta/ data/ videos/          LeRobot v3.0, three cameras, state, action, next.reward,
                                next.success, intervention
-  annotations/failures.csv     single-point table: failure time and reason (vfjax.annotations)
+  annotations/failures.csv     single-point table: failure time and reason (vfjax.formats.annotations)
   annotations/intervals.csv    multi-interval table: outcome and every mistake interval
   annotations/severity.csv     per-interval severities
   annotations/episodes.csv     episode, outcome, source, kind
@@ -147,9 +147,9 @@ def episode_record(ep: Episode) -> dict:
 
 
 def write_ground_truth(root: Path, task: str, records: list[dict], header: dict) -> None:
-    """The annotation tables (validated by vfjax.annotations), episodes.csv and sim.json."""
-    from vfjax import annotations as A
-    from vfjax.stages import get_task
+    """The annotation tables (validated by vfjax.formats.annotations), episodes.csv and sim.json."""
+    from vfjax.formats import annotations as A
+    from vfjax.formats.stages import get_task
 
     directory = root / ANNOTATIONS
     directory.mkdir(parents=True, exist_ok=True)

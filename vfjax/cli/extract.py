@@ -172,9 +172,9 @@ def views_draw(
         _fail(f"{out} exists; pass --force to overwrite it")
     import numpy as np
 
-    from features.lerobot_io import TOLERANCE_S, DatasetError, FrameTables, open_dataset
     from features.video import VideoMismatch, decode_episode
     from features.views import draw_views, load_views
+    from vfjax.formats.lerobot import TOLERANCE_S, DatasetError, FrameTables, open_dataset
 
     try:
         view_set = load_views(views)

@@ -66,8 +66,8 @@ def stratified_val(fs, anns, fraction: float, seed: int = 0) -> list[int]:
 def inputs(args):
     """(store, config, stages, annotations) as `vf train` builds them."""
     from vfjax.data import store_annotations
-    from vfjax.stages import get_task
-    from vfjax.store import open_store
+    from vfjax.formats.stages import get_task
+    from vfjax.formats.store import open_store
 
     fs = open_store(args.store)
     widths = [

@@ -22,7 +22,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from vfjax.stages import StageMatchError, TaskStages
+from vfjax.formats.stages import StageMatchError, TaskStages
 
 OUTCOMES = ("success", "failure")
 MAX_INTERVALS = 3

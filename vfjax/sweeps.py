@@ -1,6 +1,6 @@
 """Named sweeps for `vf sweep --sweep NAME` (see vfjax/sweep.py for the format)."""
 
-from vfjax.labels import ABLATION_SHAPES
+from vfjax.config import ABLATION_SHAPES
 from vfjax.sweep import Group, Sweep
 
 SWEEPS = {

@@ -128,7 +128,7 @@ def config_show(
 
 
 def _task(task: str, task_file: Path | None):
-    from vfjax.stages import get_task, load_task
+    from vfjax.formats.stages import get_task, load_task
 
     return load_task(task_file) if task_file is not None else get_task(task)
 
@@ -164,7 +164,7 @@ def annotations_check(
     import dataclasses
     from collections import Counter
 
-    from vfjax.annotations import AnnotationError, read_annotations, read_lerobot_episodes
+    from vfjax.formats.annotations import AnnotationError, read_annotations, read_lerobot_episodes
 
     directory = annotations if annotations is not None else dataset / "annotations"
     if not directory.is_dir():
@@ -224,7 +224,7 @@ def _store_inputs(store, config, set_, task_file, annotations):
     """
     from vfjax.config import get_config, override
     from vfjax.data import store_annotations
-    from vfjax.store import open_store
+    from vfjax.formats.store import open_store
 
     fs = open_store(store)
     widths = [
@@ -276,10 +276,10 @@ def train(
     ] = False,
 ) -> None:
     """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept."""
-    from vfjax.annotations import AnnotationError
     from vfjax.data import build_train_data, describe, load_corpus, n_train_rows
+    from vfjax.formats.annotations import AnnotationError
+    from vfjax.formats.store import StoreError
     from vfjax.run import RunExistsError, fit
-    from vfjax.store import StoreError
     from vfjax.train import HParams, stack_members
 
     try:
@@ -319,21 +319,26 @@ def train(
 
 
 def _named_sweep(name: str, sweep_file: Path | None):
-    """A sweep from experiments/sweeps.py (or a file of the user's with a SWEEPS dict)."""
+    """A sweep from the package's registry (`vfjax.sweeps.SWEEPS`), or from a Python file of
+    the user's that defines a SWEEPS dict."""
     import difflib
     import importlib.util
 
-    path = sweep_file or Path(__file__).resolve().parents[1] / "experiments" / "sweeps.py"
-    if not path.is_file():
-        raise ValueError(f"{path}: no sweep file (pass --sweep-file)")
-    spec = importlib.util.spec_from_file_location("vf_sweeps", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    sweeps = module.SWEEPS
+    if sweep_file is None:
+        from vfjax.sweeps import SWEEPS as sweeps
+
+        where = "vfjax.sweeps"
+    else:
+        if not sweep_file.is_file():
+            raise ValueError(f"{sweep_file}: no sweep file")
+        spec = importlib.util.spec_from_file_location("vf_user_sweeps", sweep_file)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sweeps, where = module.SWEEPS, str(sweep_file)
     if name not in sweeps:
         close = difflib.get_close_matches(name, sweeps, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown sweep {name!r} in {path} (known: {', '.join(sweeps)}){hint}")
+        raise ValueError(f"unknown sweep {name!r} in {where} (known: {', '.join(sweeps)}){hint}")
     return sweeps[name]
 
 
@@ -370,10 +375,10 @@ def sweep(
     force: Annotated[bool, typer.Option(help="Delete an existing sweep in --out first.")] = False,
 ) -> None:
     """Train a named grid of members, one vmapped program per static shape."""
-    from vfjax.annotations import AnnotationError
     from vfjax.data import load_corpus
+    from vfjax.formats.annotations import AnnotationError
+    from vfjax.formats.store import StoreError
     from vfjax.run import RunExistsError
-    from vfjax.store import StoreError
     from vfjax.sweep import run_sweep
 
     try:
@@ -445,9 +450,9 @@ def eval_(
     ] = 1000,
 ) -> None:
     """Evaluate a run: metrics.json, predictions.parquet and report.md with its figures."""
-    from vfjax.annotations import AnnotationError
     from vfjax.evaluate import evaluate_run, evaluate_sweep, is_sweep
-    from vfjax.store import StoreError
+    from vfjax.formats.annotations import AnnotationError
+    from vfjax.formats.store import StoreError
 
     if not 0.0 < fpr < 1.0:
         _fail(f"--fpr must be in (0, 1), got {fpr}")
@@ -519,7 +524,7 @@ def demo(
 ) -> None:
     """The whole job on data the project makes itself: simulate, extract, train, evaluate,
     weight, export, serve and replay; ends with DIR/report.md."""
-    from vfjax.demo import Demo, DemoError, DemoSize, run_demo, weights_from_env
+    from vfjax.cli.demo import Demo, DemoError, DemoSize, run_demo, weights_from_env
 
     if epochs < 2:
         _fail(f"--epochs must be >= 2 (one of warm-up), got {epochs}")
@@ -573,10 +578,10 @@ def demo(
 # command when it runs, so `vf --help` and the JAX-side commands work without the torch extra.
 # Larger JAX-side steps register the same way, to keep this file about the core commands.
 FEATURE_COMMANDS = (
-    "vfjax.weights_cli",
-    "features.extract_cli",
-    "features.sim_cli",
-    "features.serve_cli",
+    "vfjax.cli.weights",
+    "vfjax.cli.extract",
+    "vfjax.cli.sim",
+    "vfjax.cli.serve",
 )
 
 

@@ -123,7 +123,7 @@ def serve(
 
     from features.dinov3 import SIZES, pick_device
     from features.serve import Critic, CriticServer, ServeOptions, Session, build_encoder
-    from vfjax.export import load_export_config
+    from vfjax.formats.export import load_export_config
 
     if encoder is not None and encoder not in SIZES:
         _fail(f"--encoder must be one of {', '.join(SIZES)}, got {encoder!r}")
