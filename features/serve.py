@@ -43,6 +43,7 @@ import torch
 from features.dinov3 import ViewEncoder, load_model
 from features.model_torch import load_exported
 from features.views import View, ViewSet
+from vfjax.formats.errors import VfError
 from vfjax.formats.export import ExportError, load_export_config
 from vfjax.formats.store import encoder_provenance
 from vfjax.formats.wire import pack, unpack
@@ -53,7 +54,7 @@ PROTOCOL_VERSION = 1
 MIN_SIDE, MAX_SIDE = 16, 4096  # image sides the server accepts, in px
 
 
-class BadRequest(ValueError):
+class BadRequest(VfError):
     """A request the server answers with an error; the message names the problem."""
 
 

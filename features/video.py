@@ -13,10 +13,11 @@ from __future__ import annotations
 import av
 import numpy as np
 
+from vfjax.formats.errors import VfError
 from vfjax.formats.lerobot import VideoSegment
 
 
-class VideoMismatch(ValueError):
+class VideoMismatch(VfError):
     """The video does not agree with the parquet (frame count, timestamps) or cannot be read."""
 
 

@@ -34,10 +34,11 @@ from typing import Any
 import numpy as np
 from websockets.sync.client import connect
 
+from vfjax.formats.errors import VfError
 from vfjax.formats.wire import pack, unpack
 
 
-class CriticError(RuntimeError):
+class CriticError(VfError, RuntimeError):
     """The server answered a request with an error (the session is still open)."""
 
 

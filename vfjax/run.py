@@ -33,6 +33,7 @@ import orbax.checkpoint as ocp
 
 from vfjax.config import Config
 from vfjax.data import Split, TrainData
+from vfjax.formats.errors import VfError
 from vfjax.train import HParams, make_train
 
 HISTORY_COLUMNS = (
@@ -41,7 +42,7 @@ HISTORY_COLUMNS = (
 )  # fmt: skip
 
 
-class RunExistsError(ValueError):
+class RunExistsError(VfError):
     pass
 
 

@@ -35,6 +35,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vfjax.formats.errors import VfError
+
 SCHEMES = ("iwr", "vf-mask", "soft", "awr")
 TAKEOVER_KEYS = ("intervention", "is_intervention")  # as in vfjax/formats/lerobot.py
 FRAME_KEYS = ("index", "episode_index", "frame_index")  # how a LeRobot frame table is keyed
@@ -46,7 +48,7 @@ SIDECAR_VERSION = 1
 METADATA_KEY = b"vfjax.weights"  # the summary, as JSON, in the sidecar's parquet metadata
 
 
-class WeightsError(ValueError):
+class WeightsError(VfError):
     """Inputs that cannot be turned into weights; the message names the file, episode, problem."""
 
 

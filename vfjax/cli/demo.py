@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vfjax.formats.errors import VfError
+
 WEIGHTS_ENV = "VF_DINOV3_WEIGHTS"
 
 
@@ -144,7 +146,7 @@ def _shown(args: list[str]) -> str:
     return " ".join(_quote(a) for a in args)
 
 
-class DemoError(RuntimeError):
+class DemoError(VfError):
     pass
 
 

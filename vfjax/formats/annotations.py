@@ -22,6 +22,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from vfjax.formats.errors import VfError
 from vfjax.formats.stages import StageMatchError, TaskStages
 
 OUTCOMES = ("success", "failure")
@@ -91,7 +92,7 @@ class Problem:
         return f"{where}: {episode}{self.message}"
 
 
-class AnnotationError(ValueError):
+class AnnotationError(VfError):
     """Every problem found in a set of annotation tables, one per line."""
 
     def __init__(self, problems: Sequence[Problem]):

@@ -24,6 +24,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from vfjax.formats.errors import VfError
+
 V2_VERSIONS = ("v2.0", "v2.1")
 V3_VERSION = "v3.0"
 STATE_KEY = "observation.state"
@@ -34,7 +36,7 @@ SUCCESS_KEY = "next.success"  # per-frame success flag of gym-style rollouts
 TOLERANCE_S = 1e-4
 
 
-class DatasetError(ValueError):
+class DatasetError(VfError):
     """A dataset that cannot be read; the message names the dataset, episode and camera."""
 
     def __init__(

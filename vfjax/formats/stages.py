@@ -18,8 +18,10 @@ from functools import cached_property
 from pathlib import Path
 from types import MappingProxyType
 
+from vfjax.formats.errors import VfError
 
-class StageMatchError(ValueError):
+
+class StageMatchError(VfError):
     """A reason that names no stage (and matches no rule), or names several different stages."""
 
 

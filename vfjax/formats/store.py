@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import tensorstore as ts
 
+from vfjax.formats.errors import VfError
+
 FORMAT = "vfjax-feature-store"
 FORMAT_VERSION = 1
 META_KEY = "meta.json"
@@ -64,7 +66,7 @@ EPISODE_COLUMNS = (
 )
 
 
-class StoreError(ValueError):
+class StoreError(VfError):
     """A path or URL that does not hold a readable feature store."""
 
 

@@ -1,0 +1,136 @@
+"""The per-sample predictions file (`vf eval`) and the policy-training weights sidecar
+(`vf weights`): their columns, tags and readers, defined once (docs/evaluation.md,
+docs/weights.md).
+
+Both are parquet files keyed like LeRobot's frame tables (`FRAME_KEYS`), so a LeRobot training
+loop can join them on `index`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from vfjax.formats import atomic
+from vfjax.formats.errors import VfError
+
+FRAME_KEYS = ("index", "episode_index", "frame_index")  # how a LeRobot frame table is keyed
+
+# ------------------------------------------------------------------------- predictions
+
+PREDICTIONS_FILE = "predictions.parquet"
+# One row per store sample; an ensemble adds `v_mc_m{i}` and `p_fail_m{i}` per member.
+PREDICTION_COLUMNS = (
+    "episode", "dataset", "episode_index", "index", "frame_index", "timestamp", "source", "split",
+    "takeover", "v_mc", "p_fail", "v_bin", "label_mc", "label_bin", "weight_mc", "mask_bin",
+)  # fmt: skip
+# What `vf weights` reads of it.
+WEIGHTS_INPUT_COLUMNS = (
+    "episode", "dataset", "episode_index", "index", "frame_index", "takeover", "v_mc", "v_bin",
+)  # fmt: skip
+
+
+class PredictionsError(VfError):
+    """A predictions file that cannot be read or lacks what is needed of it."""
+
+
+def write_predictions(columns: dict[str, np.ndarray], path: str | Path) -> Path:
+    """Write the columns (PREDICTION_COLUMNS first, member columns after) atomically."""
+    missing = [c for c in PREDICTION_COLUMNS if c not in columns]
+    if missing:
+        raise PredictionsError(f"{path}: predictions lack column(s) {', '.join(missing)}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic.write_parquet(path, pa.table(columns))
+
+
+def read_predictions(
+    path: str | Path, columns: tuple[str, ...] = WEIGHTS_INPUT_COLUMNS
+) -> dict[str, np.ndarray]:
+    """`columns` of a predictions parquet as numpy arrays (bool takeover, float64 values,
+    int64 keys)."""
+    path = Path(path)
+    if not path.is_file():
+        raise PredictionsError(f"{path}: no predictions file (run `vf eval` first)")
+    try:
+        names = pq.read_schema(path).names
+        missing = [c for c in columns if c not in names]
+        if missing:
+            raise PredictionsError(f"{path}: lacks column(s) {', '.join(missing)}")
+        table = pq.read_table(path, columns=list(columns))
+    except (pa.ArrowException, OSError) as e:
+        raise PredictionsError(f"{path}: cannot read ({e})") from e
+    out = {}
+    for c in columns:
+        col = table[c]
+        if c == "takeover":
+            out[c] = np.asarray(col.to_numpy(zero_copy_only=False)).astype(bool)
+        elif c in ("source", "split"):
+            out[c] = np.asarray(col.to_numpy(zero_copy_only=False))
+        elif c in ("episode", "dataset", "episode_index", "index", "frame_index"):
+            out[c] = col.to_numpy().astype(np.int64)
+        else:
+            out[c] = col.to_numpy(zero_copy_only=False).astype(np.float64)
+    return out
+
+
+# ----------------------------------------------------------------------------- sidecar
+
+SIDECAR_FORMAT = "vfjax-weights"
+SIDECAR_VERSION = 1
+METADATA_KEY = b"vfjax.weights"  # the summary, as JSON, in the sidecar's parquet metadata
+# One row per dataset frame, these columns in this order.
+SIDECAR_SCHEMA = pa.schema(
+    [
+        ("index", pa.int64()),
+        ("episode_index", pa.int64()),
+        ("frame_index", pa.int64()),
+        ("timestamp", pa.float32()),
+        ("takeover", pa.bool_()),
+        ("v_mc", pa.float32()),
+        ("p_fail", pa.float32()),
+        ("advantage", pa.float32()),
+        ("weight", pa.float32()),
+    ]
+)
+
+
+def summary_path(out: str | Path) -> Path:
+    """Where a sidecar's summary JSON lies beside it: FILE.summary.json for FILE.parquet."""
+    out = Path(out)
+    return out.with_name(out.stem + ".summary.json")
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+def write_sidecar(columns: dict[str, Any], summary: dict[str, Any], out: str | Path) -> Path:
+    """Write FILE.parquet (the summary also in its metadata) and FILE.summary.json, each
+    atomically; returns the summary's path."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(summary, indent=2, default=_json_default) + "\n"
+    table = pa.table(
+        {f.name: pa.array(columns[f.name], f.type) for f in SIDECAR_SCHEMA},
+        schema=SIDECAR_SCHEMA.with_metadata({METADATA_KEY: text.encode()}),
+    )
+    atomic.write_parquet(out, table)
+    js = summary_path(out)
+    atomic.write_text(js, text)
+    return js
+
+
+def read_sidecar_summary(path: str | Path) -> dict[str, Any]:
+    """The summary a sidecar carries in its parquet metadata."""
+    meta = pq.read_schema(path).metadata or {}
+    if METADATA_KEY not in meta:
+        raise PredictionsError(f"{path}: not a vfjax weights sidecar (no {METADATA_KEY!r})")
+    return json.loads(meta[METADATA_KEY])
