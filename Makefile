@@ -4,6 +4,8 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 UV_VERSION := 0.13.8
 STAMP := $(VENV)/.setup-done
+# uv syncs the environment that BIN names (VENV=DIR make setup works on DIR).
+export UV_PROJECT_ENVIRONMENT := $(VENV)
 # uv at the pinned version: on PATH, else as a module of python3; installed with pip if neither
 # (on a system Python that refuses pip installs (PEP 668), with --break-system-packages).
 HAVE_UV = { uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)" || python3 -m uv --version 2>/dev/null | grep -q "uv $(UV_VERSION)"; }
@@ -18,7 +20,7 @@ export MPLBACKEND := Agg
 # Headless MuJoCo rendering on the CPU (Mesa's EGL); mujoco reads it at its first import.
 export MUJOCO_GL ?= egl
 
-.PHONY: setup setup-jax test test-fast lint format demo bench clean
+.PHONY: setup setup-jax setup-client test test-fast lint format demo bench clean
 
 setup: $(STAMP)
 
@@ -34,9 +36,17 @@ $(STAMP): pyproject.toml uv.lock
 	$(UV) sync --frozen --all-extras
 	@touch $@
 
-# Only the JAX side (train and evaluate on a precomputed feature store; no torch).
+# Part of it (uv sync removes what the chosen extras leave out, so the full stamp goes too):
+# the core and the JAX side (train and evaluate on a precomputed feature store; no torch), or the
+# core alone (the formats layer, the light client vfjax.client and the vf shell; no jax, no torch).
 setup-jax:
 	@$(INSTALL_UV)
+	@rm -f $(STAMP)
+	$(UV) sync --frozen --extra jax
+
+setup-client:
+	@$(INSTALL_UV)
+	@rm -f $(STAMP)
 	$(UV) sync --frozen
 
 test: setup
