@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from vfjax.formats import atomic
 from vfjax.formats.export import (
     CONFIG_FILE,
     DEFAULT_THRESHOLD,
@@ -37,7 +38,7 @@ from vfjax.formats.export import (
 )
 
 if TYPE_CHECKING:
-    from vfjax.config import Config, ModelConfig
+    from vfjax.config import ModelConfig
 
 # ------------------------------------------------------------------------------- key map
 
@@ -173,40 +174,6 @@ def torch_to_flax(state: Mapping[str, np.ndarray], cfg: ModelConfig) -> dict:
 # ------------------------------------------------------------------------------ export a run
 
 
-def load_run_config(run_dir: str | Path) -> tuple[Config, dict[str, Any]]:
-    """(configuration, assets) of a run directory."""
-    run_dir = Path(run_dir)
-    for name in ("config.json", "assets.json"):
-        if not (run_dir / name).is_file():
-            raise ExportError(f"{run_dir}: not a run directory (no {name})")
-    if not (run_dir / "checkpoints").is_dir():
-        raise ExportError(f"{run_dir}: the run has no checkpoints yet")
-    from vfjax.config import config_from_dict
-
-    cfg = config_from_dict(json.loads((run_dir / "config.json").read_text()))
-    assets = json.loads((run_dir / "assets.json").read_text())
-    return cfg, assets
-
-
-def _store_meta(run_dir: Path, assets: dict[str, Any]) -> dict[str, Any]:
-    """The feature store's header: kept in assets.json by `vf train`, else read from the store."""
-    store = assets.get("store") or {}
-    if isinstance(store.get("meta"), dict):
-        return store["meta"]
-    url = store.get("url")
-    if not url:
-        raise ExportError(f"{run_dir}/assets.json records no feature store")
-    from vfjax.formats.store import StoreError, open_store
-
-    try:
-        return open_store(url).meta
-    except StoreError as e:
-        raise ExportError(
-            f"{run_dir}/assets.json keeps no store header and the store it names cannot be "
-            f"read ({e}); the export needs its views and encoder"
-        ) from e
-
-
 def _alert(run_dir: Path) -> dict[str, Any]:
     path = run_dir / "eval" / "metrics.json"
     if not path.is_file():
@@ -250,18 +217,18 @@ def export_run(
     """
     from vfjax.formats.store import encoder_provenance
     from vfjax.run import load_best_params
+    from vfjax.rundir import load_run
 
-    run_dir, out = Path(run_dir).absolute(), Path(out)
-    cfg, assets = load_run_config(run_dir)
-    hparams = assets.get("members") or [{}]
-    n_members = len(hparams)
+    run = load_run(run_dir)
+    run_dir, out, cfg, assets = run.run_dir, Path(out), run.cfg, run.assets
+    hparams, n_members = run.members, run.n_members
     if ensemble:
         chosen = list(range(n_members))
     else:
         if not 0 <= member < n_members:
             raise ExportError(f"--member {member}: the run has {n_members} member(s)")
         chosen = [member]
-    meta = _store_meta(run_dir, assets)
+    meta = run.store_meta()
     _check_widths(cfg.model, meta, run_dir)
     if out.exists() and any(out.iterdir()):
         ours = {WEIGHTS_FILE, CONFIG_FILE, WEIGHTS_FILE + ".tmp", CONFIG_FILE + ".tmp"}
@@ -308,14 +275,16 @@ def export_run(
         "n_tensors": len(tensors),
         "run": {"dir": str(run_dir), "config_name": cfg.name, "task": assets.get("task")},
     }
-    # Both files written beside their final names, then renamed: a failure leaves the old
-    # export (or none), never half of one.
+    # The weights first, then config.json, each atomically; readers require config.json
+    # (`load_export_config`), and the old config is removed before the new weights land, so a
+    # cut between the two leaves no config beside mismatched weights: the export is then
+    # missing, never half of one (rerunning `vf export --force` writes it whole).
     out.mkdir(parents=True, exist_ok=True)
-    tmp_w, tmp_c = out / (WEIGHTS_FILE + ".tmp"), out / (CONFIG_FILE + ".tmp")
-    write_safetensors(tmp_w, tensors, {"format": FORMAT, "members": json.dumps(chosen)})
-    tmp_c.write_text(json.dumps(config, indent=2) + "\n")
-    tmp_w.replace(out / WEIGHTS_FILE)
-    tmp_c.replace(out / CONFIG_FILE)
+    (out / CONFIG_FILE).unlink(missing_ok=True)
+    write_safetensors(
+        out / WEIGHTS_FILE, tensors, {"format": FORMAT, "members": json.dumps(chosen)}
+    )
+    atomic.write_json(out / CONFIG_FILE, config)
     return config
 
 

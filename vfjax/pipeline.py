@@ -91,15 +91,12 @@ def inputs(args):
 
 
 def run_assets(args, fs, stages, annotations=None) -> dict[str, Any]:
-    """The assets a run records (as `vf train` writes them): store, encoder, task and the
-    annotation directories (`annotations`, else `--annotations`, else none)."""
+    """The assets a run records, as `vf train` writes them (`vfjax.rundir.run_assets`), for
+    the annotation directories `annotations`, else `--annotations`, else none."""
+    from vfjax.rundir import run_assets as assets
+
     dirs = annotations if annotations is not None else args.annotations
-    return {
-        "store": {"url": str(args.store)},
-        "encoder": fs.provenance(),
-        "task": stages.name,
-        "annotations": [str(a) for a in dirs] if dirs else None,
-    }
+    return assets(fs, stages, args.store, dirs)
 
 
 def fresh(out: Path) -> Path:

@@ -4,22 +4,14 @@ A run trains M members (M = 1 for `vf train`, more for a sweep) as one compiled 
 over the members, or `lax.map`ped on a CPU: `train.members`). After
 every epoch it keeps each member's best parameters (by validation MSE of `V_mc`), applies early
 stopping as bookkeeping (a stopped member keeps its best; the loop ends when all have stopped or
-`max_epochs` is reached), and checkpoints with Orbax. A run directory holds:
-
-    config.json         the configuration
-    assets.json         what evaluation and export need besides weights: the feature store's
-                        header, the split, each member's hyperparameters
-    history.csv         one line per member and epoch
-    checkpoints/N/      Orbax: `state` (to resume), `best` (inference parameters), `meta`
-
-Evaluation and export restore only the `best` item; `--resume` restores all three.
+`max_epochs` is reached), and checkpoints with Orbax. The run directory's files are
+`vfjax.rundir`'s. Evaluation and export restore only the `best` item; `--resume` restores all three.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 import shutil
 import time
 from dataclasses import dataclass
@@ -33,13 +25,10 @@ import orbax.checkpoint as ocp
 
 from vfjax.config import Config
 from vfjax.data import Split, TrainData
+from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
+from vfjax.rundir import HISTORY_COLUMNS, HISTORY_FILE, write_run_files
 from vfjax.train import HParams, make_train
-
-HISTORY_COLUMNS = (
-    "epoch", "member", "loss", "loss_mc", "loss_bin",
-    "val_mse", "val_mae", "val_loss_mc", "val_loss_bin", "windows_per_s",
-)  # fmt: skip
 
 
 class RunExistsError(VfError):
@@ -67,12 +56,6 @@ def _hparams_json(hp: HParams) -> list[dict[str, Any]]:
     }  # fmt: skip
     n = len(flat["seed"])
     return [{k: v[i] for k, v in flat.items()} for i in range(n)]
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def _history_csv(history: list[dict[str, Any]]) -> str:
@@ -200,9 +183,7 @@ def fit(
         state, best, meta = place(restored.state), place(restored.best), restored.meta
         log(f"resuming {out} after epoch {meta['epoch']}")
     else:
-        _write_atomic(out / "config.json", cfg.to_json() + "\n")
-        info = {"split": vars(split), "members": _hparams_json(members), **(assets or {})}
-        _write_atomic(out / "assets.json", json.dumps(info, indent=2, default=str) + "\n")
+        write_run_files(out, cfg, vars(split), _hparams_json(members), assets)
         state = place(init(members))
         best = place(jax.tree.map(jnp.copy, state.params))
         meta = {
@@ -246,7 +227,7 @@ def fit(
             ),
         )
         manager.wait_until_finished()
-        _write_atomic(out / "history.csv", _history_csv(meta["history"]))
+        atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
         i = int(np.argmin(meta["best_val_mse"]))
         log(
             f"epoch {epoch:3d}/{max_epochs}  loss {float(np.mean(metrics['loss'])):.4f}  "
