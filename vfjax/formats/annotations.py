@@ -99,6 +99,9 @@ class AnnotationError(VfError):
         self.problems = list(problems)
         super().__init__("\n".join(map(str, self.problems)))
 
+    def cli_message(self) -> str:
+        return f"{len(self.problems)} annotation problem(s):\n{self}"
+
 
 @dataclass(frozen=True)
 class AnnotationSet:
