@@ -1,10 +1,31 @@
-"""Local LeRobot datasets (codebase v2.0, v2.1, v3.0), read in place, and stride sampling.
+"""Local LeRobot datasets (codebase v2.0, v2.1, v3.0), read in place with pyarrow alone.
 
-v3.0 is read through lerobot's own `LeRobotDatasetMetadata` (its episode table, path templates
-and per-episode video offsets). lerobot 0.4.4 refuses v2.x roots (it only converts them, in
-place), so v2.x is read from its documented layout with lerobot's constants and legacy loaders:
-`meta/info.json` with the `data_path` / `video_path` templates, `meta/episodes.jsonl`, and one
-parquet and one mp4 per episode and camera. Nothing here writes to a dataset or asks a hub.
+This is the one reader of LeRobot metadata and frame tables in vfjax; it imports neither lerobot
+nor torch (the formats layer: stdlib, numpy, pyarrow). The layout it reads is lerobot 0.4.4's,
+named by the module constants below with lerobot's own names and values (from
+`lerobot.datasets.utils` unless a comment says otherwise). tests/test_lerobot_format.py pins
+every constant to lerobot's value and checks, on datasets written by lerobot's own writer, that the
+v3.0 episodes read here are those `LeRobotDatasetMetadata` reads.
+
+- Every version: `meta/info.json` (`INFO_PATH`), with `codebase_version`, `fps`, `features`,
+  `total_episodes` and the `data_path` / `video_path` templates.
+- v3.0: the episode table `meta/episodes/chunk-*/file-*.parquet` (`EPISODES_DIR`), read as
+  lerobot's `load_episodes` reads it: every `*/*.parquet` there in sorted order, the `stats/`
+  columns left out, one row per episode with `episode_index`, `length`, `tasks`,
+  `data/chunk_index`, `data/file_index`, `dataset_from_index`, `dataset_to_index` and per camera
+  `videos/<key>/chunk_index`, `file_index`, `from_timestamp`, `to_timestamp`. A data or video
+  file holds many episodes; the paths are the info.json templates filled with those indices, as
+  `LeRobotDatasetMetadata.get_data_file_path` / `get_video_file_path` fill them. lerobot also
+  requires `meta/tasks.parquet` (`DEFAULT_TASKS_PATH`), so `open_dataset` does.
+- v2.0 / v2.1 (lerobot 0.4.4 no longer reads these; it only converts them in place):
+  `meta/episodes.jsonl` (`LEGACY_EPISODES_PATH`), read as lerobot's `legacy_load_episodes` reads
+  it (sorted by `episode_index`), and one parquet and one mp4 per episode and camera at the
+  info.json templates, with `episode_chunk = episode_index // chunks_size`.
+
+One metadata reading (`read_info`, `episode_records`) serves three views: `open_dataset` (the
+extraction's: episodes with their data and video files), `read_lerobot_episodes` (the annotation
+tables': episode durations) and `read_frame_table` (the policy weights': every frame's keys and
+takeover flag). Nothing here writes to a dataset or asks a hub.
 
 Problems confined to one episode raise `EpisodeError` (the extraction may skip the episode);
 anything else about a dataset raises `DatasetError`. Both name the dataset, and where it applies
@@ -13,24 +34,38 @@ the episode and camera.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from vfjax.formats.annotations import EpisodeInfo
 from vfjax.formats.errors import VfError
 
-V2_VERSIONS = ("v2.0", "v2.1")
-V3_VERSION = "v3.0"
+# lerobot 0.4.4's layout (lerobot.datasets.utils); tests/test_lerobot_format.py pins each value.
+INFO_PATH = "meta/info.json"
+EPISODES_DIR = "meta/episodes"  # v3.0: chunk-*/file-*.parquet, one row per episode
+DEFAULT_TASKS_PATH = "meta/tasks.parquet"  # v3.0
+LEGACY_EPISODES_PATH = "meta/episodes.jsonl"  # v2.0, v2.1
+DATA_DIR = "data"  # the frame tables, every version
+CODEBASE_VERSION = "v3.0"  # lerobot.datasets.lerobot_dataset.CODEBASE_VERSION
+V21 = "v2.1"  # lerobot.datasets.v30.convert_dataset_v21_to_v30.V21
+
+V2_VERSIONS = ("v2.0", V21)
+V3_VERSION = CODEBASE_VERSION
 STATE_KEY = "observation.state"
 TAKEOVER_KEYS = ("intervention", "is_intervention")  # the takeover flag, where a dataset has one
 SUCCESS_KEY = "next.success"  # per-frame success flag of gym-style rollouts
+FRAME_KEYS = ("index", "episode_index", "frame_index")  # how a frame table is keyed
 # How far a video frame's time may be from the parquet's timestamp: lerobot's own default
 # (`LeRobotDataset(tolerance_s=1e-4)`), so what lerobot reads, this reads.
 TOLERANCE_S = 1e-4
@@ -113,39 +148,136 @@ class LocalDataset:
                 )
 
 
-def open_dataset(root: str | Path) -> LocalDataset:
-    """Read a local dataset's metadata; a path that is not a complete dataset is a DatasetError."""
-    root = Path(root).expanduser().resolve()
-    info_path = root / "meta" / "info.json"
+def _resolve(root: str | Path) -> Path:
+    return Path(root).expanduser().resolve()
+
+
+def read_info(root: Path) -> dict[str, Any]:
+    """`meta/info.json` of the dataset at `root`, checked: a supported `codebase_version`, a
+    positive finite `fps` (a number, not a bool), `features` (where given) a JSON object."""
     if not root.is_dir():
         raise DatasetError(root, "no such directory")
-    if not info_path.is_file():
-        raise DatasetError(root, "not a LeRobot dataset: meta/info.json is missing")
+    path = root / INFO_PATH
+    if not path.is_file():
+        raise DatasetError(root, f"not a LeRobot dataset: {INFO_PATH} is missing")
     try:
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-        version = str(info["codebase_version"])
-        fps = float(info["fps"])
-        features = info["features"]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(root, f"{INFO_PATH} is not valid JSON ({e})") from e
+    if not isinstance(info, dict):
+        raise DatasetError(root, f"{INFO_PATH} is not a JSON object")
+    version = info.get("codebase_version")
+    if version not in (*V2_VERSIONS, V3_VERSION):
+        raise DatasetError(root, f"codebase_version {version!r} is not one of v2.0, v2.1, v3.0")
+    fps = info.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not 0 < fps < math.inf:
+        raise DatasetError(root, f"{INFO_PATH} has no positive fps (got {fps!r})")
+    if not isinstance(info.get("features", {}), dict):
+        raise DatasetError(root, f"{INFO_PATH}: features is not a JSON object")
+    return info
+
+
+def episode_records(root: Path, info: dict[str, Any]) -> list[dict[str, Any]]:
+    """The episode metadata rows as lerobot reads them (v3.0: the episode table in file order;
+    v2.x: episodes.jsonl sorted by episode_index), each with an int `episode_index` and `length`.
+
+    An episode listed twice, or a count other than info.json's `total_episodes`, is an error.
+    """
+    version = info["codebase_version"]
+    rows = _v3_rows(root) if version == V3_VERSION else _v2_rows(root, version)
+    records: list[dict[str, Any]] = []
+    seen: set[int] = set()
+    for where, row in rows:
+        try:
+            record = {
+                **row,
+                "episode_index": int(row["episode_index"]),
+                "length": int(row["length"]),
+            }
+        except (KeyError, TypeError, ValueError) as e:
+            raise DatasetError(root, f"{where} has no episode_index and length ({e!r})") from e
+        if record["episode_index"] in seen:
+            raise DatasetError(
+                root, "listed twice in the episode metadata", record["episode_index"]
+            )
+        seen.add(record["episode_index"])
+        records.append(record)
+    if version in V2_VERSIONS:
+        records.sort(key=lambda r: r["episode_index"])
+    total = info.get("total_episodes")
+    if total is not None and total != len(records):
         raise DatasetError(
-            root, f"meta/info.json lacks codebase_version, fps or features ({e!r})"
-        ) from e
+            root, f"{INFO_PATH} says {total} episodes but the episode metadata lists {len(records)}"
+        )
+    return records
+
+
+def _v2_rows(root: Path, version: str) -> list[tuple[str, Any]]:
+    path = root / LEGACY_EPISODES_PATH
+    if not path.is_file():
+        raise DatasetError(
+            root, f"not a complete {version} dataset: {LEGACY_EPISODES_PATH} is missing"
+        )
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as e:
+        raise DatasetError(root, f"{LEGACY_EPISODES_PATH} is not UTF-8 text ({e})") from e
+    rows = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        where = f"{LEGACY_EPISODES_PATH} line {n}"
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise DatasetError(root, f"{where} is not JSON ({e})") from e
+        if not isinstance(row, dict):
+            raise DatasetError(root, f"{where} is not a JSON object")
+        rows.append((where, row))
+    return rows
+
+
+def _v3_rows(root: Path) -> list[tuple[str, Any]]:
+    files = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
+    if not files:
+        raise DatasetError(root, f"not a complete v3.0 dataset: {EPISODES_DIR} is missing")
+    rows = []
+    for path in files:
+        rel = path.relative_to(root).as_posix()
+        try:
+            names = pq.read_schema(path).names
+            table = pq.read_table(path, columns=[c for c in names if not c.startswith("stats/")])
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(root, f"cannot read {rel} ({e})") from e
+        rows += [(f"{rel} row {i}", row) for i, row in enumerate(table.to_pylist())]
+    return rows
+
+
+def open_dataset(root: str | Path) -> LocalDataset:
+    """Read a local dataset's metadata; a path that is not a complete dataset is a DatasetError."""
+    root = _resolve(root)
+    info = read_info(root)
+    features = info.get("features")
+    if not features or not all(isinstance(f, dict) and "dtype" in f for f in features.values()):
+        raise DatasetError(root, f"{INFO_PATH} has no features (each an object with a dtype)")
     if STATE_KEY not in features:
         raise DatasetError(root, f"no {STATE_KEY} feature (the value model needs the robot state)")
-    if not fps > 0:
-        raise DatasetError(root, f"meta/info.json fps is {fps}")
-    if version in V2_VERSIONS:
-        episodes = _v2_episodes(root, info)
-    elif version == V3_VERSION:
-        episodes = _v3_episodes(root)
-    else:
-        raise DatasetError(root, f"codebase_version {version!r} is not one of v2.0, v2.1, v3.0")
-    if len(episodes) != info.get("total_episodes", len(episodes)):
-        raise DatasetError(
-            root,
-            f"meta/info.json says {info['total_episodes']} episodes, the metadata lists {len(episodes)}",
-        )
-    return LocalDataset(root, version, fps, info.get("robot_type"), features, tuple(episodes))
+    version = info["codebase_version"]
+    if version == V3_VERSION and not (root / DEFAULT_TASKS_PATH).is_file():
+        raise DatasetError(root, f"not a complete v3.0 dataset: {DEFAULT_TASKS_PATH} is missing")
+    video_keys = [k for k, f in features.items() if f["dtype"] == "video"]
+    ref = _v3_ref if version == V3_VERSION else _v2_ref
+    episodes = []
+    for record in episode_records(root, info):
+        try:
+            episodes.append(ref(root, info, video_keys, record))
+        except (AttributeError, KeyError, IndexError, TypeError, ValueError) as e:
+            raise DatasetError(
+                root, f"cannot read the episode metadata ({e!r})", record["episode_index"]
+            ) from e
+    return LocalDataset(
+        root, version, float(info["fps"]), info.get("robot_type"), features, tuple(episodes)
+    )
 
 
 def _outcome(record: dict) -> str | None:
@@ -156,84 +288,121 @@ def _outcome(record: dict) -> str | None:
     return None
 
 
-def _v2_episodes(root: Path, info: dict) -> list[EpisodeRef]:
-    from lerobot.datasets.utils import LEGACY_EPISODES_PATH
-    from lerobot.datasets.v30.convert_dataset_v21_to_v30 import legacy_load_episodes
-
-    if not (root / LEGACY_EPISODES_PATH).is_file():
-        raise DatasetError(
-            root,
-            f"not a complete {info['codebase_version']} dataset: {LEGACY_EPISODES_PATH} is missing",
+def _v2_ref(root: Path, info: dict, video_keys: list[str], record: dict) -> EpisodeRef:
+    index = record["episode_index"]
+    chunk = index // int(info["chunks_size"])
+    videos = {
+        key: VideoSegment(
+            root
+            / info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=index)
         )
-    try:
-        records = legacy_load_episodes(root)
-        chunks_size = int(info["chunks_size"])
-        data_path, video_path = info["data_path"], info.get("video_path")
-    except (KeyError, TypeError, ValueError) as e:
-        raise DatasetError(root, f"cannot read the episode metadata ({e!r})") from e
-    video_keys = [k for k, f in info["features"].items() if f["dtype"] == "video"]
-    episodes = []
-    for index, record in records.items():
-        chunk = index // chunks_size
-        videos = {
-            key: VideoSegment(
-                root / video_path.format(episode_chunk=chunk, video_key=key, episode_index=index)
-            )
-            for key in video_keys
-        }
-        episodes.append(
-            EpisodeRef(
-                episode_index=index,
-                length=int(record["length"]),
-                tasks=tuple(record.get("tasks", ())),
-                outcome=_outcome(record),
-                data_path=root / data_path.format(episode_chunk=chunk, episode_index=index),
-                videos=videos,
-            )
+        for key in video_keys
+    }
+    return EpisodeRef(
+        episode_index=index,
+        length=record["length"],
+        tasks=tuple(record.get("tasks") or ()),
+        outcome=_outcome(record),
+        data_path=root / info["data_path"].format(episode_chunk=chunk, episode_index=index),
+        videos=videos,
+    )
+
+
+def _v3_ref(root: Path, info: dict, video_keys: list[str], record: dict) -> EpisodeRef:
+    videos = {}
+    for key in video_keys:
+        if record.get(f"videos/{key}/chunk_index") is None:
+            continue  # no video of this camera for this episode: reported when it is read
+        path = info["video_path"].format(
+            video_key=key,
+            chunk_index=record[f"videos/{key}/chunk_index"],
+            file_index=record[f"videos/{key}/file_index"],
         )
-    return episodes
-
-
-def _v3_episodes(root: Path) -> list[EpisodeRef]:
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.datasets.utils import DEFAULT_TASKS_PATH, EPISODES_DIR
-
-    # LeRobotDatasetMetadata falls back to downloading (and creates meta/) when a file is
-    # missing; check completeness first so that a local path is only ever read.
-    for needed, what in ((DEFAULT_TASKS_PATH, "file"), (EPISODES_DIR, "dir")):
-        path = root / needed
-        if not (path.is_file() if what == "file" else any(path.glob("*/*.parquet"))):
-            raise DatasetError(root, f"not a complete v3.0 dataset: {needed} is missing")
-    try:
-        meta = LeRobotDatasetMetadata(repo_id=f"local/{root.name}", root=root)
-    except Exception as e:  # lerobot raises many types here; all mean "cannot read"
-        raise DatasetError(
-            root, f"lerobot cannot read the metadata ({type(e).__name__}: {e})"
-        ) from e
-    table = meta.episodes.to_dict()
-    episodes = []
-    for row, index in enumerate(table["episode_index"]):
-        record = {k: v[row] for k, v in table.items()}
-        videos = {}
-        for key in meta.video_keys:
-            if record.get(f"videos/{key}/chunk_index") is None:
-                continue  # no video of this camera for this episode: reported when it is read
-            videos[key] = VideoSegment(
-                root / meta.get_video_file_path(row, key),
-                float(record[f"videos/{key}/from_timestamp"]),
-                float(record[f"videos/{key}/to_timestamp"]),
-            )
-        episodes.append(
-            EpisodeRef(
-                episode_index=int(index),
-                length=int(record["length"]),
-                tasks=tuple(record.get("tasks") or ()),
-                outcome=_outcome(record),
-                data_path=root / meta.get_data_file_path(row),
-                videos=videos,
-            )
+        videos[key] = VideoSegment(
+            root / path,
+            float(record[f"videos/{key}/from_timestamp"]),
+            float(record[f"videos/{key}/to_timestamp"]),
         )
-    return episodes
+    data_path = info["data_path"].format(
+        chunk_index=record["data/chunk_index"], file_index=record["data/file_index"]
+    )
+    return EpisodeRef(
+        episode_index=record["episode_index"],
+        length=record["length"],
+        tasks=tuple(record.get("tasks") or ()),
+        outcome=_outcome(record),
+        data_path=root / data_path,
+        videos=videos,
+    )
+
+
+def read_lerobot_episodes(dataset_root: str | Path) -> dict[int, EpisodeInfo]:
+    """Episode durations (`length / fps`) of a local dataset, by episode index, in order.
+
+    LeRobot records no outcome or source, so those are None (the feature store's episode table
+    sets them). Only info.json and the episode metadata are read.
+    """
+    root = _resolve(dataset_root)
+    info = read_info(root)
+    fps = info["fps"]
+    records = sorted(episode_records(root, info), key=lambda r: r["episode_index"])
+    return {r["episode_index"]: EpisodeInfo(r["episode_index"], r["length"] / fps) for r in records}
+
+
+def read_frame_table(dataset_root: str | Path) -> dict[str, Any]:
+    """A dataset's frame table: every frame of every `data/**/*.parquet` file.
+
+    Returns `index`, `episode_index`, `frame_index` (int64), `timestamp` (float64), `takeover`
+    (bool; all False where the dataset has no `intervention` / `is_intervention` feature), sorted
+    by (episode_index, frame_index), plus `fps` (float) and `takeover_key` (None without a flag).
+    Every file must have those columns; the table must hold frames, no index twice, and each
+    episode's frame_index must be 0, 1, ..., n-1. The files are found as lerobot's loader finds
+    them (a glob of the data directory), not through the episode metadata.
+    """
+    root = _resolve(dataset_root)
+    info = read_info(root)
+    features = info.get("features", {})
+    files = sorted(
+        root / p for p in glob.glob(f"{DATA_DIR}/**/*.parquet", root_dir=root, recursive=True)
+    )
+    if not files:
+        raise DatasetError(root, f"no frame tables ({DATA_DIR}/**/*.parquet)")
+    key = next((k for k in TAKEOVER_KEYS if k in features), None)
+    needed = [*FRAME_KEYS, "timestamp"] + ([key] if key is not None else [])
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*FRAME_KEYS, "timestamp", "takeover")}
+    for path in files:
+        rel = path.relative_to(root)
+        try:
+            missing = [c for c in needed if c not in pq.read_schema(path).names]
+            if missing:
+                raise DatasetError(root, f"{rel} lacks column(s) {', '.join(missing)}")
+            table = pq.read_table(path, columns=needed)
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(root, f"cannot read {rel} ({e})") from e
+        for k in FRAME_KEYS:
+            parts[k].append(table[k].to_numpy().astype(np.int64))
+        parts["timestamp"].append(table["timestamp"].to_numpy().astype(np.float64))
+        takeover = _flag(table[key]) if key is not None else np.zeros(len(table), bool)
+        parts["takeover"].append(takeover)
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    if not len(out["index"]):
+        raise DatasetError(root, "the frame tables hold no frames")
+    order = np.lexsort((out["frame_index"], out["episode_index"]))
+    out = {k: v[order] for k, v in out.items()}
+    _check_frame_table(root, out)
+    return {**out, "fps": float(info["fps"]), "takeover_key": key}
+
+
+def _check_frame_table(root: Path, t: dict[str, np.ndarray]) -> None:
+    if len(np.unique(t["index"])) != len(t["index"]):
+        raise DatasetError(root, "the frame tables repeat an index")
+    ep, fi = t["episode_index"], t["frame_index"]  # sorted by episode: each one contiguous
+    new = np.concatenate([[True], ep[1:] != ep[:-1]])
+    starts = np.flatnonzero(new)
+    expected = np.arange(len(ep)) - starts[np.cumsum(new) - 1]
+    bad = np.flatnonzero(fi != expected)
+    if bad.size:
+        raise DatasetError(root, "frame_index is not 0, 1, ..., n-1", int(ep[bad[0]]))
 
 
 def fingerprint(root: Path) -> str:
@@ -291,9 +460,9 @@ class FrameTables:
         }
         key = self.dataset.takeover_key
         if key is not None:
-            cols["takeover"] = _matrix(table[key], 1)[:, 0] > 0.5
+            cols["takeover"] = _flag(table[key])
         if SUCCESS_KEY in table.column_names:
-            cols["success"] = _matrix(table[SUCCESS_KEY], 1)[:, 0] > 0.5
+            cols["success"] = _flag(table[SUCCESS_KEY])
         _check_frames(self.dataset, episode, cols)
         return cols
 
@@ -306,6 +475,15 @@ def _matrix(column: pa.ChunkedArray, width: int) -> np.ndarray:
     return np.asarray(array.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(
         len(column), width
     )
+
+
+def _flag(column: pa.ChunkedArray) -> np.ndarray:
+    """A bool, int or float flag column (scalar or a one-element list per frame) as bool [n]."""
+    array = column.combine_chunks()
+    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
+        array = array.flatten()
+    values = np.asarray(array.to_numpy(zero_copy_only=False), dtype=np.float64)
+    return values.reshape(len(column), -1)[:, 0] > 0.5
 
 
 def _check_frames(dataset: LocalDataset, episode: EpisodeRef, cols: dict[str, np.ndarray]) -> None:
