@@ -1,7 +1,7 @@
 """The live critic server: an exported ValueFormer and its DINOv3 encoder behind a websocket.
 
 In the style of the policy servers robot teams already run (openpi's `WebsocketPolicyServer`):
-msgpack-numpy messages (`vfjax.client` defines the wire format), one metadata message on
+msgpack-numpy messages (`vfjax.formats.wire` defines the wire format and checks requests), one metadata message on
 connect, an HTTP health check (`GET /healthz`) on the same port.
 
 Each connection is a session with its own rolling window of the last `seq_len` ticks, left-padded
@@ -26,7 +26,6 @@ import contextlib
 import itertools
 import json
 import logging
-import math
 import threading
 import time
 import traceback
@@ -43,19 +42,21 @@ import torch
 from features.dinov3 import ViewEncoder, load_model
 from features.model_torch import load_exported
 from features.views import View, ViewSet
-from vfjax.formats.errors import VfError
 from vfjax.formats.export import ExportError, load_export_config
 from vfjax.formats.store import encoder_provenance
-from vfjax.formats.wire import pack, unpack
+from vfjax.formats.wire import (
+    PROTOCOL,
+    PROTOCOL_VERSION,
+    BadRequest,
+    Tick,
+    TickSpec,
+    check_tick,
+    pack,
+    request_kind,
+    unpack,
+)
 
 log = logging.getLogger("vfjax.serve")
-PROTOCOL = "vfjax-critic"
-PROTOCOL_VERSION = 1
-MIN_SIDE, MAX_SIDE = 16, 4096  # image sides the server accepts, in px
-
-
-class BadRequest(VfError):
-    """A request the server answers with an error; the message names the problem."""
 
 
 @dataclass(frozen=True)
@@ -186,15 +187,6 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _finite_number(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise BadRequest(f"{name} must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise BadRequest(f"{name} must be finite, got {value}")
-    return value
-
-
 class Critic:
     """The model, the encoder and the tick; thread-confined to the server's worker thread."""
 
@@ -225,6 +217,14 @@ class Critic:
         stored = c.get("features_dtype", "float32")
         self.features_dtype = None if stored == "float32" else getattr(torch, stored)
         self._ids = itertools.count(1)
+        self.spec = TickSpec(
+            cameras=self.cameras,
+            state_dim=self.state_dim,
+            state_key=c["state_key"],
+            stride_s=self.stride_s,
+            time_features=self.time_rule,
+            default_duration_s=self.default_duration()[0] if self.time_rule == "paper" else None,
+        )
 
     def _threshold(self) -> tuple[float, str]:
         o, alert = self.options, self.config["alert"]
@@ -294,6 +294,7 @@ class Critic:
             "stride_s": self.stride_s,
             "time_features": self.time_rule,
             "time_note": self.time_note(),
+            "default_duration_s": self.spec.default_duration_s,
             "threshold": self.threshold,
             "threshold_source": self.threshold_source,
             "sustain": self.sustain,
@@ -329,104 +330,23 @@ class Critic:
     def _request(
         self, session: Session, message: Any, t0: float, t_unpack: float
     ) -> dict[str, Any]:
-        if not isinstance(message, dict):
-            raise BadRequest(f"a request must be a map, got {type(message).__name__}")
-        reset = message.get("reset", False)
-        if not isinstance(reset, bool):
-            raise BadRequest("reset must be true or false")
-        if "images" not in message and "state" not in message:
-            if reset:
-                session.reset()
-                return {"type": "reset", "session": session.id}
-            raise BadRequest("a tick needs images and state (or send {reset: true})")
-        tick = self._validate(session, message, reset)
+        kind, reset = request_kind(message)
+        if kind == "reset":
+            session.reset()
+            return {"type": "reset", "session": session.id}
+        # Everything checked before the session is touched: a bad tick leaves it as it was.
+        tick = check_tick(message, self.spec, session, reset)
         return self._tick(session, tick, t0, t_unpack)
 
-    def _validate(self, session: Session, m: dict, reset: bool) -> dict[str, Any]:
-        """Everything checked before the session is touched: a bad tick leaves it as it was."""
-        images = m.get("images")
-        if not isinstance(images, dict):
-            raise BadRequest("images must be a map of camera name to uint8 [H, W, 3] array")
-        missing = [c for c in self.cameras if c not in images]
-        if missing:
-            raise BadRequest(
-                f"missing camera(s) {', '.join(missing)} (the critic needs "
-                f"{', '.join(self.cameras)})"
-            )
-        fresh = reset or session.tick == 0
-        shapes = {}
-        for camera in self.cameras:
-            img = images[camera]
-            if not isinstance(img, np.ndarray):
-                raise BadRequest(
-                    f"camera {camera}: image must be an array, got {type(img).__name__}"
-                )
-            if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-                raise BadRequest(
-                    f"camera {camera}: image is {img.dtype} {list(img.shape)}, expected uint8 "
-                    "[H, W, 3] (RGB, channels last)"
-                )
-            h, w = img.shape[:2]
-            if not (MIN_SIDE <= h <= MAX_SIDE and MIN_SIDE <= w <= MAX_SIDE):
-                raise BadRequest(
-                    f"camera {camera}: image is {h}x{w}, sides must be {MIN_SIDE} to {MAX_SIDE} px"
-                )
-            before = session.shapes.get(camera)
-            if not fresh and before is not None and before != img.shape:
-                raise BadRequest(
-                    f"camera {camera}: image is {h}x{w}, this episode's earlier ticks were "
-                    f"{before[0]}x{before[1]} (send reset: true to start a new episode)"
-                )
-            shapes[camera] = img.shape
-        state = m.get("state")
-        if isinstance(state, list | tuple):
-            try:
-                state = np.asarray(state, np.float32)
-            except (TypeError, ValueError):
-                raise BadRequest("state must be a list of numbers") from None
-        if not isinstance(state, np.ndarray) or state.dtype.kind not in "biuf":
-            raise BadRequest(f"state must be a numeric array of length {self.state_dim}")
-        if state.shape != (self.state_dim,):
-            raise BadRequest(
-                f"state has shape {list(state.shape)}, expected [{self.state_dim}] "
-                f"({self.config['state_key']})"
-            )
-        state = state.astype(np.float32)
-        if not np.all(np.isfinite(state)):
-            raise BadRequest("state has non-finite values")
-        previous = None if fresh else session.last_t
-        if "timestamp" in m:
-            t = _finite_number(m["timestamp"], "timestamp")
-        else:  # a client that sends none is taken to tick at the stride
-            t = (0 if fresh else session.tick) * self.stride_s
-        if t < 0:
-            raise BadRequest(f"timestamp {t} s is negative (seconds since the episode start)")
-        if previous is not None and t <= previous:
-            raise BadRequest(
-                f"timestamp {t:g} s is not after the previous tick's {previous:g} s "
-                "(send reset: true to start a new episode)"
-            )
-        duration = session.duration_s
-        if fresh:
-            duration = None
-            if "episode_duration_s" in m:
-                duration = _finite_number(m["episode_duration_s"], "episode_duration_s")
-                if duration <= 0:
-                    raise BadRequest("episode_duration_s must be > 0")
-            elif self.time_rule == "paper":
-                duration = self.default_duration()[0]
-        return {"images": images, "state": state, "t": t, "duration": duration, "fresh": fresh,
-                "shapes": shapes}  # fmt: skip
-
     @torch.inference_mode()
-    def _tick(self, session: Session, tick: dict, t0: float, t_unpack: float) -> dict[str, Any]:
+    def _tick(self, session: Session, tick: Tick, t0: float, t_unpack: float) -> dict[str, Any]:
         dev = self.device
         frames = {
-            c: torch.from_numpy(tick["images"][c].copy())[None].to(dev, non_blocking=True)
+            c: torch.from_numpy(tick.images[c].copy())[None].to(dev, non_blocking=True)
             for c in self.cameras
         }
-        state = torch.from_numpy(tick["state"]).to(dev)
-        tfeat = torch.from_numpy(self._time(tick["t"], tick["duration"])).to(dev)
+        state = torch.from_numpy(tick.state).to(dev)
+        tfeat = torch.from_numpy(self._time(tick.t, tick.duration)).to(dev)
         _sync(dev)
         t_upload = time.perf_counter()
         feats = self.encoder.encode(frames)[0]  # [V * d], stays on the device
@@ -436,7 +356,7 @@ class Critic:
         t_encode = time.perf_counter()
         # The window with this tick appended, the session untouched until the head has answered:
         # a failure here (out of memory beside the policy, say) leaves it as it was.
-        past = ((), (), ()) if tick["fresh"] else (session.feats, session.states, session.times)
+        past = ((), (), ()) if tick.fresh else (session.feats, session.states, session.times)
         window = tuple(
             session.window(p, x) for p, x in zip(past, (feats, state, tfeat), strict=True)
         )
@@ -446,18 +366,18 @@ class Critic:
         t_head = time.perf_counter()
         # Training's windows are `stride_s` apart; a tick much nearer or farther from the last
         # one gives a window the model never saw. Said in the reply, not refused.
-        gap = None if tick["fresh"] or session.last_t is None else tick["t"] - session.last_t
+        gap = None if tick.fresh or session.last_t is None else tick.t - session.last_t
         off_stride = gap is not None and abs(gap - self.stride_s) > 0.25 * self.stride_s
-        if tick["fresh"]:
+        if tick.fresh:
             session.reset()
-            session.duration_s = tick["duration"]
+            session.duration_s = tick.duration
         session.feats.append(feats)
         session.states.append(state)
         session.times.append(tfeat)
-        session.shapes = tick["shapes"]
+        session.shapes = tick.shapes
         session.tick += 1
         session.total_ticks += 1
-        session.last_t = tick["t"]
+        session.last_t = tick.t
         mc, binary = probs.numpy().astype(np.float64)
         p_fail = 1.0 - float(binary.mean())
         above = p_fail >= self.threshold
@@ -466,7 +386,7 @@ class Critic:
             "type": "value",
             "session": session.id,
             "tick": session.tick - 1,
-            "timestamp": tick["t"],
+            "timestamp": tick.t,
             "v_mc": float(mc.mean()),
             "v_bin": float(binary.mean()),
             "p_fail": p_fail,

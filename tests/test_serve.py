@@ -177,6 +177,15 @@ def test_bad_input_gets_an_error_and_every_session_goes_on(chain):
         assert x["p_fail"] == pytest.approx(y["p_fail"], abs=1e-6)
         assert x["window"] == y["window"]
     assert set(answers_a[-1]["timing_ms"]) == {"unpack", "upload", "encode", "head", "total"}
+    # A client that checks its ticks refuses a bad one before sending it, by the server's rules
+    # (vfjax.formats.wire.check_tick): neither bad tick below reaches the server's session.
+    with CriticClient(chain["uri"], check=True) as c:
+        assert c.infer(*_tick(0))["tick"] == 0
+        with pytest.raises(CriticError, match=r"not sent: timestamp 0 s is not after .* 0 s"):
+            c.infer(*_tick(0))
+        with pytest.raises(CriticError, match=r"not sent: .*sides must be 16 to 4096 px"):
+            c.infer({CAMERA: img[:8]}, *_tick(1)[1:])
+        assert c.infer(*_tick(1))["tick"] == 1
     # reset starts a new episode; a disconnect frees the session.
     a.reset()
     assert a.infer(*_tick(0))["window"] == 1

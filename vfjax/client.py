@@ -35,7 +35,7 @@ import numpy as np
 from websockets.sync.client import connect
 
 from vfjax.formats.errors import VfError
-from vfjax.formats.wire import pack, unpack
+from vfjax.formats.wire import BadRequest, EpisodeState, TickSpec, advance, check_tick, pack, unpack
 
 
 class CriticError(VfError, RuntimeError):
@@ -45,8 +45,14 @@ class CriticError(VfError, RuntimeError):
 class CriticClient:
     """One session with a critic server: its own rolling window, freed on close."""
 
-    def __init__(self, uri: str = "ws://localhost:8765", *, timeout_s: float = 30.0):
+    def __init__(
+        self, uri: str = "ws://localhost:8765", *, timeout_s: float = 30.0, check: bool = False
+    ):
+        """`check=True`: `infer` checks each tick against the server's metadata before sending
+        it (the server's own rules, `vfjax.formats.wire.check_tick`) and raises CriticError
+        without a round trip; the server checks every request either way."""
         self.uri = uri
+        self.check = check
         self._timeout = timeout_s
         # No size limit here: the server's replies are small, its limit is its own.
         self._connection = connect(uri, max_size=None, compression=None, open_timeout=timeout_s)
@@ -56,6 +62,8 @@ class CriticClient:
             self._connection.__exit__(None, None, None)
             raise CriticError(f"{uri}: {first.get('error', 'the server refused the session')}")
         self.metadata: dict[str, Any] = first
+        self._spec = TickSpec.from_metadata(first) if check else None
+        self._episode = EpisodeState()
 
     def send(self, message: dict[str, Any]) -> dict[str, Any]:
         """Send one request and return the reply as it came (errors included)."""
@@ -85,9 +93,17 @@ class CriticClient:
             message["reset"] = True
         if episode_duration_s is not None:
             message["episode_duration_s"] = float(episode_duration_s)
+        tick = None
+        if self._spec is not None:
+            try:
+                tick = check_tick(message, self._spec, self._episode, reset)
+            except BadRequest as e:
+                raise CriticError(f"not sent: {e}") from None
         reply = self.send(message)
         if reply.get("type") == "error":
             raise CriticError(reply["error"])
+        if tick is not None:
+            advance(self._episode, tick)
         return reply
 
     def reset(self) -> None:
@@ -95,6 +111,7 @@ class CriticClient:
         reply = self.send({"reset": True})
         if reply.get("type") == "error":
             raise CriticError(reply["error"])
+        self._episode = EpisodeState()
 
     def close(self) -> None:
         self._ws.close()
