@@ -1,14 +1,13 @@
-"""The annotation tables: validation, outcome resolution, atomic writing, dataset metadata."""
+"""The annotation tables: validation, outcome resolution, atomic writing, takeover segments.
 
-import json
-import os
+Reading a dataset's episode durations (`read_lerobot_episodes`) is tested with the LeRobot reader
+in test_lerobot_format.py."""
+
 import re
 import tempfile
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -20,7 +19,6 @@ from vfjax.formats.annotations import (
     Interval,
     Problem,
     read_annotations,
-    read_lerobot_episodes,
     takeover_segments,
     write_annotations,
 )
@@ -38,7 +36,6 @@ EPISODES = {
 FAIL_HEADER = "episode,t_fail,stages_done,reason\n"
 IV_HEADER = "episode,outcome,start_1,end_1,start_2,end_2,start_3,end_3,stages_done,reason\n"
 SEV_HEADER = "episode,interval,severity\n"
-SHARED = Path(os.environ.get("VFJAX_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 
 
 def write_tables(directory: Path, **tables: str) -> Path:
@@ -464,86 +461,6 @@ def test_the_documented_examples_read_as_documented(tmp_path):
     assert load_task(tmp_path / "task.toml").match("knocked it over") == 0
 
 
-# ---------------------------------------------------------------------- dataset metadata
-
-
-def test_read_lerobot_episodes_v21():
-    root = SHARED / "datasets" / "g1_pick_bottle_v21"
-    if not (root / "meta" / "info.json").is_file():
-        pytest.skip(f"the shared v2.1 dataset is not at {root} (set VFJAX_SHARED)")
-    episodes = read_lerobot_episodes(root)
-    assert list(episodes) == list(range(12))
-    assert episodes[0] == EpisodeInfo(0, 393 / 30)
-    assert sum(e.duration_s for e in episodes.values()) == pytest.approx(4489 / 30)
-
-
-def _v30_dataset(root: Path, lengths: list[list[int]], total: int | None = None) -> Path:
-    meta = root / "meta"
-    meta.mkdir(parents=True)
-    n = sum(map(len, lengths))
-    info = {"codebase_version": "v3.0", "fps": 50, "total_episodes": total or n}
-    (meta / "info.json").write_text(json.dumps(info))
-    first = 0
-    for i, chunk in enumerate(lengths):
-        path = meta / "episodes" / "chunk-000" / f"file-{i:03d}.parquet"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        table = pa.table(
-            {
-                "episode_index": list(range(first, first + len(chunk))),
-                "length": chunk,
-                "tasks": [["transfer the cube"]] * len(chunk),
-            }
-        )
-        pq.write_table(table, path)
-        first += len(chunk)
-    return root
-
-
-def test_read_lerobot_episodes_v30(tmp_path):
-    episodes = read_lerobot_episodes(_v30_dataset(tmp_path / "ds", [[400, 350], [200]]))
-    assert episodes == {0: EpisodeInfo(0, 8.0), 1: EpisodeInfo(1, 7.0), 2: EpisodeInfo(2, 4.0)}
-
-
-@pytest.mark.parametrize(
-    ("make", "phrase"),
-    [
-        (lambda root: root, "no such directory"),
-        (lambda root: root.mkdir() or root, "meta/info.json is missing"),
-        (lambda root: _v30_dataset(root, [[10, 20]], total=3), "says 3 episodes but"),
-        (lambda root: _v30_dataset(root, []), "no meta/episodes/chunk-"),
-    ],
-)
-def test_an_incomplete_dataset_is_named(tmp_path, make, phrase):
-    root = make(tmp_path / "ds")
-    with pytest.raises(ValueError, match=phrase) as e:
-        read_lerobot_episodes(root)
-    assert str(root) in str(e.value)
-
-
-@pytest.mark.parametrize(
-    ("info", "phrase"),
-    [
-        ({"codebase_version": "v2.1", "fps": 30}, "meta/episodes.jsonl is missing"),
-        ({"codebase_version": "v1.6", "fps": 30}, "is not v2.0, v2.1 or v3.0"),
-        ({"codebase_version": "v2.1"}, "no positive fps"),
-    ],
-)
-def test_an_incomplete_v2_dataset_is_named(tmp_path, info, phrase):
-    (tmp_path / "meta").mkdir()
-    (tmp_path / "meta" / "info.json").write_text(json.dumps(info))
-    with pytest.raises(ValueError, match=phrase):
-        read_lerobot_episodes(tmp_path)
-
-
-def test_read_lerobot_episodes_v20_jsonl(tmp_path):
-    (tmp_path / "meta").mkdir()
-    (tmp_path / "meta" / "info.json").write_text('{"codebase_version": "v2.0", "fps": 10}')
-    (tmp_path / "meta" / "episodes.jsonl").write_text(
-        '{"episode_index": 1, "length": 25}\n\n{"episode_index": 0, "length": 10}\n'
-    )
-    assert read_lerobot_episodes(tmp_path) == {0: EpisodeInfo(0, 1.0), 1: EpisodeInfo(1, 2.5)}
-
-
 # ---------------------------------------------------------------------- takeover flags
 
 
@@ -568,3 +485,18 @@ def test_takeover_segments_rejects_mismatched_inputs():
         takeover_segments([True, False], [0.0], 1.0)
     with pytest.raises(ValueError, match="increase strictly"):
         takeover_segments([True, False], [0.5, 0.0], 1.0)
+
+
+def test_a_write_cut_off_before_its_renames_leaves_the_old_tables(tmp_path, monkeypatch):
+    from vfjax.formats import atomic
+
+    write_annotations(tmp_path, ANNOTATIONS, EPISODES, SANDWICH)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+
+    def disk_full(pairs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(atomic, "replace_files", disk_full)
+    with pytest.raises(OSError, match="disk full"):
+        write_annotations(tmp_path, {4: EpisodeAnnotation(4, "success")}, EPISODES, SANDWICH)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no .tmp left either

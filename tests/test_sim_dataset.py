@@ -1,4 +1,4 @@
-"""`vf sim` end to end: a tiny simulated dataset, read back with lerobot and vfjax.formats.annotations.
+"""`vf sim` end to end: a tiny simulated dataset, read back with lerobot and vfjax.formats.
 
 One dataset per task is generated once per session (six episodes, one of each kind, 64x80 px
 cameras); every test reads it. Physics, rendering and lerobot's writer are the real ones.
@@ -25,6 +25,7 @@ from typer.testing import CliRunner
 
 from features.sim import generate
 from vfjax.formats import annotations as A
+from vfjax.formats.lerobot import read_lerobot_episodes
 from vfjax.formats.stages import get_task
 
 ONE_OF_EACH = "expert=1,clean=1,retry=1,collapse=1,stuck=1,takeover=1"
@@ -59,7 +60,7 @@ def _frames(root: Path):
 
 def _annotations(root: Path, task: str):
     sim = _sim(root)
-    infos = A.read_lerobot_episodes(root)
+    infos = read_lerobot_episodes(root)
     with (root / "annotations" / "episodes.csv").open() as f:
         rows = {int(r["episode"]): r for r in csv.DictReader(f)}
     infos = {

@@ -1,6 +1,7 @@
 """Tiny LeRobot datasets for the extraction tests, with known content.
 
-`write_v30` uses lerobot's own writer (LeRobotDataset.create + add_frame + save_episode).
+`write_v30` uses lerobot's own writer (LeRobotDataset.create + add_frame + save_episode), in one
+data, video and episode-table file or (`split_files`) one file per episode over several chunks.
 `write_v2` writes the documented v2.0 / v2.1 layout (lerobot 0.4.4 can no longer write it): an
 info.json with path templates, episodes.jsonl, tasks.jsonl, one parquet and one mp4 per episode
 and camera, encoded with PyAV in the codec asked for.
@@ -49,6 +50,7 @@ def write_v30(
     size=(48, 64),
     vcodec: str = "h264",
     with_takeover: bool = True,
+    split_files: bool = False,
 ) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -68,8 +70,17 @@ def write_v30(
     if with_takeover:
         features["intervention"] = {"dtype": "bool", "shape": (1,), "names": None}
     ds = LeRobotDataset.create(
-        f"local/{root.name}", fps=fps, features=features, root=root, vcodec=vcodec
+        f"local/{root.name}",
+        fps=fps,
+        features=features,
+        root=root,
+        vcodec=vcodec,
+        metadata_buffer_size=1 if split_files else 10,
     )
+    if split_files:  # every file "full" after one episode, two files per chunk directory
+        ds.meta.update_chunk_settings(
+            chunks_size=2, data_files_size_in_mb=1e-6, video_files_size_in_mb=1e-6
+        )
     for e, n in enumerate(lengths):
         for k in range(n):
             item = {
@@ -182,3 +193,49 @@ def write_v2(
                 video, [frame(e, k, h, w) for k in range(m)], (video_fps or {}).get(e, fps), codec
             )
     return root
+
+
+def lerobot_episodes(root: Path) -> list[tuple]:
+    """Per episode, as lerobot's `LeRobotDatasetMetadata` reads it: (index, length, tasks, data
+    file, {camera: (video file, from_timestamp, to_timestamp)}), paths under `root`."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    root = Path(root).resolve()
+    meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+    out = []
+    for row in range(len(meta.episodes)):
+        ep = meta.episodes[row]
+        videos = {
+            key: (
+                root / meta.get_video_file_path(row, key),
+                ep[f"videos/{key}/from_timestamp"],
+                ep[f"videos/{key}/to_timestamp"],
+            )
+            for key in meta.video_keys
+        }
+        out.append(
+            (
+                ep["episode_index"],
+                ep["length"],
+                tuple(ep["tasks"]),
+                root / meta.get_data_file_path(row),
+                videos,
+            )
+        )
+    return out
+
+
+def vfjax_episodes(root: Path) -> list[tuple]:
+    """The same tuples from vfjax.formats.lerobot.open_dataset."""
+    from vfjax.formats.lerobot import open_dataset
+
+    return [
+        (
+            e.episode_index,
+            e.length,
+            e.tasks,
+            e.data_path,
+            {k: (v.path, v.start_s, v.end_s) for k, v in e.videos.items()},
+        )
+        for e in open_dataset(root).episodes
+    ]

@@ -10,11 +10,8 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
-import os
 import re
-import secrets
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +19,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
 from vfjax.formats.stages import StageMatchError, TaskStages
 
@@ -566,8 +564,9 @@ def write_annotations(
 ) -> None:
     """Write all three tables, replacing existing ones, only if they pass read_annotations' checks.
 
-    Files go to temporary names in the same directory and are renamed into place once all are
-    written, so a failure leaves the old tables as they were and no temporary files behind.
+    Files go to temporary names in the same directory (`vfjax.formats.atomic.tmp_path`) and are
+    renamed into place once all are written (`atomic.replace_files`), so a failure while writing
+    leaves the old tables as they were and no temporary files behind.
     """
     _check_inputs(episodes, {})
     directory = Path(directory)
@@ -594,97 +593,14 @@ def write_annotations(
     written: list[tuple[Path, Path]] = []
     try:
         for name, (columns, body) in tables.items():
-            tmp = directory / f".{name}.{secrets.token_hex(4)}.tmp"
+            tmp = atomic.tmp_path(directory / name)
             written.append((tmp, directory / name))
-            with tmp.open("x", encoding="utf-8", newline="") as f:
+            with tmp.open("w", encoding="utf-8", newline="") as f:
                 csv.writer(f, lineterminator="\n").writerows([columns, *body])
-                f.flush()
-                os.fsync(f.fileno())
-        for tmp, target in written:
-            os.replace(tmp, target)
+        atomic.replace_files(written)  # fsyncs each file, renames, then fsyncs the directory
     finally:
         for tmp, _ in written:
             tmp.unlink(missing_ok=True)
-
-
-def _incomplete(root: Path, what: str) -> ValueError:
-    return ValueError(f"{root} is not a complete LeRobot dataset: {what}")
-
-
-def read_lerobot_episodes(dataset_root: str | Path) -> dict[int, EpisodeInfo]:
-    """Episode durations of a local LeRobot dataset (v2.0, v2.1 or v3.0), read without lerobot.
-
-    LeRobot records no outcome or source, so those are None.
-    """
-    root = Path(dataset_root)
-    if not root.is_dir():
-        raise _incomplete(root, "no such directory")
-    info_path = root / "meta" / "info.json"
-    if not info_path.is_file():
-        raise _incomplete(root, "meta/info.json is missing")
-    try:
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise _incomplete(root, f"meta/info.json is not valid JSON ({e})") from e
-    fps = info.get("fps")
-    if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
-        raise _incomplete(root, f"meta/info.json has no positive fps (got {fps!r})")
-    version = str(info.get("codebase_version", ""))
-    if version in ("v2.0", "v2.1"):
-        pairs = _episodes_jsonl(root)
-    elif version == "v3.0":
-        pairs = _episodes_parquet(root)
-    else:
-        raise _incomplete(root, f"codebase_version {version!r} is not v2.0, v2.1 or v3.0")
-    lengths: dict[int, int] = {}
-    for episode, length in pairs:
-        if episode in lengths:
-            raise _incomplete(root, f"episode {episode} is listed twice in the episode metadata")
-        lengths[episode] = length
-    total = info.get("total_episodes")
-    if total is not None and total != len(lengths):
-        raise _incomplete(
-            root,
-            f"meta/info.json says {total} episodes but the episode metadata lists {len(lengths)}",
-        )
-    return {ep: EpisodeInfo(ep, length / fps) for ep, length in sorted(lengths.items())}
-
-
-def _episodes_jsonl(root: Path) -> list[tuple[int, int]]:
-    path = root / "meta" / "episodes.jsonl"
-    if not path.is_file():
-        raise _incomplete(root, "meta/episodes.jsonl is missing")
-    pairs = []
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-            pairs.append((int(record["episode_index"]), int(record["length"])))
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-            raise _incomplete(
-                root, f"meta/episodes.jsonl line {n} has no episode_index and length ({e!r})"
-            ) from e
-    return pairs
-
-
-def _episodes_parquet(root: Path) -> list[tuple[int, int]]:
-    import pyarrow as pa  # only v3.0 metadata needs pyarrow; keep reading the CSV tables light
-    import pyarrow.parquet as pq
-
-    files = sorted(root.glob("meta/episodes/chunk-*/file-*.parquet"))
-    if not files:
-        raise _incomplete(root, "no meta/episodes/chunk-*/file-*.parquet files")
-    pairs = []
-    for path in files:
-        try:
-            table = pq.read_table(path, columns=["episode_index", "length"])
-        except (pa.ArrowException, KeyError, OSError) as e:
-            raise _incomplete(
-                root, f"{path.relative_to(root)} has no episode_index and length columns ({e})"
-            ) from e
-        pairs += zip(table["episode_index"].to_pylist(), table["length"].to_pylist(), strict=True)
-    return pairs
 
 
 def takeover_segments(flag, t, end_s: float) -> list[tuple[float, float]]:
