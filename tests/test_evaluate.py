@@ -1,6 +1,7 @@
 """Evaluation: the report's figures on a hand-made trace, and predictions of a trained run."""
 
 import json
+from pathlib import Path
 
 import matplotlib.image
 import numpy as np
@@ -24,6 +25,7 @@ from vfjax.report import write_report
 from vfjax.run import fit
 from vfjax.train import HParams, stack_members
 
+GOLDEN = Path(__file__).parent / "data" / "eval"
 RANDOM = "toy RANDOM-INITIALISED (seed 0, no pretrained weights: features carry no visual meaning)"
 
 
@@ -55,6 +57,82 @@ def hand_made():
                     segments=[(2.0, 5.0)]),
     ]  # fmt: skip
     return Predictions(cols, v_mc[None], np.r_[p_a, p_b][None], episodes, RANDOM, 0.5)
+
+
+def golden_trace():
+    """Two members over five episodes of 12 samples (0.5 s apart), one of them a training
+    episode: every signature, a takeover, masked frames and a source without rollouts, so that
+    metrics.json has every key it can have (the golden files under tests/data/eval/)."""
+    rng = np.random.default_rng(7)
+    n = 12
+    kinds = [  # (source, outcome, split, stages_done, segments, takeovers)
+        ("expert", "success", "val", None, [], []),
+        ("rollout", "success", "val", None, [(2.0, 3.5)], []),
+        ("hil", "failure", "val", 1, [(3.0, 6.0)], [3.5]),
+        ("rollout", "failure", "val", 0, [(1.0, 6.0)], []),
+        ("rollout", "success", "train", None, [], []),
+    ]
+    k = len(kinds)
+    t = np.tile(np.arange(n) * 0.5, k)
+    label_mc = np.concatenate([np.linspace(0.1, 1.0 if o == "success" else 0.3, n)
+                               for _, o, *_ in kinds])  # fmt: skip
+    label_bin = np.ones(n * k)
+    for i, (*_, segs, _) in enumerate(kinds):
+        for s, e in segs:
+            label_bin[i * n : (i + 1) * n][(t[:n] >= s) & (t[:n] < e)] = 0.0
+    mask_bin = np.ones(n * k)
+    mask_bin[[5, 30]] = 0.0
+    v_mc = np.clip(label_mc[None] + rng.normal(0, 0.1, (2, n * k)), 0, 1)
+    p_fail = np.clip((1 - label_bin)[None] * 0.3 + rng.uniform(0, 0.9, (2, n * k)), 0, 1)
+    takeover = np.zeros(n * k, bool)
+    takeover[2 * n + 7 : 2 * n + 9] = True
+    cols = {
+        "episode": np.repeat(np.arange(k), n), "dataset": np.zeros(n * k, int),
+        "episode_index": np.repeat(np.arange(k), n), "index": np.arange(n * k),
+        "frame_index": np.tile(np.arange(n), k), "timestamp": t,
+        "source": np.repeat([s for s, *_ in kinds], n),
+        "split": np.repeat([s for _, _, s, *_ in kinds], n),
+        "takeover": takeover, "v_mc": v_mc.mean(0), "p_fail": p_fail.mean(0),
+        "v_bin": 1 - p_fail.mean(0), "label_mc": label_mc, "label_bin": label_bin,
+        "weight_mc": np.ones(n * k), "mask_bin": mask_bin,
+    }  # fmt: skip
+    episodes = [
+        EpisodeInfo(i, src, out, split, i * n, n, n * 0.5, stages_done=done, segments=segs,
+                    takeover_starts=tk)
+        for i, (src, out, split, done, segs, tk) in enumerate(kinds)
+    ]  # fmt: skip
+    return Predictions(cols, v_mc, p_fail, episodes, "dinov3-vit-s16 (golden)", 0.5)
+
+
+GOLDEN_HPARAMS = [
+    {"seed": 0, "lr": 0.001, "label_shape": 0},
+    {"seed": 1, "lr": 0.001, "label_shape": 2},
+]
+GOLDEN_TAIL = {
+    "split_source": "the run's own validation episodes, never trained on",
+    "run": "/runs/golden",
+    "store": "/stores/golden",
+    "config": "tiny",
+}
+
+
+def test_metrics_json_keeps_its_bytes(tmp_path):
+    # The golden files were written by the evaluation code before its metrics were typed: the
+    # same predictions must give the same metrics.json, byte for byte (keys, order, nulls).
+    from vfjax.evaluate import _write_json, members_subset
+
+    pred, kw = golden_trace(), dict(fpr=0.1, sustain=2, window_s=3.0, n_boot=40, seed=1)
+    m = evaluate(pred, **kw)
+    m.update(GOLDEN_TAIL)
+    m["members_hparams"] = GOLDEN_HPARAMS
+    mm = evaluate(members_subset(pred, [1]), **kw)
+    mm["members_hparams"] = [GOLDEN_HPARAMS[1]]
+    one = hand_made()
+    one.episodes[1].split = "train"
+    for name, metrics in (("run", m), ("member-1", mm),
+                          ("one-episode", evaluate(one, fpr=0.01, n_boot=0))):  # fmt: skip
+        _write_json(tmp_path / f"{name}.json", metrics)
+        assert (tmp_path / f"{name}.json").read_bytes() == (GOLDEN / f"{name}.json").read_bytes()
 
 
 def test_every_figure_on_a_hand_made_trace():
