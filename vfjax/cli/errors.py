@@ -1,0 +1,69 @@
+"""The one error handler of `vf`: what a user caused becomes one red line `error: ...`, exit 2.
+
+Every vfjax error subclasses `vfjax.formats.errors.VfError` and says what to print in
+`cli_message()`. Besides those, a user's input can still reach `vf` as a plain ValueError (from
+library checks that predate the common base), as an OSError on a path they named, or as a
+missing optional dependency (the extra to install is named). Anything else is a bug and keeps
+its traceback.
+"""
+
+from __future__ import annotations
+
+from typing import NoReturn
+
+import typer
+
+from vfjax.formats.errors import VfError
+
+EXIT_ERROR = 2
+OUR_PACKAGES = ("vfjax", "features")
+
+
+class ArgumentError(VfError):
+    """A flag or argument whose value the command cannot use."""
+
+
+def fail(message: str) -> NoReturn:
+    """Refuse an argument: `message` names the flag and what it must be."""
+    raise ArgumentError(message)
+
+
+def check(ok: bool, message: str) -> None:
+    """`fail(message)` unless `ok`."""
+    if not ok:
+        fail(message)
+
+
+def message(e: BaseException, extras: tuple[str, ...] = ()) -> str | None:
+    """The line `vf` prints for an error the user can fix, or None for a bug.
+
+    `extras`: the extras of pyproject.toml the failing command needs; a module missing while it
+    runs is taken for one of them not installed.
+    """
+    if isinstance(e, VfError):
+        return e.cli_message()
+    if isinstance(e, ModuleNotFoundError):
+        root = (e.name or "").split(".")[0]
+        if not extras or not root or root in OUR_PACKAGES:
+            return None
+        listed = extras[0] if len(extras) == 1 else ", ".join(extras[:-1]) + " and " + extras[-1]
+        return (
+            f"{root} is not installed (this command needs the {listed} "
+            f"extra{'s' if len(extras) > 1 else ''}): pip install 'vfjax[{','.join(extras)}]'"
+        )
+    if isinstance(e, ValueError):
+        return str(e)
+    if isinstance(e, OSError):
+        if e.filename is not None and e.strerror:
+            return f"{e.filename}: {e.strerror}"
+        return str(e)
+    return None
+
+
+def handle(e: Exception, extras: tuple[str, ...] = ()) -> NoReturn:
+    """Print the error of a user's input and exit with EXIT_ERROR; re-raise a bug."""
+    text = message(e, extras)
+    if text is None:
+        raise e
+    typer.secho(f"error: {text}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=EXIT_ERROR) from None
