@@ -33,8 +33,11 @@ import time
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import typer
+
+from vfjax.cli.errors import check
 from vfjax.formats.errors import VfError
 
 WEIGHTS_ENV = "VF_DINOV3_WEIGHTS"
@@ -445,3 +448,83 @@ def weights_from_env(flag: Path | None) -> Path | None:
         return flag
     env = os.environ.get(WEIGHTS_ENV)
     return Path(env) if env else None
+
+
+REAL_WEIGHTS_RESOLUTION = 224  # the encoder's input size with real DINOv3 weights
+
+
+def demo(
+    out: Annotated[Path, typer.Option(help="Directory for every artefact of the job.")] = Path(
+        "demo"
+    ),
+    episodes: Annotated[int, typer.Option(help="Simulated episodes to make.")] = DemoSize.episodes,
+    epochs: Annotated[
+        int, typer.Option(help="Training epochs (at most; early stopping).")
+    ] = DemoSize.epochs,
+    weights: Annotated[
+        Path | None,
+        typer.Option(
+            help="Real DINOv3 weights (Hugging Face folder or Meta's .pth); default: "
+            f"${WEIGHTS_ENV}, else a random-initialised encoder (the demo says so)."
+        ),
+    ] = None,
+    dinov3_size: Annotated[
+        str, typer.Option(help="DINOv3 size: vit-s16, vit-b16 or vit-l16.")
+    ] = Demo.dinov3_size,
+    resolution: Annotated[
+        int | None,
+        typer.Option(
+            help=f"Encoder input size in px (default: {DemoSize.resolution} for the random "
+            "encoder, whose features mean nothing at any size; "
+            f"{REAL_WEIGHTS_RESOLUTION} with real weights)."
+        ),
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Delete --out first and start over.")] = False,
+) -> None:
+    """The whole job on data the project makes itself, from simulation to a live replay.
+
+    Simulate, extract, train, evaluate, weight, export, serve and replay; ends with DIR/report.md.
+    """
+    check(epochs >= 2, f"--epochs must be >= 2 (one of warm-up), got {epochs}")
+    check(
+        episodes >= 8,
+        f"--episodes must be >= 8 (train and validation need several), got {episodes}",
+    )
+    w = weights_from_env(weights)
+    check(w is None or w.exists(), f"DINOv3 weights {w} do not exist")
+    if w is None:
+        typer.secho(
+            f"note: no DINOv3 weights given (--weights or ${WEIGHTS_ENV}): using a "
+            "random-initialised encoder; the report says so.",
+            fg="yellow",
+        )
+    if resolution is None:
+        resolution = DemoSize.resolution if w is None else REAL_WEIGHTS_RESOLUTION
+    size = DemoSize(episodes=episodes, epochs=epochs, resolution=resolution)
+    report = run_demo(Demo(out, size, weights=w, dinov3_size=dinov3_size), force=force)
+    print_summary(json.loads((report.parent / "summary.json").read_text()), report)
+
+
+def print_summary(summary: dict, report: Path) -> None:
+    """`vf demo`'s closing lines: the headline figures of DIR/summary.json."""
+    v, d = summary["value"], summary["detection"]
+
+    def f(x, spec=".3f"):
+        return "n/a" if x is None else format(x, spec)
+
+    typer.echo("")
+    typer.echo(f"encoder: {summary['encoder']}")
+    typer.echo(f"V_mc: val MSE {f(v['mse'], '.4g')}, MAE {f(v['mae'])}, Delta V {f(v['delta_v'])}")
+    typer.echo(
+        f"p_fail: AUROC {f(d['auroc'])}, AP {f(d['average_precision'])}, alert threshold "
+        f"{f(d['threshold'])} (matched {d['fpr_target']:.0%} FPR)"
+    )
+    typer.echo(f"signatures found: {', '.join(summary['signatures']) or 'none'}")
+    for scheme, s in summary["weights"].items():
+        if s:
+            typer.echo(
+                f"weights {scheme}: p_eff {f(s.get('p_eff'))}, masked share "
+                f"{f(s.get('masked_share'))}, median autonomous weight "
+                f"{f((s.get('autonomous_weight') or {}).get('median'))}"
+            )
+    typer.echo(f"the steps took {summary['total_s'] / 60:.1f} min; report: {report}")

@@ -6,22 +6,17 @@ works on a JAX-only install.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from vfjax.cli.encoder import Bf16, Device, Tf32, offline
+from vfjax.cli.errors import check
 
-def _fail(message: str) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=2)
-
-
-def _offline() -> None:
-    # Weights and datasets come from local paths only: never let a library reach for a hub.
-    for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "HF_DATASETS_OFFLINE"):
-        os.environ.setdefault(name, "1")
+views_app = typer.Typer(
+    help="Views: the cameras and ROI crop boxes that become CLS tokens.", no_args_is_help=True
+)
 
 
 def extract(
@@ -75,16 +70,9 @@ def extract(
     batch_size: Annotated[
         int, typer.Option(help="Samples per forward pass; each contributes one image per view.")
     ] = 16,
-    bf16: Annotated[
-        bool,
-        typer.Option(help="Encode under bfloat16 autocast (faster; changes features slightly)."),
-    ] = False,
-    tf32: Annotated[
-        bool, typer.Option(help="Allow TF32 matmuls on CUDA (ignored on the CPU).")
-    ] = True,
-    device: Annotated[
-        str | None, typer.Option(help="Torch device (default: cuda if available, else cpu).")
-    ] = None,
+    bf16: Bf16 = False,
+    tf32: Tf32 = True,
+    device: Device = None,
     features_dtype: Annotated[
         str, typer.Option(help="Storage dtype of the features: float16 or float32.")
     ] = "float16",
@@ -102,42 +90,38 @@ def extract(
 
     An interrupted run resumes where it stopped when run again with the same arguments.
     """
-    _offline()
+    check(
+        weights is not None or random_init,
+        "no encoder weights: pass --weights (a DINOv3 Hugging Face folder or Meta's .pth), or "
+        "--random-init for a random-initialised encoder (features then carry no meaning)",
+    )
+    check(weights is None or not random_init, "--weights and --random-init are exclusive")
+    offline()
     from features.dinov3 import SIZES, ViewEncoder, check_resolution, load_model, pick_device
     from features.extract import DatasetSpec, Options
     from features.extract import extract as run_extract
     from features.views import load_views
 
-    if size not in SIZES:
-        _fail(f"--size must be one of {', '.join(SIZES)}, got {size!r}")
-    if weights is None and not random_init:
-        _fail(
-            "no encoder weights: pass --weights (a DINOv3 Hugging Face folder or Meta's .pth), or "
-            "--random-init for a random-initialised encoder (features then carry no meaning)"
-        )
-    if weights is not None and random_init:
-        _fail("--weights and --random-init are exclusive")
-    try:
-        check_resolution(resolution)
-        specs = [DatasetSpec.parse(d) for d in datasets]
-        options = Options(
-            stride_s=stride_s,
-            batch_size=batch_size,
-            features_dtype=features_dtype,
-            skip_bad_episodes=skip_bad_episodes,
-            force=force,
-        )
-        view_set = load_views(views)
-        model, info = load_model(weights, size=size, random_init=random_init, seed=seed)
-        encoder = ViewEncoder(
-            model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32
-        )
-        report = run_extract(out, specs, view_set, encoder, options)
-    except ValueError as e:  # DatasetError, StoreError and bad settings are all ValueErrors
-        _fail(str(e))
+    check(size in SIZES, f"--size must be one of {', '.join(SIZES)}, got {size!r}")
+    check_resolution(resolution)
+    specs = [DatasetSpec.parse(d) for d in datasets]
+    options = Options(
+        stride_s=stride_s,
+        batch_size=batch_size,
+        features_dtype=features_dtype,
+        skip_bad_episodes=skip_bad_episodes,
+        force=force,
+    )
+    view_set = load_views(views)
+    model, info = load_model(weights, size=size, random_init=random_init, seed=seed)
+    encoder = ViewEncoder(
+        model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32
+    )
+    report = run_extract(out, specs, view_set, encoder, options)
     typer.echo("\n".join(report.lines))
 
 
+@views_app.command("show")
 def views_show(
     views: Annotated[
         Path | None, typer.Option(help="Views file (TOML); default: the six ALOHA views.")
@@ -146,12 +130,10 @@ def views_show(
     """Print a views file (the default ALOHA layout unless --views): a start for your own."""
     from features.views import load_views
 
-    try:
-        typer.echo(load_views(views).to_toml(), nl=False)
-    except ValueError as e:
-        _fail(str(e))
+    typer.echo(load_views(views).to_toml(), nl=False)
 
 
+@views_app.command("draw")
 def views_draw(
     dataset: Annotated[
         Path, typer.Argument(help="A local LeRobot dataset root.", show_default=False)
@@ -167,47 +149,30 @@ def views_draw(
     force: Annotated[bool, typer.Option(help="Overwrite an existing file.")] = False,
 ) -> None:
     """Draw every view's crop box on a frame of each camera, so you can set the boxes."""
-    _offline()
-    if out.exists() and not force:
-        _fail(f"{out} exists; pass --force to overwrite it")
+    check(force or not out.exists(), f"{out} exists; pass --force to overwrite it")
+    offline()
     import numpy as np
 
     from features.video import VideoMismatch, decode_episode
     from features.views import draw_views, load_views
     from vfjax.formats.lerobot import TOLERANCE_S, DatasetError, FrameTables, open_dataset
 
-    try:
-        view_set = load_views(views)
-        ds = open_dataset(dataset)
-        ds.check_cameras(view_set.cameras)
-        refs = {e.episode_index: e for e in ds.episodes}
-        if episode not in refs:
-            raise DatasetError(ds.root, f"no episode {episode} (it has {len(refs)})", episode)
-        ref = refs[episode]
-        ts = FrameTables(ds).read(ref)["timestamp"]
-        keep = np.array([int(np.argmin(np.abs(ts - time_s)))])
-        frames = {}
-        for camera in view_set.cameras:
-            if camera not in ref.videos:
-                raise DatasetError(ds.root, "no video of this camera", episode, camera)
-            try:
-                frames[camera] = decode_episode(ref.videos[camera], ts, keep, ds.fps, TOLERANCE_S)[
-                    0
-                ]
-            except VideoMismatch as e:
-                raise DatasetError(ds.root, str(e), episode, camera) from None
-        draw_views(frames, view_set, out)
-    except ValueError as e:
-        _fail(str(e))
+    view_set = load_views(views)
+    ds = open_dataset(dataset)
+    ds.check_cameras(view_set.cameras)
+    refs = {e.episode_index: e for e in ds.episodes}
+    if episode not in refs:
+        raise DatasetError(ds.root, f"no episode {episode} (it has {len(refs)})", episode)
+    ref = refs[episode]
+    ts = FrameTables(ds).read(ref)["timestamp"]
+    keep = np.array([int(np.argmin(np.abs(ts - time_s)))])
+    frames = {}
+    for camera in view_set.cameras:
+        if camera not in ref.videos:
+            raise DatasetError(ds.root, "no video of this camera", episode, camera)
+        try:
+            frames[camera] = decode_episode(ref.videos[camera], ts, keep, ds.fps, TOLERANCE_S)[0]
+        except VideoMismatch as e:
+            raise DatasetError(ds.root, str(e), episode, camera) from None
+    draw_views(frames, view_set, out)
     typer.echo(f"wrote {out} ({len(view_set.views)} views over {len(view_set.cameras)} cameras)")
-
-
-def register(app: typer.Typer) -> None:
-    """Add `extract` and `views` to the `vf` app."""
-    app.command("extract")(extract)
-    views_app = typer.Typer(
-        help="Views: the cameras and ROI crop boxes that become CLS tokens.", no_args_is_help=True
-    )
-    views_app.command("show")(views_show)
-    views_app.command("draw")(views_draw)
-    app.add_typer(views_app, name="views")

@@ -6,23 +6,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-EXIT_ERROR = 2  # as every vf command
-
-
-def _fail(message: str) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=EXIT_ERROR)
-
-
-def _offline() -> None:
-    for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "HF_DATASETS_OFFLINE"):
-        os.environ.setdefault(name, "1")
+from vfjax.cli.encoder import Bf16, Device, Tf32, offline
+from vfjax.cli.errors import ArgumentError, check
 
 
 def export(
@@ -42,12 +32,9 @@ def export(
     force: Annotated[bool, typer.Option(help="Overwrite an existing export in --out.")] = False,
 ) -> None:
     """Write the run's best checkpoint for the PyTorch twin: model.safetensors + config.json."""
-    from vfjax.export import ExportError, export_run
+    from vfjax.export import export_run
 
-    try:
-        config = export_run(run, out, member=member, ensemble=ensemble, force=force)
-    except (ExportError, ValueError, FileNotFoundError) as e:
-        _fail(str(e))
+    config = export_run(run, out, member=member, ensemble=ensemble, force=force)
     alert = config["alert"]
     typer.echo(
         f"wrote {out}: {config['n_tensors']} tensors, member(s) {config['members']}; "
@@ -98,15 +85,9 @@ def serve(
             "(default: the model's nominal_horizon_s)."
         ),
     ] = None,
-    bf16: Annotated[
-        bool, typer.Option(help="Encode under bfloat16 autocast (faster; shifts values slightly).")
-    ] = False,
-    tf32: Annotated[
-        bool, typer.Option(help="Allow TF32 matmuls on CUDA (ignored on the CPU).")
-    ] = True,
-    device: Annotated[
-        str | None, typer.Option(help="Torch device (default: cuda if available, else cpu).")
-    ] = None,
+    bf16: Bf16 = False,
+    tf32: Tf32 = True,
+    device: Device = None,
     max_message_mb: Annotated[
         float, typer.Option(help="Requests larger than this get an error reply.")
     ] = 32.0,
@@ -117,7 +98,17 @@ def serve(
     ] = False,
 ) -> None:
     """Serve the critic over a websocket: per-session windows, V_mc, p_fail and the alert."""
-    _offline()
+    check(
+        threshold_rule in ("export", "conformal"),
+        f"--threshold-rule must be export or conformal, got {threshold_rule!r}",
+    )
+    check(duration_s is None or duration_s > 0, f"--duration-s must be > 0, got {duration_s}")
+    check(sustain is None or sustain >= 1, f"--sustain must be >= 1, got {sustain}")
+    check(
+        max_message_mb > 0 and max_sessions >= 1,
+        "--max-message-mb must be > 0 and --max-sessions >= 1",
+    )
+    offline()
     import asyncio
     import logging
 
@@ -125,39 +116,30 @@ def serve(
     from features.serve import Critic, CriticServer, ServeOptions, Session, build_encoder
     from vfjax.formats.export import load_export_config
 
-    if encoder is not None and encoder not in SIZES:
-        _fail(f"--encoder must be one of {', '.join(SIZES)}, got {encoder!r}")
-    if threshold_rule not in ("export", "conformal"):
-        _fail(f"--threshold-rule must be export or conformal, got {threshold_rule!r}")
-    if duration_s is not None and not duration_s > 0:
-        _fail(f"--duration-s must be > 0, got {duration_s}")
-    if sustain is not None and sustain < 1:
-        _fail(f"--sustain must be >= 1, got {sustain}")
-    if not max_message_mb > 0 or max_sessions < 1:
-        _fail("--max-message-mb must be > 0 and --max-sessions >= 1")
+    check(
+        encoder is None or encoder in SIZES,
+        f"--encoder must be one of {', '.join(SIZES)}, got {encoder!r}",
+    )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    try:
-        config = load_export_config(export_dir)
-        enc = build_encoder(
-            config,
-            weights,
-            encoder,
-            pick_device(device),
-            bf16=bf16,
-            tf32=tf32,
-            allow_other_encoder=allow_other_encoder,
-        )
-        options = ServeOptions(
-            threshold=threshold,
-            threshold_rule=threshold_rule,
-            sustain=sustain,
-            duration_s=duration_s,
-            max_message_bytes=int(max_message_mb * (1 << 20)),
-            max_sessions=max_sessions,
-        )
-        critic = Critic(export_dir, enc, options)
-    except ValueError as e:  # ExportError and bad settings
-        _fail(str(e))
+    config = load_export_config(export_dir)
+    enc = build_encoder(
+        config,
+        weights,
+        encoder,
+        pick_device(device),
+        bf16=bf16,
+        tf32=tf32,
+        allow_other_encoder=allow_other_encoder,
+    )
+    options = ServeOptions(
+        threshold=threshold,
+        threshold_rule=threshold_rule,
+        sustain=sustain,
+        duration_s=duration_s,
+        max_message_bytes=int(max_message_mb * (1 << 20)),
+        max_sessions=max_sessions,
+    )
+    critic = Critic(export_dir, enc, options)
     server = CriticServer(critic, host, port)
     meta = critic.metadata(Session(0, critic.seq_len))
     typer.echo(
@@ -174,7 +156,7 @@ def serve(
     except KeyboardInterrupt:
         pass
     except OSError as e:
-        _fail(f"cannot listen on {host}:{port} ({e})")
+        raise ArgumentError(f"cannot listen on {host}:{port} ({e})") from e
 
 
 def replay(
@@ -198,22 +180,11 @@ def replay(
     force: Annotated[bool, typer.Option(help="Overwrite existing files in --out.")] = False,
 ) -> None:
     """Stream a recorded episode through a running critic server as a policy client would."""
-    _offline()
+    check(speed >= 0, f"--speed must be >= 0, got {speed}")
+    offline()
     from features.replay import replay as run_replay
 
-    if speed < 0:
-        _fail(f"--speed must be >= 0, got {speed}")
-    try:
-        result = run_replay(
-            dataset, episode, server, out, speed=speed, send_duration=send_duration, force=force
-        )
-    except (ValueError, OSError, RuntimeError) as e:  # RuntimeError: CriticError on connect
-        _fail(str(e))
+    result = run_replay(
+        dataset, episode, server, out, speed=speed, send_duration=send_duration, force=force
+    )
     typer.echo("\n".join(result.lines))
-
-
-def register(app: typer.Typer) -> None:
-    """Add `export`, `serve` and `replay` to the `vf` app."""
-    app.command("export")(export)
-    app.command("serve")(serve)
-    app.command("replay")(replay)

@@ -14,14 +14,12 @@ from typing import Annotated
 
 import typer
 
+from vfjax.cli.errors import check
+
 TASKS = ("transfer-cube", "insertion")
+# features.sim.episodes.DEFAULT_MIX as the flag spells it (tests/test_cli.py compares the two).
 DEFAULT_MIX = "expert=2,clean=2,retry=2,collapse=2,stuck=1,takeover=2"
 FPS_CHOICES = (1, 2, 5, 10, 25, 50)  # the 50 Hz control rate divided by a whole number
-
-
-def _fail(message: str) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=2)
 
 
 def sim(
@@ -55,23 +53,26 @@ def sim(
     ] = "libsvtav1",
     force: Annotated[bool, typer.Option(help="Replace an existing dataset at --out.")] = False,
 ) -> None:
-    """Simulate ALOHA episodes with real failures, retries and takeovers, and write a LeRobot
-    v3.0 dataset with its ground-truth annotations (docs/sim.md)."""
+    """Simulate ALOHA episodes with real failures, retries and takeovers into a LeRobot dataset.
+
+    The dataset is LeRobot v3.0, with its ground-truth annotations beside it (docs/sim.md).
+    """
     for name in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE"):
         os.environ.setdefault(name, "1")  # nothing is fetched from a hub, ever
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner, per episode and camera
-    if task not in TASKS:
-        _fail(f"--task must be one of {', '.join(TASKS)}, not {task!r}")
-    if episodes < 1:
-        _fail(f"--episodes must be >= 1, got {episodes}")
-    if fps not in FPS_CHOICES:
-        _fail(f"--fps must divide the 50 Hz control rate: one of {FPS_CHOICES}, got {fps}")
-    if not (16 <= height <= 480 and 16 <= width <= 640):
-        _fail(f"--height/--width must be within 16..480 and 16..640, got {height}x{width}")
-    if not 25.0 <= max_s <= 120.0:  # the clean scripts take up to 24.5 s
-        _fail(f"--max-s must be within 25 to 120 s, got {max_s}")
-    if vcodec not in ("libsvtav1", "h264"):
-        _fail(f"--vcodec must be libsvtav1 or h264, not {vcodec!r}")
+    check(task in TASKS, f"--task must be one of {', '.join(TASKS)}, not {task!r}")
+    check(episodes >= 1, f"--episodes must be >= 1, got {episodes}")
+    check(
+        fps in FPS_CHOICES,
+        f"--fps must divide the 50 Hz control rate: one of {FPS_CHOICES}, got {fps}",
+    )
+    check(
+        16 <= height <= 480 and 16 <= width <= 640,
+        f"--height/--width must be within 16..480 and 16..640, got {height}x{width}",
+    )
+    # the clean scripts take up to 24.5 s
+    check(25.0 <= max_s <= 120.0, f"--max-s must be within 25 to 120 s, got {max_s}")
+    check(vcodec in ("libsvtav1", "h264"), f"--vcodec must be libsvtav1 or h264, not {vcodec!r}")
 
     import datasets
 
@@ -79,11 +80,8 @@ def sim(
 
     datasets.disable_progress_bars()  # one per saved episode; the episode lines say enough
 
-    try:
-        kinds_mix = generate.parse_mix(mix)
-        generate.prepare_out(out, force)
-    except (ValueError, FileExistsError) as e:
-        _fail(str(e))
+    kinds_mix = generate.parse_mix(mix)
+    generate.prepare_out(out, force)
 
     t0 = time.perf_counter()
 
@@ -105,7 +103,3 @@ def sim(
     typer.echo(generate.report_line(rep))
     typer.echo(f"wrote {out} in {time.perf_counter() - t0:.0f} s", err=True)
     sys.stdout.flush()
-
-
-def register(app: typer.Typer) -> None:
-    app.command("sim")(sim)
