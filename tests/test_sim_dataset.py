@@ -91,6 +91,23 @@ def test_opens_with_lerobot_from_its_local_root_offline(dataset):
     assert float(item["observation.images.cam_high"].std()) > 0.02
 
 
+def test_vfjax_reads_the_episodes_and_frames_lerobot_reads(dataset):
+    import tiny_lerobot as tiny
+
+    from vfjax.formats.lerobot import open_dataset, read_frame_table
+
+    _, root = dataset
+    assert tiny.vfjax_episodes(root) == tiny.lerobot_episodes(root)
+    frames, parquet = read_frame_table(root), _frames(root)
+    assert frames["takeover_key"] == "intervention" and frames["fps"] == 10.0
+    for e, f in parquet.items():
+        mine = frames["episode_index"] == e
+        np.testing.assert_array_equal(frames["index"][mine], f["index"])
+        np.testing.assert_array_equal(frames["takeover"][mine], f["intervention"].reshape(-1))
+    ds = open_dataset(root)
+    assert [e.length for e in ds.episodes] == [len(parquet[e]["index"]) for e in sorted(parquet)]
+
+
 def test_every_episode_is_long_enough_for_the_causal_window(dataset):
     _, root = dataset
     for r in _sim(root)["episodes"]:
