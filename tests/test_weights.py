@@ -1,5 +1,6 @@
 """Per-frame policy-training weights: the four schemes, the causal hold, p_eff, the sidecar."""
 
+import dataclasses
 import json
 import subprocess
 from pathlib import Path
@@ -9,7 +10,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from vfjax import sidecar as S
 from vfjax import weights as W
+from vfjax.formats import predictions as F
+from vfjax.formats.lerobot import read_frame_table
 
 P = W.WeightParams()
 
@@ -119,11 +123,11 @@ def test_join_holds_within_each_episode():
     preds = {"dataset": np.zeros(4, np.int64), "episode_index": e, "frame_index": k,
              "index": 100 + 6 * e + k, "takeover": np.zeros(4, bool), "v_mc": v,
              "v_bin": 1 - v}  # fmt: skip
-    j = W.join(frames, preds, 0, "p")
+    j = S.join(frames, preds, 0, "p")
     np.testing.assert_allclose(j.v_mc, [0.1] * 3 + [0.2] * 3 + [0.7] * 5 + [0.8])
     assert j.missing == [] and j.covered.all()
     one = {k: v[:2] for k, v in preds.items()}  # episode 1 without predictions
-    j = W.join(frames, one, 0, "p")
+    j = S.join(frames, one, 0, "p")
     assert j.missing == [1] and np.isnan(j.v_mc[6:]).all()
 
 
@@ -155,17 +159,52 @@ def test_params_are_checked():
         W.WeightParams(horizon=0)
 
 
+def test_registry_one_signature_and_its_names():
+    flag, v_mc, v_bin = _episode()
+    ep = np.zeros(10, np.int64)
+    assert W.SCHEMES == tuple(W.SCHEME_FNS) == ("iwr", "vf-mask", "soft", "awr")
+    public = {
+        "iwr": lambda p: W.iwr(flag, p, ep),
+        "vf-mask": lambda p: W.vf_mask(flag, v_bin, p, ep),
+        "soft": lambda p: W.soft(flag, v_bin, p, ep),
+        "awr": lambda p: W.awr(flag, v_mc, p, ep),
+    }
+    for name, fn in W.SCHEME_FNS.items():
+        p = W.WeightParams(scheme=name, horizon=3)
+        np.testing.assert_array_equal(fn(flag, v_mc, v_bin, p, ep), public[name](p))
+        np.testing.assert_array_equal(W.weights(flag, v_mc, v_bin, p, ep), public[name](p))
+    with pytest.raises(W.WeightsError, match="did you mean 'soft'"):
+        W.scheme_fn("sof")
+
+
+def test_cli_options_are_the_params_fields():
+    """Every WeightParams field is a `vf weights` option with the field's default and help."""
+    import typer
+
+    from vfjax.cli.weights import weights
+
+    app = typer.Typer()
+    app.command()(weights)
+    options = {p.name: p for p in typer.main.get_command(app).params}
+    for f in dataclasses.fields(W.WeightParams):
+        opt = options[f.name]
+        assert opt.help == f.metadata["help"], f.name
+        if f.name != "scheme":  # the command asks for the scheme: no default
+            assert opt.default == f.default and not opt.required, f.name
+
+
 def test_which_store_dataset(tmp_path):
     preds = {"dataset": np.array([0, 0, 1, 1])}
     mine, other = tmp_path / "mine", tmp_path / "other"
     run = tmp_path / "run"
     run.mkdir()
     with pytest.raises(W.WeightsError, match="pass --dataset-index"):
-        W.resolve_dataset(preds, mine, run)
+        S.resolve_dataset(preds, mine, run)
     sources = [{"root": str(other)}, {"root": str(mine)}]
+    (run / "config.json").write_text(json.dumps({"name": "run"}))
     (run / "assets.json").write_text(json.dumps({"store": {"meta": {"sources": sources}}}))
-    assert W.resolve_dataset(preds, mine, run) == 1
-    assert W.resolve_dataset({"dataset": np.array([3, 3])}, mine, None) == 3
+    assert S.resolve_dataset(preds, mine, run) == 1
+    assert S.resolve_dataset({"dataset": np.array([3, 3])}, mine, None) == 3
 
 
 # --------------------------------------------------------------- against a real dataset
@@ -181,7 +220,7 @@ def _critic(e: int, k: np.ndarray):
 
 def _write_predictions(path: Path, lengths, takeover, skip=(), dataset: int = 0) -> Path:
     """A predictions parquet as `vf eval` writes it: one row per store sample."""
-    cols: dict[str, list] = {k: [] for k in (*W.PREDICTION_COLUMNS, "timestamp")}
+    cols: dict[str, list] = {k: [] for k in (*F.WEIGHTS_INPUT_COLUMNS, "timestamp")}
     start = 0
     for e, n in enumerate(lengths):
         k = np.arange(0, n, STRIDE)
@@ -280,8 +319,8 @@ def test_cli_sidecar_joins_the_dataset_one_to_one(v30, vf_exe, tmp_path):
             assert w == (0.0 if 5 <= k < 15 else 1.0), (i, k)  # samples 5 and 10 are flagged
         else:
             assert w == 1.0
-    summary = json.loads(W.summary_path(out).read_text())
-    assert summary == json.loads(pq.read_schema(out).metadata[W.METADATA_KEY])
+    summary = json.loads(F.summary_path(out).read_text())
+    assert summary == json.loads(pq.read_schema(out).metadata[F.METADATA_KEY])
     # episode 1: 12 autonomous frames (0-11), of which 5-11 held from flagged samples
     assert summary["n_autonomous_frames"] == 12
     assert summary["masked_share"] == pytest.approx(7 / 12)
@@ -294,10 +333,10 @@ def test_cli_sidecar_joins_the_dataset_one_to_one(v30, vf_exe, tmp_path):
 
 def test_awr_sidecar_advantage_in_dataset_frames(v30):
     root, run, _ = v30
-    frames = W.read_frame_table(root)
-    preds = W.read_predictions(run / "eval" / "predictions.parquet")
-    joined = W.join(frames, preds, 0, "predictions")
-    side = W.build_sidecar(joined, W.WeightParams(scheme="awr", horizon=7)).table.to_pydict()
+    frames = read_frame_table(root)
+    preds = F.read_predictions(run / "eval" / "predictions.parquet")
+    joined = S.join(frames, preds, 0, "predictions")
+    side = S.build_sidecar(joined, W.WeightParams(scheme="awr", horizon=7)).table.to_pydict()
     ep = np.asarray(side["episode_index"])
     v = np.asarray(side["v_mc"], np.float64)
     a = np.asarray(side["advantage"])
@@ -328,22 +367,39 @@ def test_missing_episodes_are_named_or_filled(v30, tmp_path):
     flag = np.asarray(side["takeover"])
     np.testing.assert_array_equal(w[ep > 0], np.where(flag[ep > 0], 9.0, 1.0))  # IWR fill
     assert np.all(np.isnan(np.asarray(side["v_mc"])[ep > 0]))
-    summary = json.loads(W.summary_path(out).read_text())
+    summary = json.loads(F.summary_path(out).read_text())
     assert summary["filled_episodes"] == [1, 2]
     # The takeover episode (1) was filled: no critic-scored autonomous frame is left to summarise,
     # and its IWR-filled frames do not pass for unmasked critic weights.
     assert summary["n_autonomous_frames"] == 0 and summary["autonomous_weight"]["median"] is None
 
 
+def test_cli_passes_every_option_to_the_params(v30, tmp_path):
+    from typer.testing import CliRunner
+
+    from vfjax.cli import app
+
+    root, run, _ = v30
+    p = W.WeightParams(scheme="soft", takeover_weight=5.0, threshold=0.4, soft_floor=0.2,
+                       horizon=7, beta=0.5, w_min=0.2, w_max=4.0, all_episodes=True)  # fmt: skip
+    flags = [f"--{k.replace('_', '-')}={v}" for k, v in dataclasses.asdict(p).items()]
+    flags = [f for f in flags if not f.startswith("--all-episodes")] + ["--all-episodes"]
+    out = tmp_path / "w.parquet"
+    r = CliRunner().invoke(app, ["weights", str(run), "--dataset", str(root), "--out", str(out),
+                                 *flags])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert json.loads(F.summary_path(out).read_text())["params"] == dataclasses.asdict(p)
+
+
 def test_predictions_of_another_dataset_are_refused(v30, tmp_path):
     root, _, tiny = v30
-    frames = W.read_frame_table(root)
+    frames = read_frame_table(root)
     longer = _write_predictions(tmp_path / "p.parquet", (20, 35, 40), tiny.takeover)
     with pytest.raises(W.WeightsError, match=r"episode 1 frame 30 .*does not match"):
-        W.join(frames, W.read_predictions(longer), 0, "p.parquet")
+        S.join(frames, F.read_predictions(longer), 0, "p.parquet")
     flipped = _write_predictions(tmp_path / "q.parquet", LENGTHS, lambda e, k: e == 2)
     with pytest.raises(W.WeightsError, match="episode 1 frame 15: the takeover flag differs"):
-        W.join(frames, W.read_predictions(flipped), 0, "q.parquet")
+        S.join(frames, F.read_predictions(flipped), 0, "q.parquet")
 
 
 def test_v2_dataset_without_takeover_flag(tmp_path):
@@ -352,10 +408,10 @@ def test_v2_dataset_without_takeover_flag(tmp_path):
 
     root = tiny.write_v2(tmp_path / "v21", lengths=(12, 9), size=(16, 16))
     preds = _write_predictions(tmp_path / "p.parquet", (12, 9), lambda e, k: False)
-    frames = W.read_frame_table(root)
+    frames = read_frame_table(root)
     assert frames["takeover_key"] is None and frames["fps"] == 10.0
-    joined = W.join(frames, W.read_predictions(preds), 0, "p.parquet")
-    side = W.build_sidecar(joined, W.WeightParams(scheme="awr"))
+    joined = S.join(frames, F.read_predictions(preds), 0, "p.parquet")
+    side = S.build_sidecar(joined, W.WeightParams(scheme="awr"))
     assert side.table.num_rows == 21
     assert np.all(np.asarray(side.table["weight"]) == 1.0)
     assert side.summary["n_takeover_episodes"] == 0

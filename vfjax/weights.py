@@ -1,4 +1,4 @@
-"""Per-frame policy-training weights from the critic (the paper's Table V), and their sidecar.
+"""Per-frame policy-training weights from the critic (the paper's Table V): the schemes.
 
 The four schemes floor human-takeover frames at `takeover_weight` (9) and leave takeover-free
 episodes at 1; they differ only on the autonomous frames of takeover episodes:
@@ -8,91 +8,37 @@ episodes at 1; they differ only on the autonomous frames of takeover episodes:
     soft     floor + (1 - floor) V_bin           a smooth mask, no threshold cliff
     awr      clip(exp(A_t / beta), w_min, w_max) A_t = V_mc(t + H_A) - V_mc(t)
 
-The scheme functions are pure and vectorised numpy over per-frame arrays. They take the frames
-of one episode, or of many when `episode` (a per-frame episode id, contiguous per episode) is
-given; horizons and the takeover-episode test never cross an episode boundary. `t + H_A` past an
+`SCHEME_FNS` is the registry: one function per scheme, all with the signature
+`(takeover, v_mc, v_bin, params, episode) -> w` (a scheme ignores the signal it does not use),
+as `vfjax.labels.SHAPES` is for the label shapes; `SCHEMES` is its names, `weights` dispatches
+on `params.scheme`, and `iwr`, `vf_mask`, `soft`, `awr` are the same functions with only the
+arguments each needs. They are pure, vectorised numpy over per-frame arrays: the frames of one
+episode, or of many when `episode` (a per-frame episode id, contiguous per episode) is given;
+horizons and the takeover-episode test never cross an episode boundary. `t + H_A` past an
 episode's last frame is clamped to the last frame, so A_t -> 0 at the very end.
 
-Policy training sees every frame at the dataset's rate, the critic answered every `stride_s`:
-`hold` brings its outputs to every frame by a causal hold (the last answer at or before the frame,
-what the critic running live at 2 Hz would have said). `join` matches a predictions table to a
-dataset's frame table; `read_frame_table` and `read_predictions` read both with pyarrow alone.
-This module imports no jax and no torch (numpy, pyarrow; matplotlib only inside `plot_schemes`).
+`hold` brings the critic's 2 Hz answers to every frame of the dataset (a causal hold); joining
+a predictions file onto a dataset and the sidecar file are `vfjax.sidecar`'s. This module
+imports no jax and no torch (numpy; matplotlib only inside `plot_schemes`).
 """
 
 from __future__ import annotations
 
 import difflib
-import glob
-import json
 import math
-import os
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
+from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
-
-SCHEMES = ("iwr", "vf-mask", "soft", "awr")
-TAKEOVER_KEYS = ("intervention", "is_intervention")  # as in vfjax/formats/lerobot.py
-FRAME_KEYS = ("index", "episode_index", "frame_index")  # how a LeRobot frame table is keyed
-PREDICTION_COLUMNS = (
-    "episode", "dataset", "episode_index", "index", "frame_index", "takeover", "v_mc", "v_bin",
-)  # fmt: skip
-SIDECAR_FORMAT = "vfjax-weights"
-SIDECAR_VERSION = 1
-METADATA_KEY = b"vfjax.weights"  # the summary, as JSON, in the sidecar's parquet metadata
 
 
 class WeightsError(VfError):
     """Inputs that cannot be turned into weights; the message names the file, episode, problem."""
-
-
-@dataclass(frozen=True)
-class WeightParams:
-    """A scheme and its parameters (the paper's values are the defaults)."""
-
-    scheme: str = "awr"  # iwr, vf-mask, soft or awr
-    takeover_weight: float = 9.0  # w on human-takeover frames, every scheme
-    threshold: float = 0.5  # vf-mask: w = 0 where V_bin < threshold
-    soft_floor: float = 0.1  # soft: w = floor + (1 - floor) V_bin
-    horizon: int = 50  # awr: H_A, in frames of the dataset
-    beta: float = 0.3  # awr: temperature beta_awr
-    w_min: float = 0.1  # awr: clip range of exp(A / beta)
-    w_max: float = 9.0
-    # False (the paper): takeover-free episodes keep w = 1. True: the critic weight applies to
-    # the autonomous frames of every episode.
-    all_episodes: bool = False
-
-    def __post_init__(self):
-        if self.scheme not in SCHEMES:
-            near = difflib.get_close_matches(self.scheme, SCHEMES, n=1)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
-            raise ValueError(
-                f"scheme must be one of {', '.join(SCHEMES)}, not {self.scheme!r}{hint}"
-            )
-        finite = {k: v for k, v in asdict(self).items() if isinstance(v, float)}
-        for name, value in finite.items():
-            if not math.isfinite(value):
-                raise ValueError(f"{name} must be finite, got {value}")
-        if self.takeover_weight < 0:
-            raise ValueError(f"takeover_weight must be >= 0, got {self.takeover_weight}")
-        if not 0.0 <= self.threshold <= 1.0:
-            raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
-        if not 0.0 <= self.soft_floor <= 1.0:
-            raise ValueError(f"soft_floor must be in [0, 1], got {self.soft_floor}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
-            raise ValueError(f"horizon must be a whole number of frames, got {self.horizon!r}")
-        if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1 frame, got {self.horizon}")
-        if not self.beta > 0:
-            raise ValueError(f"beta must be > 0, got {self.beta}")
-        if not 0 <= self.w_min <= self.w_max:
-            raise ValueError(f"w_min must be in [0, w_max = {self.w_max}], got {self.w_min}")
 
 
 # ------------------------------------------------------------------------ per-frame signals
@@ -103,9 +49,9 @@ def _episode_ids(episode, n: int) -> np.ndarray:
         return np.zeros(n, np.int64)
     ep = np.asarray(episode)
     if ep.shape != (n,):
-        raise ValueError(f"episode must have one id per frame ({n}), got shape {ep.shape}")
+        raise WeightsError(f"episode must have one id per frame ({n}), got shape {ep.shape}")
     if n and len(np.unique(ep)) != 1 + np.count_nonzero(ep[1:] != ep[:-1]):
-        raise ValueError("each episode's frames must be contiguous")
+        raise WeightsError("each episode's frames must be contiguous")
     return ep
 
 
@@ -120,14 +66,14 @@ def _segments(episode, n: int) -> tuple[np.ndarray, np.ndarray]:
 def _flag(takeover) -> np.ndarray:
     flag = np.asarray(takeover)
     if flag.ndim != 1:
-        raise ValueError(f"takeover must be 1-D, got shape {flag.shape}")
+        raise WeightsError(f"takeover must be 1-D, got shape {flag.shape}")
     return flag.astype(bool)
 
 
 def _signal(x, n: int, name: str) -> np.ndarray:
     v = np.asarray(x, dtype=np.float64)
     if v.shape != (n,):
-        raise ValueError(f"{name} must have one value per frame ({n}), got shape {v.shape}")
+        raise WeightsError(f"{name} must have one value per frame ({n}), got shape {v.shape}")
     return v
 
 
@@ -151,9 +97,9 @@ def hold(sample_frames, values, frames) -> np.ndarray:
     s = np.asarray(sample_frames)
     v = np.asarray(values)
     if s.ndim != 1 or s.shape != v.shape[:1] or not len(s):
-        raise ValueError("need one value per sample and at least one sample")
+        raise WeightsError("need one value per sample and at least one sample")
     if np.any(np.diff(s) <= 0):
-        raise ValueError("sample_frames must increase strictly")
+        raise WeightsError("sample_frames must increase strictly")
     k = np.searchsorted(s, np.asarray(frames), side="right") - 1
     return v[np.maximum(k, 0)]
 
@@ -167,10 +113,14 @@ def advantage(v_mc, horizon: int = 50, episode=None) -> np.ndarray:
     """
     v = np.asarray(v_mc, dtype=np.float64)
     if v.ndim != 1:
-        raise ValueError(f"v_mc must be 1-D, got shape {v.shape}")
+        raise WeightsError(f"v_mc must be 1-D, got shape {v.shape}")
     seg, starts = _segments(episode, len(v))
     last = starts[1:][seg] - 1
     return v[np.minimum(np.arange(len(v)) + int(horizon), last)] - v
+
+
+# --------------------------------------------------------------------------- the schemes
+# One signature for every scheme: (takeover, v_mc, v_bin, params, episode) -> w, per frame.
 
 
 def _apply(flag: np.ndarray, w_auto: np.ndarray, params: WeightParams, episode) -> np.ndarray:
@@ -183,52 +133,138 @@ def _apply(flag: np.ndarray, w_auto: np.ndarray, params: WeightParams, episode) 
     return w
 
 
-def _params(params: WeightParams | None, scheme: str) -> WeightParams:
-    from dataclasses import replace
-
-    return replace(params or WeightParams(), scheme=scheme)
-
-
-def iwr(takeover, params: WeightParams | None = None, episode=None) -> np.ndarray:
-    """IWR, the flag-only control: takeover_weight on takeover frames, 1 everywhere else."""
-    p = _params(params, "iwr")
+def _iwr(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
     flag = _flag(takeover)
     return _apply(flag, np.ones(len(flag)), p, episode)
 
 
-def vf_mask(takeover, v_bin, params: WeightParams | None = None, episode=None) -> np.ndarray:
-    """vf-mask: w = 0 on autonomous frames of takeover episodes where V_bin < threshold."""
-    p = _params(params, "vf-mask")
+def _vf_mask(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
     flag = _flag(takeover)
     vb = _signal(v_bin, len(flag), "v_bin")
     return _apply(flag, (vb >= p.threshold).astype(np.float64), p, episode)
 
 
-def soft(takeover, v_bin, params: WeightParams | None = None, episode=None) -> np.ndarray:
-    """soft: w = floor + (1 - floor) V_bin on autonomous frames of takeover episodes."""
-    p = _params(params, "soft")
+def _soft(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
     flag = _flag(takeover)
     vb = _signal(v_bin, len(flag), "v_bin")
     return _apply(flag, p.soft_floor + (1.0 - p.soft_floor) * vb, p, episode)
 
 
-def awr(takeover, v_mc, params: WeightParams | None = None, episode=None) -> np.ndarray:
-    """awr: w = clip(exp(A_t / beta), w_min, w_max) on autonomous frames of takeover episodes."""
-    p = _params(params, "awr")
+def _awr(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
     flag = _flag(takeover)
     a = advantage(_signal(v_mc, len(flag), "v_mc"), p.horizon, episode)
     return _apply(flag, np.clip(np.exp(a / p.beta), p.w_min, p.w_max), p, episode)
 
 
+SchemeFn = Callable[[Any, Any, Any, "WeightParams", Any], np.ndarray]
+
+# The paper's order (Table V); the names are what `vf weights --scheme` and WeightParams take.
+SCHEME_FNS: dict[str, SchemeFn] = {
+    "iwr": _iwr,
+    "vf-mask": _vf_mask,
+    "soft": _soft,
+    "awr": _awr,
+}
+SCHEMES = tuple(SCHEME_FNS)
+
+
+def scheme_fn(name: str) -> SchemeFn:
+    """The registry's function for a scheme name, with a 'did you mean' for typos."""
+    if name in SCHEME_FNS:
+        return SCHEME_FNS[name]
+    near = difflib.get_close_matches(name, SCHEMES, n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    raise WeightsError(f"scheme must be one of {', '.join(SCHEMES)}, not {name!r}{hint}")
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class WeightParams:
+    """A scheme and its parameters (the paper's values are the defaults).
+
+    Each field's `help` is what `vf weights` shows for its option, whose default is the field's.
+    """
+
+    scheme: str = field(
+        default="awr",
+        metadata={"help": f"Weight scheme: {', '.join(SCHEMES[:-1])} or {SCHEMES[-1]} "
+                  "(the paper's Table V)."},
+    )  # fmt: skip
+    takeover_weight: float = field(
+        default=9.0, metadata={"help": "Weight of human-takeover frames, every scheme."}
+    )
+    threshold: float = field(
+        default=0.5, metadata={"help": "vf-mask: weight 0 where V_bin is below this."}
+    )
+    soft_floor: float = field(
+        default=0.1, metadata={"help": "soft: weight = floor + (1 - floor) V_bin."}
+    )
+    horizon: int = field(  # in frames of the dataset
+        default=50, metadata={"help": "awr: advantage lookahead H_A in dataset frames."}
+    )
+    beta: float = field(
+        default=0.3, metadata={"help": "awr: temperature beta_awr of exp(A / beta)."}
+    )
+    w_min: float = field(default=0.1, metadata={"help": "awr: lower clip of the weight."})
+    w_max: float = field(default=9.0, metadata={"help": "awr: upper clip of the weight."})
+    # False (the paper): takeover-free episodes keep w = 1.
+    all_episodes: bool = field(
+        default=False,
+        metadata={"help": "Apply the critic weight to autonomous frames of every episode, not "
+                  "only of takeover episodes (the paper leaves takeover-free episodes at 1)."},
+    )  # fmt: skip
+
+    def __post_init__(self):
+        scheme_fn(self.scheme)
+        finite = {k: v for k, v in asdict(self).items() if isinstance(v, float)}
+        for name, value in finite.items():
+            if not math.isfinite(value):
+                raise WeightsError(f"{name} must be finite, got {value}")
+        if self.takeover_weight < 0:
+            raise WeightsError(f"takeover_weight must be >= 0, got {self.takeover_weight}")
+        if not 0.0 <= self.threshold <= 1.0:
+            raise WeightsError(f"threshold must be in [0, 1], got {self.threshold}")
+        if not 0.0 <= self.soft_floor <= 1.0:
+            raise WeightsError(f"soft_floor must be in [0, 1], got {self.soft_floor}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
+            raise WeightsError(f"horizon must be a whole number of frames, got {self.horizon!r}")
+        if self.horizon < 1:
+            raise WeightsError(f"horizon must be >= 1 frame, got {self.horizon}")
+        if not self.beta > 0:
+            raise WeightsError(f"beta must be > 0, got {self.beta}")
+        if not 0 <= self.w_min <= self.w_max:
+            raise WeightsError(f"w_min must be in [0, w_max = {self.w_max}], got {self.w_min}")
+
+
+def _params(params: WeightParams | None, scheme: str) -> WeightParams:
+    return replace(params or WeightParams(), scheme=scheme)
+
+
+def iwr(takeover, params: WeightParams | None = None, episode=None) -> np.ndarray:
+    """IWR, the flag-only control: takeover_weight on takeover frames, 1 everywhere else."""
+    return _iwr(takeover, None, None, _params(params, "iwr"), episode)
+
+
+def vf_mask(takeover, v_bin, params: WeightParams | None = None, episode=None) -> np.ndarray:
+    """vf-mask: w = 0 on autonomous frames of takeover episodes where V_bin < threshold."""
+    return _vf_mask(takeover, None, v_bin, _params(params, "vf-mask"), episode)
+
+
+def soft(takeover, v_bin, params: WeightParams | None = None, episode=None) -> np.ndarray:
+    """soft: w = floor + (1 - floor) V_bin on autonomous frames of takeover episodes."""
+    return _soft(takeover, None, v_bin, _params(params, "soft"), episode)
+
+
+def awr(takeover, v_mc, params: WeightParams | None = None, episode=None) -> np.ndarray:
+    """awr: w = clip(exp(A_t / beta), w_min, w_max) on autonomous frames of takeover episodes."""
+    return _awr(takeover, v_mc, None, _params(params, "awr"), episode)
+
+
 def weights(takeover, v_mc, v_bin, params: WeightParams, episode=None) -> np.ndarray:
     """The weight of params.scheme, per frame."""
-    if params.scheme == "iwr":
-        return iwr(takeover, params, episode)
-    if params.scheme == "vf-mask":
-        return vf_mask(takeover, v_bin, params, episode)
-    if params.scheme == "soft":
-        return soft(takeover, v_bin, params, episode)
-    return awr(takeover, v_mc, params, episode)
+    return scheme_fn(params.scheme)(takeover, v_mc, v_bin, params, episode)
 
 
 def p_eff(weight, takeover) -> float:
@@ -281,298 +317,6 @@ def summarize(weight, takeover, params: WeightParams, episode=None, scored=None)
         "p_eff_iwr": p_eff(np.where(flag, params.takeover_weight, 1.0), flag),
         "weight_sum": float(w.sum()),
     }
-
-
-# ------------------------------------------------------------------------------ reading
-
-
-def read_frame_table(dataset_root: str | Path) -> dict[str, Any]:
-    """A LeRobot dataset's frame table (v2.0, v2.1, v3.0) from its parquet files, pyarrow only.
-
-    Returns `index`, `episode_index`, `frame_index` (int64), `timestamp` (float64), `takeover`
-    (bool; all False where the dataset has no `intervention` / `is_intervention` column), sorted
-    by (episode_index, frame_index), plus `fps` and `takeover_key` (None without a flag).
-    """
-    root = Path(dataset_root)
-    info_path = root / "meta" / "info.json"
-    if not info_path.is_file():
-        raise WeightsError(f"dataset {root}: not a LeRobot dataset (meta/info.json is missing)")
-    try:
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-        fps = float(info["fps"])
-        features = info.get("features", {})
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise WeightsError(f"dataset {root}: meta/info.json has no fps ({e!r})") from e
-    files = sorted(
-        Path(p) for p in glob.glob(str(root / "data" / "**" / "*.parquet"), recursive=True)
-    )
-    if not files:
-        raise WeightsError(f"dataset {root}: no frame tables (data/**/*.parquet)")
-    key = next((k for k in TAKEOVER_KEYS if k in features), None)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*FRAME_KEYS, "timestamp", "takeover")}
-    for path in files:
-        try:
-            names = pq.read_schema(path).names
-            needed = [*FRAME_KEYS, "timestamp"] + ([key] if key is not None else [])
-            missing = [c for c in needed if c not in names]
-            if missing:
-                raise WeightsError(
-                    f"dataset {root}: {path.relative_to(root)} lacks column(s) {', '.join(missing)}"
-                )
-            table = pq.read_table(path, columns=needed)
-        except (pa.ArrowException, OSError) as e:
-            raise WeightsError(f"dataset {root}: cannot read {path.relative_to(root)} ({e})") from e
-        for k in FRAME_KEYS:
-            parts[k].append(table[k].to_numpy().astype(np.int64))
-        parts["timestamp"].append(table["timestamp"].to_numpy().astype(np.float64))
-        if key is not None:
-            parts["takeover"].append(_bool_column(table[key]))
-        else:
-            parts["takeover"].append(np.zeros(len(table), bool))
-    out = {k: np.concatenate(v) for k, v in parts.items()}
-    if not len(out["index"]):
-        raise WeightsError(f"dataset {root}: the frame tables hold no frames")
-    order = np.lexsort((out["frame_index"], out["episode_index"]))
-    out = {k: v[order] for k, v in out.items()}
-    _check_frames(root, out)
-    return {**out, "fps": fps, "takeover_key": key}
-
-
-def _bool_column(column: pa.ChunkedArray) -> np.ndarray:
-    array = column.combine_chunks()
-    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
-        array = array.flatten()
-    values = np.asarray(array.to_numpy(zero_copy_only=False), dtype=np.float64)
-    return values.reshape(len(column), -1)[:, 0] > 0.5
-
-
-def _check_frames(root: Path, t: dict[str, np.ndarray]) -> None:
-    if len(np.unique(t["index"])) != len(t["index"]):
-        raise WeightsError(f"dataset {root}: the frame tables repeat an index")
-    ep, fi = t["episode_index"], t["frame_index"]
-    seg, starts = _segments(ep, len(ep))
-    expected = np.arange(len(ep)) - starts[:-1][seg]
-    bad = np.flatnonzero(fi != expected)
-    if bad.size:
-        raise WeightsError(
-            f"dataset {root}, episode {ep[bad[0]]}: frame_index is not 0, 1, ..., n-1"
-        )
-
-
-def read_predictions(path: str | Path) -> dict[str, np.ndarray]:
-    """The columns of an evaluation predictions parquet that weights need, as numpy arrays."""
-    path = Path(path)
-    if not path.is_file():
-        raise WeightsError(f"{path}: no predictions file (run `vf eval` first)")
-    try:
-        names = pq.read_schema(path).names
-        missing = [c for c in PREDICTION_COLUMNS if c not in names]
-        if missing:
-            raise WeightsError(f"{path}: lacks column(s) {', '.join(missing)}")
-        table = pq.read_table(path, columns=list(PREDICTION_COLUMNS))
-    except (pa.ArrowException, OSError) as e:
-        raise WeightsError(f"{path}: cannot read ({e})") from e
-    out = {}
-    for c in PREDICTION_COLUMNS:
-        col = table[c]
-        if c == "takeover":
-            out[c] = np.asarray(col.to_numpy(zero_copy_only=False)).astype(bool)
-        elif c in ("v_mc", "v_bin"):
-            out[c] = col.to_numpy(zero_copy_only=False).astype(np.float64)
-        else:
-            out[c] = col.to_numpy().astype(np.int64)
-    return out
-
-
-def resolve_dataset(preds: dict[str, np.ndarray], dataset_root: Path, run_dir: Path | None) -> int:
-    """Which of the store's datasets DATASET is: the only one in the predictions, or the one
-    whose root the run's store header (RUN/assets.json, or the store's meta.json) names."""
-    ids = sorted(set(preds["dataset"].tolist()))
-    if len(ids) == 1:
-        return ids[0]
-    target = Path(dataset_root).resolve()
-    for sources in _store_sources(run_dir):
-        for i, s in enumerate(sources):
-            root = s.get("root") if isinstance(s, dict) else None
-            if root and Path(root).expanduser().resolve() == target:
-                return i
-    raise WeightsError(
-        f"the predictions hold datasets {', '.join(map(str, ids))} and the run's store header "
-        f"does not name {dataset_root}; pass --dataset-index (the store's source order)"
-    )
-
-
-def _store_sources(run_dir: Path | None):
-    if run_dir is None or not (run_dir / "assets.json").is_file():
-        return
-    try:
-        store = json.loads((run_dir / "assets.json").read_text()).get("store", {})
-    except (json.JSONDecodeError, AttributeError):
-        return
-    meta = store.get("meta")
-    if meta is None and store.get("url") and os.path.isfile(Path(store["url"]) / "meta.json"):
-        try:
-            meta = json.loads((Path(store["url"]) / "meta.json").read_text())
-        except json.JSONDecodeError:
-            meta = None
-    if isinstance(meta, dict) and isinstance(meta.get("sources"), list):
-        yield meta["sources"]
-
-
-# ------------------------------------------------------------------------------ joining
-
-
-@dataclass
-class Joined:
-    """A dataset's frames with the critic's outputs held onto them."""
-
-    frames: dict[str, np.ndarray]  # read_frame_table's arrays, sorted by (episode_index, frame)
-    v_mc: np.ndarray  # per frame, NaN on frames of episodes without predictions
-    v_bin: np.ndarray
-    covered: np.ndarray  # per frame: its episode has predictions
-    missing: list[int]  # episode_index values without predictions
-
-
-def join(frames: dict[str, Any], preds: dict[str, np.ndarray], dataset: int, where: str) -> Joined:
-    """Hold the predictions of store dataset `dataset` onto every frame of the frame table.
-
-    Every prediction row must be a frame of the dataset (by `index`, with the same
-    episode_index and frame_index) with the same takeover flag; `where` names the predictions
-    file in errors.
-    """
-    sel = preds["dataset"] == dataset
-    p = {k: v[sel] for k, v in preds.items()}
-    if not sel.any():
-        raise WeightsError(f"{where}: no rows of dataset {dataset}")
-    n = len(frames["index"])
-    by_index = np.argsort(frames["index"], kind="stable")
-    pos = np.searchsorted(frames["index"], p["index"], sorter=by_index)
-    pos = by_index[np.minimum(pos, n - 1)]
-    found = frames["index"][pos] == p["index"]
-    same = found & (frames["episode_index"][pos] == p["episode_index"])
-    same &= frames["frame_index"][pos] == p["frame_index"]
-    if not same.all():
-        k = int(np.flatnonzero(~same)[0])
-        what = "no such index" if not found[k] else "another episode_index / frame_index"
-        raise WeightsError(
-            f"{where}: episode {p['episode_index'][k]} frame {p['frame_index'][k]} (index "
-            f"{p['index'][k]}) does not match the dataset's frames ({what}); is this the dataset "
-            "the store was extracted from?"
-        )
-    order = np.argsort(pos, kind="stable")
-    pos, p = pos[order], {k: v[order] for k, v in p.items()}
-    if np.any(np.diff(pos) == 0):
-        k = int(np.flatnonzero(np.diff(pos) == 0)[0])
-        raise WeightsError(
-            f"{where}: episode {p['episode_index'][k]} repeats index {p['index'][k]}"
-        )
-    bad = ~np.isfinite(p["v_mc"]) | ~np.isfinite(p["v_bin"])
-    if bad.any():
-        raise WeightsError(
-            f"{where}: episode {p['episode_index'][np.flatnonzero(bad)[0]]} has a non-finite v_mc or v_bin"
-        )
-    flip = p["takeover"] != frames["takeover"][pos]
-    if flip.any():
-        k = int(np.flatnonzero(flip)[0])
-        raise WeightsError(
-            f"{where}: episode {p['episode_index'][k]} frame {p['frame_index'][k]}: the takeover "
-            "flag differs from the dataset's"
-        )
-    # Causal hold, vectorised over episodes: the last sample at or before the frame in its own
-    # episode, else (frames before the first sample) the episode's first sample.
-    ep = frames["episode_index"]
-    m = len(pos)
-    k = np.searchsorted(pos, np.arange(n), side="right") - 1
-    before = (k >= 0) & (p["episode_index"][np.clip(k, 0, m - 1)] == ep)
-    after = ~before & (k + 1 < m) & (p["episode_index"][np.clip(k + 1, 0, m - 1)] == ep)
-    src = np.where(before, k, k + 1).clip(0, m - 1)
-    covered = before | after
-    v_mc = np.where(covered, p["v_mc"][src], np.nan)
-    v_bin = np.where(covered, p["v_bin"][src], np.nan)
-    missing = sorted(set(ep[~covered].tolist()))
-    return Joined(frames, v_mc, v_bin, covered, missing)
-
-
-@dataclass
-class Sidecar:
-    table: pa.Table
-    summary: dict[str, Any]
-
-
-def build_sidecar(joined: Joined, params: WeightParams, fill: bool = False) -> Sidecar:
-    """The sidecar table (one row per dataset frame) and its summary.
-
-    Episodes without predictions are an error naming them, unless `fill`: they get the
-    critic-free IWR weight (1, takeover_weight on takeover frames) and NaN values.
-    """
-    f = joined.frames
-    if joined.missing and not fill:
-        shown = ", ".join(map(str, joined.missing[:20])) + (
-            " ..." if len(joined.missing) > 20 else ""
-        )
-        raise WeightsError(
-            f"{len(joined.missing)} episode(s) of the dataset have no predictions: {shown} "
-            "(pass --fill to give them the critic-free IWR weight)"
-        )
-    ep, flag, cov = f["episode_index"], f["takeover"], joined.covered
-    w = np.empty(len(ep), np.float64)
-    a = np.full(len(ep), np.nan)
-    w[cov] = weights(flag[cov], joined.v_mc[cov], joined.v_bin[cov], params, ep[cov])
-    a[cov] = advantage(joined.v_mc[cov], params.horizon, ep[cov])
-    w[~cov] = np.where(flag[~cov], params.takeover_weight, 1.0)
-    summary = {
-        "format": SIDECAR_FORMAT,
-        "format_version": SIDECAR_VERSION,
-        **summarize(w, flag, params, ep, scored=cov),
-        "hold": "causal",
-        "n_filled_episodes": len(joined.missing),
-        "filled_episodes": joined.missing,
-        "fps": f.get("fps"),
-        "takeover_key": f.get("takeover_key"),
-    }
-    table = pa.table(
-        {
-            "index": pa.array(f["index"], pa.int64()),
-            "episode_index": pa.array(ep, pa.int64()),
-            "frame_index": pa.array(f["frame_index"], pa.int64()),
-            "timestamp": pa.array(f["timestamp"], pa.float32()),
-            "takeover": pa.array(flag, pa.bool_()),
-            "v_mc": pa.array(joined.v_mc, pa.float32()),
-            "p_fail": pa.array(1.0 - joined.v_bin, pa.float32()),
-            "advantage": pa.array(a, pa.float32()),
-            "weight": pa.array(w, pa.float32()),
-        }
-    )
-    return Sidecar(table, summary)
-
-
-def summary_path(out: str | Path) -> Path:
-    out = Path(out)
-    return out.with_name(out.stem + ".summary.json")
-
-
-def write_sidecar(sidecar: Sidecar, out: str | Path) -> Path:
-    """Write FILE.parquet (summary also in its metadata) and FILE.summary.json, each atomically."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(sidecar.summary, indent=2, default=_json_default) + "\n"
-    meta = dict(sidecar.table.schema.metadata or {})
-    meta[METADATA_KEY] = text.encode()
-    table = sidecar.table.replace_schema_metadata(meta)
-    tmp = out.with_name(out.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, out)
-    js = summary_path(out)
-    tmp = js.with_name(js.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, js)
-    return js
-
-
-def _json_default(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(f"not JSON: {type(x).__name__}")
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -662,7 +406,8 @@ def plot_schemes(
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    with atomic.atomic_open(out, "wb") as f:
+        fig.savefig(f, dpi=110, format=out.suffix.lstrip(".") or None)
     plt.close(fig)
     return out
 

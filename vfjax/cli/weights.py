@@ -1,19 +1,22 @@
 """`vf weights`: per-frame policy-training weights from a run's predictions (docs/weights.md).
 
-Only typer at the top level; numpy and pyarrow are imported when the command runs.
+The options of the scheme's parameters are `WeightParams`' fields: each default is the
+field's, each help its `help` metadata, so neither is written twice. At the top level typer and
+`vfjax.weights` (numpy, no jax); pyarrow and the join are imported when the command runs.
 """
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from vfjax.cli.errors import fail as _fail
+from vfjax.weights import WeightParams
 
-def _fail(message: str) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=2)
+HELP = {f.name: f.metadata["help"] for f in fields(WeightParams)}  # the options of WeightParams
 
 
 def weights(
@@ -27,9 +30,7 @@ def weights(
     dataset: Annotated[
         Path, typer.Option(help="The LeRobot dataset (v2.0, v2.1, v3.0) to weight, every frame.")
     ],
-    scheme: Annotated[
-        str, typer.Option(help="Weight scheme: iwr, vf-mask, soft or awr (the paper's Table V).")
-    ],
+    scheme: Annotated[str, typer.Option(help=HELP["scheme"])],
     out: Annotated[
         Path,
         typer.Option(help="Sidecar parquet to write; its summary goes to FILE.summary.json."),
@@ -42,27 +43,17 @@ def weights(
         ),
     ] = None,
     takeover_weight: Annotated[
-        float, typer.Option(help="Weight of human-takeover frames, every scheme.")
-    ] = 9.0,
-    threshold: Annotated[
-        float, typer.Option(help="vf-mask: weight 0 where V_bin is below this.")
-    ] = 0.5,
-    soft_floor: Annotated[
-        float, typer.Option(help="soft: weight = floor + (1 - floor) V_bin.")
-    ] = 0.1,
-    horizon: Annotated[
-        int, typer.Option(help="awr: advantage lookahead H_A in dataset frames.")
-    ] = 50,
-    beta: Annotated[float, typer.Option(help="awr: temperature beta_awr of exp(A / beta).")] = 0.3,
-    w_min: Annotated[float, typer.Option(help="awr: lower clip of the weight.")] = 0.1,
-    w_max: Annotated[float, typer.Option(help="awr: upper clip of the weight.")] = 9.0,
+        float, typer.Option(help=HELP["takeover_weight"])
+    ] = WeightParams.takeover_weight,
+    threshold: Annotated[float, typer.Option(help=HELP["threshold"])] = WeightParams.threshold,
+    soft_floor: Annotated[float, typer.Option(help=HELP["soft_floor"])] = WeightParams.soft_floor,
+    horizon: Annotated[int, typer.Option(help=HELP["horizon"])] = WeightParams.horizon,
+    beta: Annotated[float, typer.Option(help=HELP["beta"])] = WeightParams.beta,
+    w_min: Annotated[float, typer.Option(help=HELP["w_min"])] = WeightParams.w_min,
+    w_max: Annotated[float, typer.Option(help=HELP["w_max"])] = WeightParams.w_max,
     all_episodes: Annotated[
-        bool,
-        typer.Option(
-            help="Apply the critic weight to autonomous frames of every episode, not only of "
-            "takeover episodes (the paper leaves takeover-free episodes at 1)."
-        ),
-    ] = False,
+        bool, typer.Option(help=HELP["all_episodes"])
+    ] = WeightParams.all_episodes,
     fill: Annotated[
         bool,
         typer.Option(
@@ -78,25 +69,20 @@ def weights(
 ) -> None:
     """Write per-frame training weights for every frame of DATASET, keyed like LeRobot's frame
     tables (index, episode_index, frame_index), with v_mc, p_fail, advantage and weight."""
-    from vfjax import weights as W
+    args = locals()  # the parameters, before any other name is bound
+    from vfjax import sidecar as S
+    from vfjax.formats import predictions as P
+    from vfjax.formats.errors import VfError
+    from vfjax.formats.lerobot import read_frame_table
+    from vfjax.weights import WeightsError, format_summary, plot_schemes
 
     try:
-        params = W.WeightParams(
-            scheme=scheme,
-            takeover_weight=takeover_weight,
-            threshold=threshold,
-            soft_floor=soft_floor,
-            horizon=horizon,
-            beta=beta,
-            w_min=w_min,
-            w_max=w_max,
-            all_episodes=all_episodes,
-        )
-    except ValueError as e:
+        params = WeightParams(**{name: args[name] for name in HELP})
+    except WeightsError as e:
         _fail(f"--{str(e).replace('_', '-')}")
     if out.suffix != ".parquet":
         _fail(f"--out {out}: the sidecar is a parquet file; name it FILE.parquet")
-    summary_file = W.summary_path(out)
+    summary_file = P.summary_path(out)
     for path in (out, summary_file):
         if path.exists() and not force:
             _fail(f"{path} exists; pass --force to overwrite it")
@@ -105,19 +91,19 @@ def weights(
     else:
         predictions, run_dir = run / "eval" / "predictions.parquet", run
     try:
-        preds = W.read_predictions(predictions)
-        frames = W.read_frame_table(dataset)
+        preds = P.read_predictions(predictions)
+        frames = read_frame_table(dataset)
         ids = sorted(set(preds["dataset"].tolist()))
         if dataset_index is None:
-            dataset_index = W.resolve_dataset(preds, dataset, run_dir)
+            dataset_index = S.resolve_dataset(preds, dataset, run_dir)
         elif dataset_index not in ids:
-            raise W.WeightsError(
+            raise WeightsError(
                 f"{predictions}: no rows of --dataset-index {dataset_index} "
                 f"(it holds {', '.join(map(str, ids))})"
             )
-        joined = W.join(frames, preds, dataset_index, str(predictions))
-        sidecar = W.build_sidecar(joined, params, fill=fill)
-    except W.WeightsError as e:
+        joined = S.join(frames, preds, dataset_index, str(predictions))
+        sidecar = S.build_sidecar(joined, params, fill=fill)
+    except VfError as e:
         _fail(str(e))
     sidecar.summary["predictions"] = str(predictions)
     sidecar.summary["dataset"] = str(dataset)
@@ -139,7 +125,7 @@ def weights(
         png = out.with_name(f"{out.stem}.episode_{plot_episode}.png")
         if png.exists() and not force:
             _fail(f"{png} exists; pass --force to overwrite it")
-        W.plot_schemes(
+        plot_schemes(
             png,
             frames["takeover"][sel],
             joined.v_mc[sel],
@@ -148,13 +134,8 @@ def weights(
             fps=float(frames["fps"]),
             title=f"{dataset.name} episode {plot_episode}: per-frame weights (shaded: takeover)",
         )
-    W.write_sidecar(sidecar, out)
-    typer.echo(W.format_summary(sidecar.summary))
-    typer.echo(f"wrote {out} ({len(sidecar.table)} frames) and {summary_file}")
+    sidecar.write(out)
+    typer.echo(format_summary(sidecar.summary))
+    typer.echo(f"wrote {out} ({len(sidecar.columns['index'])} frames) and {summary_file}")
     if png is not None:
         typer.echo(f"wrote {png}")
-
-
-def register(app: typer.Typer) -> None:
-    """Add `weights` to the `vf` app."""
-    app.command("weights")(weights)
