@@ -12,6 +12,7 @@ import numpy as np
 
 from vfjax import labels as L
 from vfjax.config import ABLATION_SHAPES
+from vfjax.formats import atomic
 
 # The paper's label figures draw failures at the patty, cheese and lettuce stages of the
 # six-stage sandwich task (stages done 1, 2 and 4).
@@ -80,8 +81,7 @@ def plot_label_shapes(out: str | Path, frames: int = 133, n_stages: int = 6, gam
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic.atomic_open(out, "wb") as f:  # PNG whatever the name, as before
+        fig.savefig(f, dpi=90, format="png")
     plt.close(fig)
-    tmp.replace(out)
     return out
