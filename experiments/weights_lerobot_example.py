@@ -8,9 +8,9 @@ carries. Two ways to use it, same expected gradient: (a) a weighted loss, each f
 times its weight; (b) torch's WeightedRandomSampler, frames drawn in proportion to their weight
 with a plain loss. The demo builds a tiny dataset (no cameras) with lerobot's own writer in which
 the autonomous frames the critic flags carry a wrong action, writes hand-made predictions of a
-critic as `vf eval` would, runs `vf weights --scheme vf-mask`, and shows that both weighted
-trainings fit the good action where unweighted training is pulled toward the bad one. CPU,
-seconds (most of it importing lerobot).
+critic in `vf eval`'s format (`vfjax.formats.predictions.write_predictions`), runs
+`vf weights --scheme vf-mask`, and shows that both weighted trainings fit the good action where
+unweighted training is pulled toward the bad one. CPU, seconds (most of it importing lerobot).
 """
 
 import subprocess
@@ -23,6 +23,8 @@ import pyarrow.parquet as pq
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from torch.utils.data import DataLoader, WeightedRandomSampler
+
+from vfjax.formats.predictions import PREDICTIONS_FILE, write_predictions
 
 FPS, N_EP, N_FRAMES, DIM = 10, 8, 60, 4
 GOOD = np.random.default_rng(1).standard_normal((DIM, DIM)).astype(np.float32)
@@ -88,17 +90,13 @@ def demo(base: Path) -> tuple[Path, Path]:
         ds.save_episode()
     ds.finalize()
     e, index, k, human, v_mc, v_bin = map(np.asarray, zip(*rows, strict=True))
-    import pyarrow as pa
-
-    table = pa.table({
+    write_predictions({
         "episode": e, "dataset": np.zeros_like(e), "episode_index": e, "index": index,
         "frame_index": k, "timestamp": k / FPS, "source": ["hil"] * len(e),
         "split": ["train"] * len(e), "takeover": human, "v_mc": v_mc, "p_fail": 1 - v_bin,
         "v_bin": v_bin, **{c: np.full(len(e), np.nan) for c in ("label_mc", "label_bin")},
         **{c: np.ones(len(e)) for c in ("weight_mc", "mask_bin")},
-    })  # fmt: skip
-    (base / "run" / "eval").mkdir(parents=True)
-    pq.write_table(table, base / "run" / "eval" / "predictions.parquet")
+    }, base / "run" / "eval" / PREDICTIONS_FILE)  # fmt: skip
     sidecar = base / "weights.parquet"
     vf = Path(sys.executable).with_name("vf")
     cmd = [str(vf), "weights", str(base / "run"), "--dataset", str(root), "--scheme", "vf-mask"]
