@@ -1,6 +1,7 @@
 """Evaluation: the report's figures on a hand-made trace, and predictions of a trained run."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib.image
@@ -10,19 +11,14 @@ import pytest
 from toy import toy_corpus, toy_store
 
 from vfjax.config import get_config, override
-from vfjax.data import build_train_data, n_train_rows
-from vfjax.evaluate import (
-    PREDICTION_COLUMNS,
-    EpisodeInfo,
-    Predictions,
-    evaluate,
-    load_run,
-    mistake_segments,
-    predict,
-    write_predictions,
-)
+from vfjax.data import build_train_data
+from vfjax.eval_run import write_metrics
+from vfjax.evaluate import EvaluatedRun, evaluate, read_metrics
+from vfjax.formats.predictions import PREDICTION_COLUMNS
+from vfjax.predict import EpisodeInfo, Predictions, members_subset, mistake_segments, predict
 from vfjax.report import write_report
 from vfjax.run import fit
+from vfjax.rundir import load_run
 from vfjax.train import HParams, stack_members
 
 GOLDEN = Path(__file__).parent / "data" / "eval"
@@ -119,85 +115,84 @@ GOLDEN_TAIL = {
 def test_metrics_json_keeps_its_bytes(tmp_path):
     # The golden files were written by the evaluation code before its metrics were typed: the
     # same predictions must give the same metrics.json, byte for byte (keys, order, nulls).
-    from vfjax.evaluate import _write_json, members_subset
-
     pred, kw = golden_trace(), dict(fpr=0.1, sustain=2, window_s=3.0, n_boot=40, seed=1)
     m = evaluate(pred, **kw)
-    m.update(GOLDEN_TAIL)
-    m["members_hparams"] = GOLDEN_HPARAMS
+    m = replace(m, source=EvaluatedRun(**GOLDEN_TAIL), members_hparams=GOLDEN_HPARAMS)
     mm = evaluate(members_subset(pred, [1]), **kw)
-    mm["members_hparams"] = [GOLDEN_HPARAMS[1]]
+    mm = replace(mm, members_hparams=[GOLDEN_HPARAMS[1]])
     one = hand_made()
     one.episodes[1].split = "train"
     for name, metrics in (("run", m), ("member-1", mm),
                           ("one-episode", evaluate(one, fpr=0.01, n_boot=0))):  # fmt: skip
-        _write_json(tmp_path / f"{name}.json", metrics)
+        write_metrics(tmp_path / f"{name}.json", metrics)
         assert (tmp_path / f"{name}.json").read_bytes() == (GOLDEN / f"{name}.json").read_bytes()
+        # ... and reads back to the same records.
+        assert read_metrics(GOLDEN / f"{name}.json") == metrics
 
 
 def test_every_figure_on_a_hand_made_trace():
     m = evaluate(hand_made(), fpr=0.2, sustain=2, n_boot=0)
-    v, d = m["value"], m["detection"]
-    assert v["mse"] == pytest.approx(10 * 0.01 / 20)
-    assert v["mae"] == pytest.approx(0.05)
-    assert v["mean_v_fail"] == pytest.approx(0.2)
-    assert v["delta_v"] == pytest.approx(np.mean(np.linspace(0.1, 1.0, 10) + 0.1) - 0.2)
-    assert v["voc_median"] == pytest.approx(1.0)
+    v, d = m.value, m.detection
+    assert v.mse == pytest.approx(10 * 0.01 / 20)
+    assert v.mae == pytest.approx(0.05)
+    assert v.mean_v_fail == pytest.approx(0.2)
+    assert v.delta_v == pytest.approx(np.mean(np.linspace(0.1, 1.0, 10) + 0.1) - 0.2)
+    assert v.voc_median == pytest.approx(1.0)
     # 14 negatives (0.1 x 10, 0.2, 0.6, 0.7, 0.8), 6 positives (0.9 x 5, 0.5).
-    assert d["frames"] == 20 and d["positive_frames"] == 6
-    assert d["auroc"] == pytest.approx(81 / 84)
-    assert d["average_precision"] == pytest.approx(5 / 6 + (1 / 6) * (6 / 9))
+    assert d.frames == 20 and d.positive_frames == 6
+    assert d.auroc == pytest.approx(81 / 84)
+    assert d.average_precision == pytest.approx(5 / 6 + (1 / 6) * (6 / 9))
     # At most floor(0.2 * 14) = 2 negatives may alert: the threshold is the second largest, 0.7.
-    assert d["threshold"] == pytest.approx(0.7)
-    assert d["fpr_at_threshold"] == pytest.approx(2 / 14)
-    assert d["tpr_at_threshold"] == pytest.approx(5 / 6)
+    assert d.threshold == pytest.approx(0.7)
+    assert d.fpr_at_threshold == pytest.approx(2 / 14)
+    assert d.tpr_at_threshold == pytest.approx(5 / 6)
     # B's alert is sustained (two samples in a row) at 1.5 s: 0.5 s before the 2.0 s onset.
-    assert d["onsets"] == 1 and d["detected_before_share"] == 1.0
-    assert d["median_lead_s"] == pytest.approx(0.5)
+    assert d.onsets == 1 and d.detected_before_share == 1.0
+    assert d.median_lead_s == pytest.approx(0.5)
     # A's single blip never alerts; B's run starts on a good frame (1.5 s) but is the early
     # warning of the 2.0 s onset, so it is not also a false alarm: 0 in 14 good samples.
-    assert d["false_alarms"] == 0 and d["negative_minutes"] == pytest.approx(14 * 0.5 / 60)
-    assert d["false_alarms_per_minute"] == 0.0
-    el = m["episode_level"]
-    assert el["failed_flagged_share"] == 1.0 and el["mean_detection_time_frac"] == 1.5 / 5.0
-    assert el["clean_success_flagged_share"] == 0.0
-    assert m["signatures"]["clean-success"]["episode"] == 0
-    assert m["signatures"]["early-collapse"]["episode"] == 1
-    assert m["signatures"]["success-with-retry"] is None
-    assert m["alert"]["threshold"] == pytest.approx(0.7) and m["alert"]["rule"] == "matched-fpr"
-    json.dumps(m, allow_nan=False)  # JSON-clean: no NaN anywhere
+    assert d.false_alarms == 0 and d.negative_minutes == pytest.approx(14 * 0.5 / 60)
+    assert d.false_alarms_per_minute == 0.0
+    el = m.episode_level
+    assert el.failed_flagged_share == 1.0 and el.mean_detection_time_frac == 1.5 / 5.0
+    assert el.clean_success_flagged_share == 0.0
+    assert m.signatures["clean-success"].episode == 0
+    assert m.signatures["early-collapse"].episode == 1
+    assert m.signatures["success-with-retry"] is None
+    assert m.alert.threshold == pytest.approx(0.7) and m.alert.rule == "matched-fpr"
+    json.dumps(m.to_dict(), allow_nan=False)  # JSON-clean: no NaN anywhere
 
 
 def test_a_sustained_alert_needs_the_configured_run_of_samples():
     # With sustain=3 B's alert completes at 2.0 s (0.7, 0.8, 0.9): at the onset, not before.
-    d = evaluate(hand_made(), fpr=0.2, sustain=3, n_boot=0)["detection"]
-    assert d["detected_before_share"] == 0.0 and d["median_lead_s"] == 0.0
-    d = evaluate(hand_made(), fpr=0.2, sustain=1, n_boot=0)["detection"]
-    assert d["median_lead_s"] == pytest.approx(1.0)
+    d = evaluate(hand_made(), fpr=0.2, sustain=3, n_boot=0).detection
+    assert d.detected_before_share == 0.0 and d.median_lead_s == 0.0
+    d = evaluate(hand_made(), fpr=0.2, sustain=1, n_boot=0).detection
+    assert d.median_lead_s == pytest.approx(1.0)
 
 
 def test_an_alert_long_before_the_onset_is_a_false_alarm_not_a_detection():
     # With a 1 s window B's alert (raised at 1.5 s, still on) began before the window opens.
-    d = evaluate(hand_made(), fpr=0.2, sustain=2, window_s=0.4, n_boot=0)["detection"]
-    assert d["detected_before_share"] == 0.0 and d["detected_share"] == 0.0
-    assert d["false_alarms"] == 1
-    assert d["false_alarms_per_minute"] == pytest.approx(1 / (14 * 0.5 / 60))
+    d = evaluate(hand_made(), fpr=0.2, sustain=2, window_s=0.4, n_boot=0).detection
+    assert d.detected_before_share == 0.0 and d.detected_share == 0.0
+    assert d.false_alarms == 1
+    assert d.false_alarms_per_minute == pytest.approx(1 / (14 * 0.5 / 60))
 
 
 def test_a_takeover_counts_as_caught_when_an_alert_precedes_it():
     pred = hand_made()
     pred.episodes[1].takeover_starts = [2.5]  # the operator reacts 0.5 s after the mistake
-    d = evaluate(pred, fpr=0.2, sustain=2, n_boot=0)["detection"]
-    assert d["takeovers"] == 1 and d["detected_before_takeover_share"] == 1.0
-    assert d["median_takeover_lead_s"] == pytest.approx(1.0)
+    d = evaluate(pred, fpr=0.2, sustain=2, n_boot=0).detection
+    assert d.takeovers == 1 and d.detected_before_takeover_share == 1.0
+    assert d.median_takeover_lead_s == pytest.approx(1.0)
 
 
 def test_bootstrap_intervals_bracket_the_estimate():
-    ci = evaluate(hand_made(), fpr=0.2, n_boot=200)["ci"]
-    for name in ("mse", "mae", "auroc"):
-        assert ci[name]["low"] <= ci[name]["estimate"] <= ci[name]["high"], name
+    ci = evaluate(hand_made(), fpr=0.2, n_boot=200).ci
+    for iv in (ci.mse, ci.mae, ci.auroc):
+        assert iv.low <= iv.estimate <= iv.high, iv
     # AUROC needs B (the only episode with positives): resamples of A alone do not count.
-    assert ci["mse"]["valid_draws"] == 200 and 120 < ci["auroc"]["valid_draws"] < 180
+    assert ci.mse.valid_draws == 200 and 120 < ci.auroc.valid_draws < 180
 
 
 def test_a_resampled_episode_counts_as_often_as_it_is_drawn():
@@ -215,13 +210,13 @@ def test_a_resampled_episode_counts_as_often_as_it_is_drawn():
     }  # fmt: skip
     eps = [EpisodeInfo(i, "rollout", "success", "val", i * n, n, 5.0) for i in range(k)]
     pred = Predictions(cols, cols["v_mc"][None], cols["p_fail"][None], eps, RANDOM, 0.5)
-    ci = evaluate(pred, fpr=0.2, n_boot=300, seed=3)["ci"]["mse"]
+    ci = evaluate(pred, fpr=0.2, n_boot=300, seed=3).ci.mse
     rng = np.random.default_rng(3)
     draws = [rng.integers(0, k, k) for _ in range(300)]
     lo, hi = np.quantile([per_episode[i].mean() for i in draws], [0.025, 0.975])
     merged = np.quantile([per_episode[np.unique(i)].mean() for i in draws], [0.025, 0.975])
-    assert ci["estimate"] == pytest.approx(0.14 / 5)
-    assert (ci["low"], ci["high"]) == pytest.approx((lo, hi))
+    assert ci.estimate == pytest.approx(0.14 / 5)
+    assert (ci.low, ci.high) == pytest.approx((lo, hi))
     assert not np.allclose(merged, (lo, hi))
 
 
@@ -268,7 +263,7 @@ def trained(tmp_path_factory):
     data, split = build_train_data(corpus, anns, CFG, n_stages=4)
     members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
     result = fit(
-        CFG, data, split, n_train_rows(data), members, tmp / "run",
+        CFG, data, split, members, tmp / "run",
         assets={"store": {"url": str(tmp / "store")}, "encoder": fs.provenance()},
         log=lambda s: None,
     )  # fmt: skip
@@ -283,18 +278,18 @@ def test_predictions_of_a_run_reproduce_its_validation_error(trained):
     # Each member's best checkpoint, scored on the validation rows, gives back the validation
     # MSE its training history recorded: the same windows, labels and parameters.
     for k in range(2):
-        assert m["members"][k]["mse"] == pytest.approx(result.best_val_mse[k], rel=1e-4)
+        assert m.members[k].mse == pytest.approx(result.best_val_mse[k], rel=1e-4)
     np.testing.assert_allclose(pred.columns["v_mc"], pred.member_v_mc.mean(0))
     np.testing.assert_allclose(pred.columns["p_fail"], pred.member_p_fail.mean(0))
     assert set(pred.columns["split"]) == {"train", "val"}
-    assert m["n_members"] == 2 and m["episodes"]["evaluated"] == len(run.assets["split"]["val"])
+    assert m.n_members == 2 and m.episodes.evaluated == len(run.assets["split"]["val"])
 
 
 def test_predictions_and_report_are_written_and_name_the_encoder(trained):
     run, fs, anns, _, tmp = trained
     pred = predict(run, fs, anns, 4)
     m = evaluate(pred, n_boot=50)
-    write_predictions(pred, tmp / "out" / "predictions.parquet")
+    pred.write(tmp / "out" / "predictions.parquet")
     table = pq.read_table(tmp / "out" / "predictions.parquet")
     assert set(PREDICTION_COLUMNS) | {"v_mc_m0", "p_fail_m1"} <= set(table.column_names)
     assert table.num_rows == fs.n_rows

@@ -8,11 +8,9 @@ from vfjax import metrics as M
 
 def test_value_metrics_by_hand():
     out = M.value_metrics([0.5, 1.0, 0.0], [0.5, 0.8, 0.2], np.array([True, True, False]))
-    assert out["mse"] == pytest.approx(0.08 / 3)
-    assert out["mae"] == pytest.approx(0.4 / 3)
-    assert (out["mean_v_success"], out["mean_v_fail"], out["delta_v"]) == pytest.approx(
-        (0.75, 0.0, 0.75)
-    )
+    assert out.mse == pytest.approx(0.08 / 3)
+    assert out.mae == pytest.approx(0.4 / 3)
+    assert (out.mean_v_success, out.mean_v_fail, out.delta_v) == pytest.approx((0.75, 0.0, 0.75))
 
 
 def test_auroc_and_average_precision_on_the_textbook_case():
@@ -43,19 +41,19 @@ def test_sustained_alerts_and_onset_lead():
     p = (t >= 4.0).astype(float)
     (hit,) = M.onset_detection(t, p, [5.0], 0.5, min_samples=2)
     # sustained from 4.5 s (sample 9)
-    assert hit == {"onset": 5.0, "lead_s": 0.5, "before": True, "alert_index": 9}
+    assert hit == M.OnsetMatch(onset=5.0, lead_s=0.5, before=True, alert_index=9)
     (late,) = M.onset_detection(t, (t >= 6.0).astype(float), [5.0], 0.5, min_samples=2)
-    assert late["lead_s"] == -1.5 and not late["before"]
+    assert late.lead_s == -1.5 and not late.before
     (miss,) = M.onset_detection(t, np.zeros(20), [5.0], 0.5)
-    assert np.isnan(miss["lead_s"]) and not miss["before"] and miss["alert_index"] == -1
+    assert np.isnan(miss.lead_s) and not miss.before and miss.alert_index == -1
     # An alert raised at 0.5 s, before the 2 s window opens, and still on belongs to no onset:
     # no lead of "the window's length".
     (old,) = M.onset_detection(t, (t >= 0.0).astype(float), [5.0], 0.5, window_s=2.0)
-    assert np.isnan(old["lead_s"]) and not old["before"]
+    assert np.isnan(old.lead_s) and not old.before
     # A second alert that begins inside the window is the one matched.
     p2 = ((t < 1.5) | (t >= 4.0)).astype(float)
     (again,) = M.onset_detection(t, p2, [5.0], 0.5, window_s=2.0)
-    assert again["lead_s"] == 0.5 and again["alert_index"] == 9
+    assert again.lead_s == 0.5 and again.alert_index == 9
 
 
 def test_false_alarms_per_minute():

@@ -11,24 +11,41 @@ split-conformal alert threshold, and bootstrap confidence intervals over episode
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 
-def value_metrics(pred: np.ndarray, label: np.ndarray, success: np.ndarray) -> dict[str, float]:
+@dataclass(frozen=True)
+class ValueStats:
+    """The value figures over some frames (NaN where undefined: no frames, no failures)."""
+
+    mse: float
+    mae: float
+    mean_v_success: float
+    mean_v_fail: float
+    delta_v: float  # mean_v_success - mean_v_fail
+
+    @classmethod
+    def undefined(cls) -> ValueStats:
+        return cls(math.nan, math.nan, math.nan, math.nan, math.nan)
+
+
+def value_metrics(pred: np.ndarray, label: np.ndarray, success: np.ndarray) -> ValueStats:
     """MSE, MAE, mean V on success / failure frames and Delta V (frames of all episodes)."""
     pred, label, success = map(np.asarray, (pred, label, success))
     err = pred - label
     v_succ = float(pred[success].mean()) if success.any() else float("nan")
     v_fail = float(pred[~success].mean()) if (~success).any() else float("nan")
-    return {
-        "mse": float(np.mean(err**2)),
-        "mae": float(np.mean(np.abs(err))),
-        "mean_v_success": v_succ,
-        "mean_v_fail": v_fail,
-        "delta_v": v_succ - v_fail,
-    }
+    return ValueStats(
+        mse=float(np.mean(err**2)),
+        mae=float(np.mean(np.abs(err))),
+        mean_v_success=v_succ,
+        mean_v_fail=v_fail,
+        delta_v=v_succ - v_fail,
+    )
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -112,6 +129,16 @@ def alert_starts(alert: np.ndarray, min_samples: int) -> np.ndarray:
     return sustained & ~np.r_[False, sustained[:-1]]
 
 
+@dataclass(frozen=True)
+class OnsetMatch:
+    """One mistake onset (or takeover start) and the sustained alert matched to it."""
+
+    onset: float  # s
+    lead_s: float  # onset minus the alert's time (positive: before); NaN when none matched
+    before: bool  # an alert matched and came before the onset
+    alert_index: int  # the alert's sample within the episode, -1 when none
+
+
 def onset_detection(
     t: np.ndarray,
     p_fail: np.ndarray,
@@ -120,7 +147,7 @@ def onset_detection(
     *,
     min_samples: int = 2,
     window_s: float = 10.0,
-) -> list[dict[str, float]]:
+) -> list[OnsetMatch]:
     """For each onset of one episode: the first sustained alert that *begins* in `[onset -
     window_s, onset + window_s]`, and its lead (onset minus the alert's time; positive means
     before the onset). An alert already raised before the window belongs to no onset (it is
@@ -132,10 +159,14 @@ def onset_detection(
     for onset in onsets:
         hits = np.flatnonzero(starts & (t >= onset - window_s) & (t <= onset + window_s))
         lead = float(onset - t[hits[0]]) if len(hits) else float("nan")
-        out.append({
-            "onset": float(onset), "lead_s": lead, "before": bool(len(hits) and lead > 0),
-            "alert_index": int(hits[0]) if len(hits) else -1,
-        })  # fmt: skip
+        out.append(
+            OnsetMatch(
+                onset=float(onset),
+                lead_s=lead,
+                before=bool(len(hits) and lead > 0),
+                alert_index=int(hits[0]) if len(hits) else -1,
+            )
+        )
     return out
 
 

@@ -3,11 +3,16 @@
 Written for a person deciding whether to trust the critic, who has not read the code: every
 figure has a sentence saying what to look for, every number its definition and its confidence
 interval, and the first lines name the encoder (loudly when it was random-initialised).
+
+Reads predictions (`vfjax.predict`) and typed metrics (`vfjax.evaluate`); `vfjax.eval_run`
+decides which reports a run gets and writes them.
 """
 
 from __future__ import annotations
 
 import csv
+import io
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -19,12 +24,15 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from vfjax import metrics as M
-from vfjax.evaluate import SIGNATURES, EpisodeInfo, Predictions
+from vfjax.evaluate import Interval, Metrics, SweepRow
+from vfjax.formats import atomic
+from vfjax.predict import SIGNATURE_RULES, SIGNATURES, EpisodeInfo, Predictions
 
 GREEN, ORANGE = "#2ca02c", "#ff7f0e"
 
 
-def _fmt(x: Any, digits: int = 3) -> str:
+def fmt(x: Any, digits: int = 3) -> str:
+    """A figure as the reports print it: "n/a" when undefined, small values in `g` form."""
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "n/a"
     if isinstance(x, float):
@@ -32,11 +40,29 @@ def _fmt(x: Any, digits: int = 3) -> str:
     return str(x)
 
 
-def _ci(metrics: dict, name: str, value: Any) -> str:
-    c = metrics.get("ci", {}).get(name)
-    if not c or c.get("low") is None:
-        return _fmt(value)
-    return f"{_fmt(value)} [{_fmt(c['low'])}, {_fmt(c['high'])}]"
+_fmt = fmt  # the name vfjax/cli/demo.py imports
+
+
+def _ci(value: Any, interval: Interval | None) -> str:
+    """A figure with its bootstrap interval when it has one."""
+    if interval is None or interval.low is None:
+        return fmt(value)
+    return f"{fmt(value)} [{fmt(interval.low)}, {fmt(interval.high)}]"
+
+
+def hparam_text(name: str, value) -> str:
+    """A member's hyperparameter as a reader wants it (label shapes by name)."""
+    if name == "label_shape":
+        from vfjax.config import SHAPE_NAMES
+
+        return SHAPE_NAMES[int(value)]
+    return str(value)
+
+
+def member_title(member: int, hparams: dict[str, Any], varied: list[str]) -> str:
+    """The title of one member's report: the hyperparameters that set it apart."""
+    return f"ValueFormer evaluation: member {member} (" + ", ".join(
+        f"{k} {hparam_text(k, hparams[k])}" for k in varied) + ")"  # fmt: skip
 
 
 def _episode_panel(ax, pred: Predictions, ep: EpisodeInfo, threshold: float | None, title=None):
@@ -77,16 +103,16 @@ def plot_overlays(pred: Predictions, episodes: list[EpisodeInfo], threshold, out
     plt.close(fig)
 
 
-def plot_signatures(pred: Predictions, metrics: dict, threshold, out: Path) -> None:
+def plot_signatures(pred: Predictions, metrics: Metrics, threshold, out: Path) -> None:
     by_id = {e.episode: e for e in pred.episodes}
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
     for ax, name in zip(axes, SIGNATURES, strict=True):
-        sig = metrics["signatures"].get(name)
+        sig = metrics.signatures.get(name)
         if sig is None:
             ax.text(0.5, 0.5, f"{name}:\nnone in this split", ha="center", va="center")
             ax.axis("off")
             continue
-        ep = by_id[sig["episode"]]
+        ep = by_id[sig.episode]
         _episode_panel(ax, pred, ep, threshold, title=f"{name} (episode {ep.episode})")
     axes[0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
@@ -103,33 +129,33 @@ def _pr_curve(score, positive):
     return np.r_[0.0, recall], np.r_[1.0, precision]
 
 
-def plot_pr_roc(pred: Predictions, metrics: dict, out: Path) -> None:
+def plot_pr_roc(pred: Predictions, metrics: Metrics, out: Path) -> None:
     cols = pred.columns
     rows = np.zeros(len(cols["v_mc"]), bool)
     for e in pred.episodes:
-        if e.split == metrics["split"] and e.outcome is not None:
+        if e.split == metrics.split and e.outcome is not None:
             rows[e.rows] = True
     scored = rows & (cols["mask_bin"] > 0)
     s, y = cols["p_fail"][scored], cols["label_bin"][scored] < 0.5
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.8))
-    det = metrics["detection"]
+    det = metrics.detection
     if y.any() and (~y).any():
         r, p = _pr_curve(s, y)
         a.plot(r, p, color=ORANGE)
         fpr, tpr, _ = M.roc_curve(s, y)
         b.plot(fpr, tpr, color=ORANGE)
-        if det["threshold"] is not None:
-            b.plot([det["fpr_at_threshold"]], [det["tpr_at_threshold"]], "ko")
+        if det.threshold is not None:
+            b.plot([det.fpr_at_threshold], [det.tpr_at_threshold], "ko")
             b.annotate(
-                f"  alert threshold {det['threshold']:.3f}",
-                (det["fpr_at_threshold"], det["tpr_at_threshold"]),
+                f"  alert threshold {det.threshold:.3f}",
+                (det.fpr_at_threshold, det.tpr_at_threshold),
                 fontsize=8,
             )
         a.axhline(y.mean(), color="grey", ls=":", lw=1)
     b.plot([0, 1], [0, 1], color="grey", ls=":", lw=1)
-    a.set(xlabel="recall", ylabel="precision", title=f"PR (AP {_fmt(det['average_precision'])})")
+    a.set(xlabel="recall", ylabel="precision", title=f"PR (AP {fmt(det.average_precision)})")
     b.set(xlabel="false-positive rate", ylabel="true-positive rate",
-          title=f"ROC (AUROC {_fmt(det['auroc'])})")  # fmt: skip
+          title=f"ROC (AUROC {fmt(det.auroc)})")  # fmt: skip
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)
@@ -161,15 +187,15 @@ def plot_training(history: list[dict[str, float]], out: Path) -> None:
 def write_report(
     out_dir: Path,
     pred: Predictions,
-    metrics: dict[str, Any],
+    metrics: Metrics,
     *,
     run_dir: Path,
     title: str = "ValueFormer evaluation",
 ) -> Path:
     """`out_dir/report.md` with its PNGs; returns the report's path."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    thr = metrics["alert"]["threshold"]
-    split_eps = [e for e in pred.episodes if e.split == metrics["split"] and e.outcome is not None]
+    thr = metrics.alert.threshold
+    split_eps = [e for e in pred.episodes if e.split == metrics.split and e.outcome is not None]
     # Overlays: failures and mistakes first, they are what a reader checks.
     ordered = sorted(
         split_eps, key=lambda e: (e.outcome == "success" and not e.has_mistakes, e.episode)
@@ -181,15 +207,16 @@ def write_report(
     if history:
         plot_training(history, out_dir / "training.png")
 
-    v, d, el, cf = (
-        metrics["value"],
-        metrics["detection"],
-        metrics["episode_level"],
-        metrics["conformal"],
-    )
-    n = metrics["episodes"]
+    v, d, el, cf, ci = (
+        metrics.value, metrics.detection, metrics.episode_level, metrics.conformal, metrics.ci
+    )  # fmt: skip
+    n = metrics.episodes
+    split_source = (
+        metrics.source.split_source if metrics.source is not None
+        else "the run's validation episodes, never trained on"
+    )  # fmt: skip
     lines = [f"# {title}", "", f"Run: `{run_dir}`", ""]
-    if metrics["random_init_encoder"]:
+    if metrics.random_init_encoder:
         lines += [
             "> **The encoder was random-initialised.** Its features carry no visual meaning, so "
             "these numbers say that the pipeline works end to end, not how well ValueFormer "
@@ -197,62 +224,62 @@ def write_report(
             "",
         ]
     lines += [
-        f"Encoder: {metrics['encoder']}", "",
-        f"Evaluated on the **{metrics['split']}** split: {n['evaluated']} episodes "
-        f"({n['success']} successes, {n['failure']} failures, {n['rollout']} policy rollouts, "
-        f"{n['with_mistakes']} with a mistake segment): "
-        + metrics.get("split_source", "the run's validation episodes, never trained on")
+        f"Encoder: {metrics.encoder}", "",
+        f"Evaluated on the **{metrics.split}** split: {n.evaluated} episodes "
+        f"({n.success} successes, {n.failure} failures, {n.rollout} policy rollouts, "
+        f"{n.with_mistakes} with a mistake segment): "
+        + split_source
         + f". Members: "
-        f"{metrics['n_members']}" + (" (the ensemble averages their probabilities)."
-                                     if metrics["n_members"] > 1 else "."),
+        f"{metrics.n_members}" + (" (the ensemble averages their probabilities)."
+                                  if metrics.n_members > 1 else "."),
         "", "Brackets are 95 % bootstrap intervals over episodes "
-        f"({metrics['n_boot']} resamples): with few episodes they are wide, and they say so.", "",
+        f"({metrics.n_boot} resamples): with few episodes they are wide, and they say so.", "",
         "## Progress: the smooth head V_mc", "",
         "| figure | value | what it means |", "|---|---|---|",
-        f"| validation MSE | {_ci(metrics, 'mse', v['mse'])} | mean squared error of V_mc against "
+        f"| validation MSE | {_ci(v.mse, ci.mse)} | mean squared error of V_mc against "
         "the stage-aware label, per frame |",
-        f"| validation MAE | {_ci(metrics, 'mae', v['mae'])} | mean absolute error, per frame |",
-        f"| rollout MAE | {_fmt(v['rollout_mae'])} | the same on the {v['rollout_episodes']} "
+        f"| validation MAE | {_ci(v.mae, ci.mae)} | mean absolute error, per frame |",
+        f"| rollout MAE | {fmt(v.rollout_mae)} | the same on the {v.rollout_episodes} "
         "policy-rollout episodes only |",
-        f"| mean V on success | {_fmt(v['mean_v_success'])} | average V_mc over frames of "
+        f"| mean V on success | {fmt(v.mean_v_success)} | average V_mc over frames of "
         "successful episodes |",
-        f"| mean V on failure | {_fmt(v['mean_v_fail'])} | the same on failed episodes |",
-        f"| separation Delta V | {_ci(metrics, 'delta_v', v['delta_v'])} | success minus "
+        f"| mean V on failure | {fmt(v.mean_v_fail)} | the same on failed episodes |",
+        f"| separation Delta V | {_ci(v.delta_v, ci.delta_v)} | success minus "
         "failure; MC-smooth keeps partial credit, so it is not the larger the better |",
-        f"| value-order correlation | {_fmt(v['voc_median'])} | median Spearman correlation of "
+        f"| value-order correlation | {fmt(v.voc_median)} | median Spearman correlation of "
         "V_mc with time on successes (1: it only rises) |",
         "", "## Mistakes: the sharp head p_fail = 1 - V_bin", "",
         "| figure | value | what it means |", "|---|---|---|",
-        f"| AUROC | {_ci(metrics, 'auroc', d['auroc'])} | per frame, mistake frames positive "
-        f"({d['positive_frames']} of {d['frames']} scored frames; ignore-masked frames left out) |",
-        f"| average precision | {_ci(metrics, 'average_precision', d['average_precision'])} | "
+        f"| AUROC | {_ci(d.auroc, ci.auroc)} | per frame, mistake frames positive "
+        f"({d.positive_frames} of {d.frames} scored frames; ignore-masked frames left out) |",
+        f"| average precision | {_ci(d.average_precision, ci.average_precision)} | "
         "area under the PR curve; chance is the positive share |",
-        f"| alert threshold | {_fmt(d['threshold'])} | p_fail at which {d['fpr_target']:.0%} of "
-        f"good frames alert (measured: {_fmt(d['fpr_at_threshold'])}); the server's default |",
-        f"| recall at the threshold | {_fmt(d['tpr_at_threshold'])} | share of mistake frames "
+        f"| alert threshold | {fmt(d.threshold)} | p_fail at which {d.fpr_target:.0%} of "
+        f"good frames alert (measured: {fmt(d.fpr_at_threshold)}); the server's default |",
+        f"| recall at the threshold | {fmt(d.tpr_at_threshold)} | share of mistake frames "
         "above it |",
-        f"| flagged before onset | {_ci(metrics, 'detected_before', d['detected_before_share'])} "
-        f"| share of the {d['onsets']} mistake onsets (an interval's start, a takeover's start) "
-        f"with a sustained alert ({d['sustain_samples']} samples in a row) before them, within "
-        f"{d['window_s']:.0f} s |",
-        f"| flagged at all | {_fmt(d['detected_share'])} | the same, within {d['window_s']:.0f} s "
+        f"| flagged before onset | {_ci(d.detected_before_share, ci.detected_before)} "
+        f"| share of the {d.onsets} mistake onsets (an interval's start, a takeover's start) "
+        f"with a sustained alert ({d.sustain_samples} samples in a row) before them, within "
+        f"{d.window_s:.0f} s |",
+        f"| flagged at all | {fmt(d.detected_share)} | the same, within {d.window_s:.0f} s "
         "either side |",
-        f"| median lead | {_fmt(d['median_lead_s'])} s | onset time minus the first sustained "
+        f"| median lead | {fmt(d.median_lead_s)} s | onset time minus the first sustained "
         "alert that began within the window (positive: the alert came first) |",
-        f"| flagged before takeover | {_fmt(d['detected_before_takeover_share'])} | the paper's "
-        f"Table IV row: share of the {d['takeovers']} operator takeovers with a sustained alert "
-        f"before them; median lead {_fmt(d['median_takeover_lead_s'])} s |",
-        f"| false alarms per minute | {_fmt(d['false_alarms_per_minute'])} | sustained alerts "
-        f"starting on good frames ({d['false_alarms']} in {_fmt(d['negative_minutes'])} min); "
+        f"| flagged before takeover | {fmt(d.detected_before_takeover_share)} | the paper's "
+        f"Table IV row: share of the {d.takeovers} operator takeovers with a sustained alert "
+        f"before them; median lead {fmt(d.median_takeover_lead_s)} s |",
+        f"| false alarms per minute | {fmt(d.false_alarms_per_minute)} | sustained alerts "
+        f"starting on good frames ({d.false_alarms} in {fmt(d.negative_minutes)} min); "
         "an alert matched to an onset or takeover is its early warning, not a false alarm |",
-        f"| failed episodes flagged | {_fmt(el['failed_flagged_share'])} | episode level (as "
-        f"SAFE reports it), of {el['failed_episodes']}; first alert at "
-        f"{_fmt(el['mean_detection_time_frac'])} of the episode on average |",
-        f"| clean successes flagged | {_fmt(el['clean_success_flagged_share'])} | of "
-        f"{el['clean_successes']}: episode-level false alarms |",
-        f"| conformal threshold | {_fmt(cf['threshold'])} | split-conformal at alpha "
-        f"{cf['alpha']}: calibrated on half the episodes it gave a false-positive rate of "
-        f"{_fmt(cf.get('holdout_fpr'))} on the other half |",
+        f"| failed episodes flagged | {fmt(el.failed_flagged_share)} | episode level (as "
+        f"SAFE reports it), of {el.failed_episodes}; first alert at "
+        f"{fmt(el.mean_detection_time_frac)} of the episode on average |",
+        f"| clean successes flagged | {fmt(el.clean_success_flagged_share)} | of "
+        f"{el.clean_successes}: episode-level false alarms |",
+        f"| conformal threshold | {fmt(cf.threshold)} | split-conformal at alpha "
+        f"{cf.alpha}: calibrated on half the episodes it gave a false-positive rate of "
+        f"{fmt(cf.holdout_fpr)} on the other half |",
         "", "## The four rollout signatures", "",
         "The paper's four canonical curves, one median episode of each kind from this split "
         "(chosen by its annotations, not by how well it was predicted). Green: V_mc; dashed: "
@@ -261,12 +288,10 @@ def write_report(
         "| signature | rule | episodes | shown |", "|---|---|---|---|",
     ]  # fmt: skip
     for name in SIGNATURES:
-        sig = metrics["signatures"].get(name)
-        from vfjax.evaluate import SIGNATURE_RULES
-
+        sig = metrics.signatures.get(name)
         lines.append(
-            f"| {name} | {SIGNATURE_RULES[name]} | {sig['count'] if sig else 0} | "
-            f"{sig['episode'] if sig else 'none'} |"
+            f"| {name} | {SIGNATURE_RULES[name]} | {sig.count if sig else 0} | "
+            f"{sig.episode if sig else 'none'} |"
         )
     lines += [
         "", "## Every evaluated episode", "",
@@ -275,48 +300,52 @@ def write_report(
     ]  # fmt: skip
     if history:
         lines += ["## Training", "", "![training](training.png)", ""]
-    if metrics["n_members"] > 1:
+    if metrics.n_members > 1:
         lines += [
             "## Members",
             "",
             "| member | MSE | MAE | Delta V | AUROC | AP |",
             "|---|---|---|---|---|---|",
         ]
-        for m in metrics["members"]:
+        for m in metrics.members:
             lines.append(
-                f"| {m['member']} | {_fmt(m['mse'])} | {_fmt(m['mae'])} | {_fmt(m['delta_v'])} | "
-                f"{_fmt(m['auroc'])} | {_fmt(m['average_precision'])} |"
+                f"| {m.member} | {fmt(m.mse)} | {fmt(m.mae)} | {fmt(m.delta_v)} | "
+                f"{fmt(m.auroc)} | {fmt(m.average_precision)} |"
             )
         lines.append("")
     lines += [
         "Files: `metrics.json` (every figure above), `predictions.parquet` (per sample: episode, "
         "frame, time, v_mc, p_fail, labels, mask).",
     ]
-    path = out_dir / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return atomic.write_text(out_dir / "report.md", "\n".join(lines) + "\n")
 
 
-def write_sweep_report(out_dir: Path, sweep_dir: Path, rows: list[dict[str, Any]]) -> Path:
+# The sweep table's columns in report.md (results.csv has every SweepRow field).
+SWEEP_SHOWN = ("group", "member", "shape", "seed", "best_epoch", "val_mse_own_target", "mse",
+               "mae", "delta_v", "auroc", "average_precision")  # fmt: skip
+
+
+def write_sweep_report(out_dir: Path, sweep_dir: Path, rows: list[SweepRow]) -> Path:
     """SWEEP/eval/: results.csv and report.md with the per-member table and the sweep scatter
     (validation MSE of V_mc against average precision of p_fail, one colour per group)."""
-    import json
-
     out_dir.mkdir(parents=True, exist_ok=True)
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    with (out_dir / "results.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
+    records = [r.to_dict() for r in rows]
+    buf = io.StringIO()
+    writer = csv.DictWriter(
+        buf, fieldnames=list(dict.fromkeys(k for r in records for k in r)), lineterminator="\n"
+    )
+    writer.writeheader()
+    writer.writerows(records)
+    atomic.write_text(out_dir / "results.csv", buf.getvalue())
     fig, ax = plt.subplots(figsize=(6, 4.2))
-    groups = list(dict.fromkeys(r["group"] for r in rows))
+    groups = list(dict.fromkeys(r.group for r in rows))
     for g in groups:
-        rs = [r for r in rows if r["group"] == g and not r["ensemble_of_run"]]
-        ax.scatter([r["mse"] for r in rs], [r["average_precision"] or np.nan for r in rs],
+        rs = [r for r in rows if r.group == g and not r.ensemble_of_run]
+        ax.scatter([r.mse for r in rs], [r.average_precision or np.nan for r in rs],
                    label=g, s=28)  # fmt: skip
-        es = [r for r in rows if r["group"] == g and r["ensemble_of_run"]]
+        es = [r for r in rows if r.group == g and r.ensemble_of_run]
         if es:
-            ax.scatter([r["mse"] for r in es], [r["average_precision"] or np.nan for r in es],
+            ax.scatter([r.mse for r in es], [r.average_precision or np.nan for r in es],
                        marker="*", s=120, edgecolor="k", label=f"{g} (ensemble)")  # fmt: skip
     ax.set(xlabel="validation MSE of V_mc (lower is better)",
            ylabel="average precision of p_fail (higher is better)", title="sweep members")  # fmt: skip
@@ -325,8 +354,6 @@ def write_sweep_report(out_dir: Path, sweep_dir: Path, rows: list[dict[str, Any]
     fig.savefig(out_dir / "sweep.png", dpi=90)
     plt.close(fig)
     spec = json.loads((sweep_dir / "sweep.json").read_text())
-    shown = ["group", "member", "shape", "seed", "best_epoch", "val_mse_own_target", "mse",
-             "mae", "delta_v", "auroc", "average_precision"]  # fmt: skip
     lines = [
         f"# Sweep `{spec['name']}`: evaluation", "",
         "Every member evaluated on its run's validation episodes against the configuration's "
@@ -334,41 +361,36 @@ def write_sweep_report(out_dir: Path, sweep_dir: Path, rows: list[dict[str, Any]
         "does); `val_mse_own_target` is the best validation MSE on the member's own target, "
         "the checkpoint criterion. Each run's full report is in `RUN/eval/report.md`.", "",
         "![sweep](sweep.png)", "",
-        "| " + " | ".join(shown) + " |", "|" + "---|" * len(shown),
+        "| " + " | ".join(SWEEP_SHOWN) + " |", "|" + "---|" * len(SWEEP_SHOWN),
     ]  # fmt: skip
-    for r in rows:
-        lines.append("| " + " | ".join(_fmt(r.get(c, "")) if r.get(c) not in ("", None) else ""
-                                        for c in shown) + " |")  # fmt: skip
+    for r in records:
+        lines.append("| " + " | ".join(fmt(r[c]) if r[c] not in ("", None) else ""
+                                        for c in SWEEP_SHOWN) + " |")  # fmt: skip
     lines += ["", "Per-run reports:", ""]
-    for run in dict.fromkeys(r["run"] for r in rows):
+    for run in dict.fromkeys(r.run for r in rows):
         rel = Path(run).relative_to(sweep_dir)
         lines.append(f"- [{rel}](../{rel}/eval/report.md)")
-    path = out_dir / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return atomic.write_text(out_dir / "report.md", "\n".join(lines) + "\n")
 
 
-def write_members_index(out_dir: Path, metrics: dict, varied: list[str], reports: list[Path]):
+def write_members_index(out_dir: Path, metrics: Metrics, varied: list[str], reports: list[Path]):
     """RUN/eval/report.md for a run whose members differ in more than their seed: the members'
     table and a link to each member's own report."""
     lines = [
         "# ValueFormer evaluation: a run of several different members", "",
-        f"Encoder: {metrics['encoder']}", "",
+        f"Encoder: {metrics.encoder}", "",
         f"The members differ in {', '.join(varied)}, so their mean is not an ensemble to deploy: "
         "each member has its own report. Figures on the validation split "
-        f"({metrics['episodes']['evaluated']} episodes).", "",
+        f"({metrics.episodes.evaluated} episodes).", "",
         "| member | " + " | ".join(varied) + " | MSE | MAE | Delta V | AUROC | AP | report |",
         "|---|" + "---|" * (len(varied) + 6),
     ]  # fmt: skip
-    for m, rep in zip(metrics["members"], reports, strict=True):
-        from vfjax.evaluate import hparam_text
-
-        hp = metrics["members_hparams"][m["member"]]
+    hparams = metrics.members_hparams or []
+    for m, rep in zip(metrics.members, reports, strict=True):
+        hp = hparams[m.member]
         lines.append(
-            f"| {m['member']} | " + " | ".join(hparam_text(k, hp.get(k)) for k in varied) + " | "
-            f"{_fmt(m['mse'])} | {_fmt(m['mae'])} | {_fmt(m['delta_v'])} | {_fmt(m['auroc'])} | "
-            f"{_fmt(m['average_precision'])} | [report]({rep.relative_to(out_dir)}) |"
+            f"| {m.member} | " + " | ".join(hparam_text(k, hp.get(k)) for k in varied) + " | "
+            f"{fmt(m.mse)} | {fmt(m.mae)} | {fmt(m.delta_v)} | {fmt(m.auroc)} | "
+            f"{fmt(m.average_precision)} | [report]({rep.relative_to(out_dir)}) |"
         )
-    path = out_dir / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return atomic.write_text(out_dir / "report.md", "\n".join(lines) + "\n")
