@@ -178,7 +178,8 @@ def test_registry_one_signature_and_its_names():
 
 
 def test_cli_options_are_the_params_fields():
-    """Every WeightParams field is a `vf weights` option with the field's default and help."""
+    """Every WeightParams field is a `vf weights` option with the field's default (written in
+    the command, since typer needs it when `vf` starts, and that imports no numpy)."""
     import typer
 
     from vfjax.cli.weights import weights
@@ -188,9 +189,9 @@ def test_cli_options_are_the_params_fields():
     options = {p.name: p for p in typer.main.get_command(app).params}
     for f in dataclasses.fields(W.WeightParams):
         opt = options[f.name]
-        assert opt.help == f.metadata["help"], f.name
         if f.name != "scheme":  # the command asks for the scheme: no default
             assert opt.default == f.default and not opt.required, f.name
+    assert all(name in options["scheme"].help for name in W.SCHEMES)
 
 
 def test_which_store_dataset(tmp_path):

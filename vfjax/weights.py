@@ -27,7 +27,7 @@ from __future__ import annotations
 import difflib
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -182,39 +182,20 @@ def scheme_fn(name: str) -> SchemeFn:
 
 @dataclass(frozen=True)
 class WeightParams:
-    """A scheme and its parameters (the paper's values are the defaults).
+    """A scheme and its parameters (the paper's values are the defaults; `vf weights` has an
+    option per field, with the field's default: tests/test_weights.py checks them)."""
 
-    Each field's `help` is what `vf weights` shows for its option, whose default is the field's.
-    """
-
-    scheme: str = field(
-        default="awr",
-        metadata={"help": f"Weight scheme: {', '.join(SCHEMES[:-1])} or {SCHEMES[-1]} "
-                  "(the paper's Table V)."},
-    )  # fmt: skip
-    takeover_weight: float = field(
-        default=9.0, metadata={"help": "Weight of human-takeover frames, every scheme."}
-    )
-    threshold: float = field(
-        default=0.5, metadata={"help": "vf-mask: weight 0 where V_bin is below this."}
-    )
-    soft_floor: float = field(
-        default=0.1, metadata={"help": "soft: weight = floor + (1 - floor) V_bin."}
-    )
-    horizon: int = field(  # in frames of the dataset
-        default=50, metadata={"help": "awr: advantage lookahead H_A in dataset frames."}
-    )
-    beta: float = field(
-        default=0.3, metadata={"help": "awr: temperature beta_awr of exp(A / beta)."}
-    )
-    w_min: float = field(default=0.1, metadata={"help": "awr: lower clip of the weight."})
-    w_max: float = field(default=9.0, metadata={"help": "awr: upper clip of the weight."})
-    # False (the paper): takeover-free episodes keep w = 1.
-    all_episodes: bool = field(
-        default=False,
-        metadata={"help": "Apply the critic weight to autonomous frames of every episode, not "
-                  "only of takeover episodes (the paper leaves takeover-free episodes at 1)."},
-    )  # fmt: skip
+    scheme: str = "awr"  # iwr, vf-mask, soft or awr (SCHEMES)
+    takeover_weight: float = 9.0  # w on human-takeover frames, every scheme
+    threshold: float = 0.5  # vf-mask: w = 0 where V_bin < threshold
+    soft_floor: float = 0.1  # soft: w = floor + (1 - floor) V_bin
+    horizon: int = 50  # awr: H_A, in frames of the dataset
+    beta: float = 0.3  # awr: temperature beta_awr
+    w_min: float = 0.1  # awr: clip range of exp(A / beta)
+    w_max: float = 9.0
+    # False (the paper): takeover-free episodes keep w = 1. True: the critic weight applies to
+    # the autonomous frames of every episode.
+    all_episodes: bool = False
 
     def __post_init__(self):
         scheme_fn(self.scheme)

@@ -1,22 +1,19 @@
 """`vf weights`: per-frame policy-training weights from a run's predictions (docs/weights.md).
 
-The options of the scheme's parameters are `WeightParams`' fields: each default is the
-field's, each help its `help` metadata, so neither is written twice. At the top level typer and
-`vfjax.weights` (numpy, no jax); pyarrow and the join are imported when the command runs.
+Only typer at the top level (`vf` starts without numpy); numpy and pyarrow are imported when
+the command runs. One option per `WeightParams` field, named as the field and with its default:
+the command builds WeightParams from the options by field name, and tests/test_weights.py checks
+every field's option and default against the dataclass.
 """
 
 from __future__ import annotations
 
-from dataclasses import fields
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from vfjax.cli.errors import fail as _fail
-from vfjax.weights import WeightParams
-
-HELP = {f.name: f.metadata["help"] for f in fields(WeightParams)}  # the options of WeightParams
 
 
 def weights(
@@ -30,7 +27,9 @@ def weights(
     dataset: Annotated[
         Path, typer.Option(help="The LeRobot dataset (v2.0, v2.1, v3.0) to weight, every frame.")
     ],
-    scheme: Annotated[str, typer.Option(help=HELP["scheme"])],
+    scheme: Annotated[
+        str, typer.Option(help="Weight scheme: iwr, vf-mask, soft or awr (the paper's Table V).")
+    ],
     out: Annotated[
         Path,
         typer.Option(help="Sidecar parquet to write; its summary goes to FILE.summary.json."),
@@ -43,17 +42,27 @@ def weights(
         ),
     ] = None,
     takeover_weight: Annotated[
-        float, typer.Option(help=HELP["takeover_weight"])
-    ] = WeightParams.takeover_weight,
-    threshold: Annotated[float, typer.Option(help=HELP["threshold"])] = WeightParams.threshold,
-    soft_floor: Annotated[float, typer.Option(help=HELP["soft_floor"])] = WeightParams.soft_floor,
-    horizon: Annotated[int, typer.Option(help=HELP["horizon"])] = WeightParams.horizon,
-    beta: Annotated[float, typer.Option(help=HELP["beta"])] = WeightParams.beta,
-    w_min: Annotated[float, typer.Option(help=HELP["w_min"])] = WeightParams.w_min,
-    w_max: Annotated[float, typer.Option(help=HELP["w_max"])] = WeightParams.w_max,
+        float, typer.Option(help="Weight of human-takeover frames, every scheme.")
+    ] = 9.0,
+    threshold: Annotated[
+        float, typer.Option(help="vf-mask: weight 0 where V_bin is below this.")
+    ] = 0.5,
+    soft_floor: Annotated[
+        float, typer.Option(help="soft: weight = floor + (1 - floor) V_bin.")
+    ] = 0.1,
+    horizon: Annotated[
+        int, typer.Option(help="awr: advantage lookahead H_A in dataset frames.")
+    ] = 50,
+    beta: Annotated[float, typer.Option(help="awr: temperature beta_awr of exp(A / beta).")] = 0.3,
+    w_min: Annotated[float, typer.Option(help="awr: lower clip of the weight.")] = 0.1,
+    w_max: Annotated[float, typer.Option(help="awr: upper clip of the weight.")] = 9.0,
     all_episodes: Annotated[
-        bool, typer.Option(help=HELP["all_episodes"])
-    ] = WeightParams.all_episodes,
+        bool,
+        typer.Option(
+            help="Apply the critic weight to autonomous frames of every episode, not only of "
+            "takeover episodes (the paper leaves takeover-free episodes at 1)."
+        ),
+    ] = False,
     fill: Annotated[
         bool,
         typer.Option(
@@ -69,15 +78,17 @@ def weights(
 ) -> None:
     """Write per-frame training weights for every frame of DATASET, keyed like LeRobot's frame
     tables (index, episode_index, frame_index), with v_mc, p_fail, advantage and weight."""
-    args = locals()  # the parameters, before any other name is bound
+    options = locals()  # the parameters, before any other name is bound
+    from dataclasses import fields
+
     from vfjax import sidecar as S
     from vfjax.formats import predictions as P
     from vfjax.formats.errors import VfError
     from vfjax.formats.lerobot import read_frame_table
-    from vfjax.weights import WeightsError, format_summary, plot_schemes
+    from vfjax.weights import WeightParams, WeightsError, format_summary, plot_schemes
 
     try:
-        params = WeightParams(**{name: args[name] for name in HELP})
+        params = WeightParams(**{f.name: options[f.name] for f in fields(WeightParams)})
     except WeightsError as e:
         _fail(f"--{str(e).replace('_', '-')}")
     if out.suffix != ".parquet":
