@@ -308,7 +308,7 @@ def _same(cli: dict, lib: dict, names: dict[str, str]) -> None:
 
 def test_jax_side_options_restate_the_library_defaults():
     from vfjax.cli import evaluate, labels, serve, train
-    from vfjax.evaluate import evaluate_run, evaluate_sweep
+    from vfjax.eval_run import evaluate_run, evaluate_sweep
     from vfjax.export import export_run
     from vfjax.plots import plot_label_shapes
     from vfjax.sweep import Sweep, run_sweep

@@ -1,8 +1,8 @@
 """The `vf` command: one subcommand per step of the job, listed in the job's order.
 
 Each step's commands live in a module of this package, imported here by name; a module imports
-at its top only typer and modules free of jax and torch (`vfjax.config`, `vfjax.formats.errors`,
-`vfjax.weights`), and jax, torch, lerobot or MuJoCo inside the command that needs them, so
+at its top only typer and stdlib-only modules (`vfjax.config`, `vfjax.formats.errors`), and
+numpy, jax, torch, lerobot or MuJoCo inside the command that needs them, so
 `vf --help`, `vf config` and a refused argument answer without loading any of them. Errors reach one handler
 (`vfjax.cli.errors`): `error: ...` in red on stderr, exit code 2.
 """

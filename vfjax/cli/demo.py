@@ -362,7 +362,7 @@ def _weights_summary(path: Path) -> dict | None:
 def write_demo_report(
     demo: Demo, metrics: dict, episode, dataset_episode, total_s, wall_s=None
 ) -> Path:
-    from vfjax.report import _fmt
+    from vfjax.report import fmt
 
     out = demo.out
     v, d = metrics["value"], metrics["detection"]
@@ -384,14 +384,14 @@ def write_demo_report(
         f"takeovers with known ground truth); its steps took {total_s / 60:.1f} min.", "",
         "## Headline", "",
         "| figure | value |", "|---|---|",
-        f"| validation MSE of V_mc | {_fmt(v['mse'])} |",
-        f"| validation MAE | {_fmt(v['mae'])} |",
-        f"| Delta V (success - failure) | {_fmt(v['delta_v'])} |",
-        f"| AUROC of p_fail | {_fmt(d['auroc'])} |",
-        f"| average precision | {_fmt(d['average_precision'])} |",
-        f"| alert threshold (matched {d['fpr_target']:.0%} FPR) | {_fmt(d['threshold'])} |",
-        f"| mistake onsets flagged (within {d['window_s']:.0f} s) | {_fmt(d['detected_share'])} |",
-        f"| false alarms per minute | {_fmt(d['false_alarms_per_minute'])} |",
+        f"| validation MSE of V_mc | {fmt(v['mse'])} |",
+        f"| validation MAE | {fmt(v['mae'])} |",
+        f"| Delta V (success - failure) | {fmt(v['delta_v'])} |",
+        f"| AUROC of p_fail | {fmt(d['auroc'])} |",
+        f"| average precision | {fmt(d['average_precision'])} |",
+        f"| alert threshold (matched {d['fpr_target']:.0%} FPR) | {fmt(d['threshold'])} |",
+        f"| mistake onsets flagged (within {d['window_s']:.0f} s) | {fmt(d['detected_share'])} |",
+        f"| false alarms per minute | {fmt(d['false_alarms_per_minute'])} |",
         "", "Full evaluation report: [run/eval/report.md](run/eval/report.md).", "",
         "## The four rollout signatures", "",
         "![signatures](run/eval/signatures.png)", "",
@@ -404,9 +404,9 @@ def write_demo_report(
         if s:
             aw = s.get("autonomous_weight", {})
             lines.append(
-                f"- `{scheme}`: p_eff {_fmt(s.get('p_eff'))}, masked share "
-                f"{_fmt(s.get('masked_share'))}, autonomous weights median "
-                f"{_fmt(aw.get('median'))} (range {_fmt(aw.get('min'))} to {_fmt(aw.get('max'))}); "
+                f"- `{scheme}`: p_eff {fmt(s.get('p_eff'))}, masked share "
+                f"{fmt(s.get('masked_share'))}, autonomous weights median "
+                f"{fmt(aw.get('median'))} (range {fmt(aw.get('min'))} to {fmt(aw.get('max'))}); "
                 f"sidecar `weights-{scheme}.parquet`."
             )
     figs = sorted(out.glob("weights-vf-mask.episode_*.png"))
@@ -424,7 +424,7 @@ def write_demo_report(
               "| step | command | seconds |", "|---|---|---|"]  # fmt: skip
     shown = demo.shown_out or str(out)
     for st in demo.steps:
-        secs = _fmt(st.seconds, 1) if st.seconds is not None else "n/a"
+        secs = fmt(st.seconds, 1) if st.seconds is not None else "n/a"
         if st.skipped:
             secs += " (an earlier run)"
         cmd = " ".join(_quote(a) for a in st.args).replace(str(out), shown)

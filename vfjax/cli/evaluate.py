@@ -9,7 +9,7 @@ import typer
 
 from vfjax.cli.errors import ArgumentError, check
 
-# Bootstrap resamples per run of a sweep at most (vfjax.evaluate.evaluate_sweep's default).
+# Bootstrap resamples per run of a sweep at most (vfjax.eval_run.evaluate_sweep's default).
 SWEEP_MAX_BOOT = 200
 
 
@@ -51,7 +51,7 @@ def eval_(
     check(sustain >= 1, f"--sustain must be >= 1, got {sustain}")
     check(window > 0, f"--window must be > 0 seconds, got {window}")
     check(n_boot >= 0, f"--n-boot must be >= 0, got {n_boot}")
-    from vfjax.evaluate import evaluate_run, evaluate_sweep, is_sweep
+    from vfjax.eval_run import evaluate_run, evaluate_sweep, is_sweep
 
     kwargs = dict(
         store_url=store, annotation_dirs=annotations, task_file=task_file, fpr=fpr,
@@ -68,17 +68,18 @@ def eval_(
 
 
 def print_run_metrics(m, report: Path) -> None:
-    """`vf eval`'s summary of one run: the headline figures and where the report is."""
-    v, d = m["value"], m["detection"]
-    if m["random_init_encoder"]:
+    """`vf eval`'s summary of one run (`m`: vfjax.evaluate.Metrics): the headline figures and
+    where the report is."""
+    v, d = m.value, m.detection
+    if m.random_init_encoder:
         typer.secho("note: the encoder was random-initialised (see the report)", fg="yellow")
 
     def f(x, spec=".4g"):
         return "n/a" if x is None else format(x, spec)
 
     typer.echo(
-        f"val MSE {f(v['mse'])}  MAE {f(v['mae'])}  Delta V {f(v['delta_v'], '.3f')}  "
-        f"AUROC {f(d['auroc'], '.3f')}  AP {f(d['average_precision'], '.3f')}  "
-        f"alert threshold {f(d['threshold'], '.3f')}"
+        f"val MSE {f(v.mse)}  MAE {f(v.mae)}  Delta V {f(v.delta_v, '.3f')}  "
+        f"AUROC {f(d.auroc, '.3f')}  AP {f(d.average_precision, '.3f')}  "
+        f"alert threshold {f(d.threshold, '.3f')}"
     )
     typer.echo(f"report: {report}")
