@@ -1,4 +1,10 @@
-"""Shared test fixtures: where `../shared/` lives, and the real console script."""
+"""Shared test fixtures: where `../shared/` lives, and the real console script.
+
+The whole run (and every process it starts: `vf` commands, the sharded sweep) has
+`jax_numpy_rank_promotion="raise"`, so an implicit broadcast of arrays of different ranks in
+the JAX code is an error rather than a silent shape bug; the variable is read when jax is
+imported, so it is set before any test module imports it.
+"""
 
 import os
 import shutil
@@ -6,6 +12,10 @@ import sys
 from pathlib import Path
 
 import pytest
+
+os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
+if "jax" in sys.modules:  # imported already (by a plugin): the variable came too late
+    sys.modules["jax"].config.update("jax_numpy_rank_promotion", "raise")
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("VFJAX_SHARED", ROOT.parent / "shared"))

@@ -26,6 +26,14 @@ def block_counts(params):
     }
 
 
+def test_the_tests_run_with_rank_promotion_an_error():
+    # conftest.py sets it for the whole run: an implicit broadcast across ranks in the model,
+    # the labels or the training program fails its test instead of passing silently.
+    assert jax.config.jax_numpy_rank_promotion == "raise"
+    with pytest.raises(ValueError, match="rank_promotion"):
+        jnp.ones((2, 3)) + jnp.ones(3)
+
+
 def test_parameter_count_matches_table_1_block_by_block():
     cfg = get_config("paper-main").model
     params = jax.eval_shape(lambda k: init_params(cfg, k), jax.random.key(0))

@@ -261,14 +261,14 @@ def episode_labels(ep: EpisodeInputs, p: LabelParams) -> Labels:
     single = jnp.where(jnp.isnan(ep.t_fail), k_int < k_fail_i, ep.t < ep.t_fail)
     single = single | ep.success
     starts, ends = ep.intervals[:, 0:1], ep.intervals[:, 1:2]  # [M, 1]
-    in_interval = (ep.t >= starts) & (ep.t < ends)  # NaN rows compare False
+    in_interval = (ep.t[None] >= starts) & (ep.t[None] < ends)  # NaN rows compare False
     has_intervals = jnp.any(~jnp.isnan(ep.intervals[:, 0]))
     by_interval = ~jnp.any(in_interval, axis=0)
     v_bin = jnp.where(p.use_intervals & has_intervals, by_interval, single)
 
     # Severity dip: V_mc * prod_j (1 - severity_j * trapezoid_j).
     sev = jnp.nan_to_num(ep.severity)[:, None]
-    dips = 1.0 - sev * trapezoid(ep.t, starts, ends, p.dip_ramp_s)
+    dips = 1.0 - sev * trapezoid(ep.t[None], starts, ends, p.dip_ramp_s)
     v_mc = v_mc * jnp.prod(jnp.where(jnp.isnan(starts), 1.0, dips), axis=0)
 
     # Takeover-derived segments: lead shift, ignore mask, regression weight, dip.

@@ -60,7 +60,8 @@ class Bf16Dense(nn.Module):
             "kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features), jnp.float32
         )
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        return bf16_matmul(x, kernel) + bias
+        y = bf16_matmul(x, kernel)
+        return y + jnp.expand_dims(bias, tuple(range(y.ndim - 1)))
 
 
 def dense(cfg: ModelConfig, features: int, name: str) -> nn.Module:
@@ -107,10 +108,10 @@ class QKVProj(nn.Module):
         else:
             mm = jnp.matmul
         if not last_query_only:
-            qkv = mm(x_BSD, w) + b
+            qkv = mm(x_BSD, w) + b[None, None]
             return qkv[..., :D], qkv[..., D:]
-        q = mm(x_BSD[:, -1:], w[:, :D]) + b[:D]
-        return q, mm(x_BSD, w[:, D:]) + b[D:]
+        q = mm(x_BSD[:, -1:], w[:, :D]) + b[None, None, :D]
+        return q, mm(x_BSD, w[:, D:]) + b[None, None, D:]
 
 
 class CausalSelfAttention(nn.Module):
@@ -133,7 +134,9 @@ class CausalSelfAttention(nn.Module):
         logits_BHSS = jnp.einsum("bshk,bthk->bhst", q_BSHK, k_BSHK) / jnp.sqrt(jnp.float32(K))
         if not last_query_only:
             causal_SS = jnp.tril(jnp.ones((S, S), bool))  # query s attends to keys t <= s only
-            logits_BHSS = jnp.where(causal_SS, logits_BHSS, jnp.finfo(logits_BHSS.dtype).min)
+            logits_BHSS = jnp.where(
+                causal_SS[None, None], logits_BHSS, jnp.finfo(logits_BHSS.dtype).min
+            )
         attn_BHSS = jax.nn.softmax(logits_BHSS, axis=-1)
         attn_BHSS = dropout(c, c.dropout)(attn_BHSS, deterministic=not train)
         out_BSHK = jnp.einsum("bhst,bthk->bshk", attn_BHSS, v_BSHK)
@@ -228,7 +231,7 @@ class ValueFormer(nn.Module):
             + dense(c, c.d_model, "time_proj")(time_BST)
         )
         pos_SD = self.param("pos_embed", nn.initializers.normal(0.02), (c.seq_len, c.d_model))
-        x_BSD = x_BSD + pos_SD[:S]
+        x_BSD = x_BSD + pos_SD[None, :S]
         for i in range(c.n_layers):
             # Only the last token reaches the heads, so the last layer computes that one alone.
             last_only = not all_positions and i == c.n_layers - 1

@@ -19,10 +19,10 @@ def row_probabilities(
     group: jax.Array, is_train: jax.Array, takeover: jax.Array, takeover_share: jax.Array
 ) -> jax.Array:
     """Sampling probability of every row `[n]` (0 off the training set); sums to 1."""
-    onehot = (group[:, None] == jnp.arange(len(GROUPS))) & is_train[:, None]  # [n, G]
+    onehot = (group[:, None] == jnp.arange(len(GROUPS))[None]) & is_train[:, None]  # [n, G]
     counts = onehot.sum(axis=0)
     share = jnp.where(counts > 0, 1.0 / jnp.maximum((counts > 0).sum(), 1), 0.0)
-    p = (onehot * (share / jnp.maximum(counts, 1))).sum(axis=1)
+    p = (onehot * (share / jnp.maximum(counts, 1))[None]).sum(axis=1)
     # Cap the takeover rows' mass; below the cap it is left as the groups make it.
     mass = jnp.sum(jnp.where(takeover, p, 0.0))
     capped = jnp.minimum(mass, takeover_share)

@@ -15,7 +15,7 @@ def window_rows(row: jax.Array, first_row: jax.Array, seq_len: int) -> jax.Array
 
     `row` and `first_row` may carry any batch shape; the result adds a trailing `seq_len` axis.
     """
-    offsets = jnp.arange(1 - seq_len, 1)
+    offsets = jnp.arange(1 - seq_len, 1).reshape((1,) * row.ndim + (seq_len,))
     return jnp.maximum(row[..., None] + offsets, first_row[..., None])
 
 
@@ -39,16 +39,18 @@ def shared_windows(
     r, first, last = row[:, None], first_row[:, None], last_row[:, None]
     n_ep = last - first + 1
     wrap = lambda v: first + (v - last - 1) % n_ep  # noqa: E731  (a virtual row past the end)
-    v_end = r + jnp.arange(k)  # [G, k] virtual ends
+    v_end = r + jnp.arange(k)[None]  # [G, k] virtual ends
     wrapped = v_end > last
     ends = jnp.where(wrapped, wrap(v_end), v_end)
-    v = r - S + 1 + jnp.arange(M)  # [G, M] virtual rows of the shared frames
+    v = r - S + 1 + jnp.arange(M)[None]  # [G, M] virtual rows of the shared frames
     frames = jnp.where(v > last, wrap(v), jnp.maximum(v, first))
     # Window j's sample o sits at virtual row v_end_j - S + 1 + o, block position j + o, except
     # where a wrapped window is left-padded: there it takes the block's last copy of the
     # episode's first frame at or before its end (virtual row last + 1 + c * n_ep).
     c = jnp.where(wrapped, (v_end - last - 1) // n_ep, 0)
     pad_at = jnp.where(wrapped, last + c * n_ep - r + S, 0)  # [G, k]
-    pos = jnp.maximum(jnp.arange(k)[:, None] + jnp.arange(S), pad_at[..., None])  # [G, k, S]
+    pos = jnp.maximum(
+        jnp.arange(k)[None, :, None] + jnp.arange(S)[None, None], pad_at[..., None]
+    )  # [G, k, S]
     index = (jnp.arange(row.shape[0])[:, None, None] * M + pos).reshape(-1, S)
     return frames.reshape(-1), index, ends.reshape(-1)
