@@ -23,7 +23,8 @@ import sys
 from pathlib import Path
 
 from vfjax.data import load_corpus, store_annotations
-from vfjax.evaluate import evaluate, evaluate_sweep, load_run, members_subset, predict, run_inputs
+from vfjax.eval_run import evaluate_sweep, run_inputs
+from vfjax.evaluate import evaluate
 from vfjax.pipeline import (
     Clock,
     fresh,
@@ -34,6 +35,8 @@ from vfjax.pipeline import (
     table,
     write_report,
 )
+from vfjax.predict import members_subset, predict
+from vfjax.rundir import load_run
 from vfjax.sweep import Group, Sweep, run_sweep
 
 PAPER = {  # Table IV: manual only, manual + intervention single, ensemble
@@ -121,11 +124,11 @@ def main(argv=None):
         for i, m in enumerate(MEMBERS):
             one = evaluate(members_subset(pred, [i]), n_boot=0)
             kind = "manual + intervention" if m["use_takeovers"] else "manual only"
+            od = one.detection
             detail.append([
                 n, kind, m.get("takeover_share", "-"), m.get("beta", 1.0), m["seed"],
-                one["detection"]["average_precision"], one["detection"]["auroc"],
-                one["detection"]["detected_before_takeover_share"],
-                one["detection"]["median_takeover_lead_s"], one["value"]["mse"],
+                od.average_precision, od.auroc, od.detected_before_takeover_share,
+                od.median_takeover_lead_s, one.value.mse,
             ])  # fmt: skip
         ens = evaluate(members_subset(pred, DEPLOYED), n_boot=args.n_boot)
         headline[n] = ens
@@ -136,12 +139,12 @@ def main(argv=None):
     best_hil = max(hil_rows, key=lambda r: r[5] or 0)
     worst_hil = min(hil_rows, key=lambda r: r[5] or 0)
     e = headline[n0]
-    ed, ci = e["detection"], e["ci"]
+    ed, ci = e.detection, e.ci
     body = [
         f"Store: `{args.store}` ({fs.n_episodes} episodes); encoder: {fs.provenance()}.",
         f"Configuration `{cfg.name}`, at most {cfg.train.max_epochs} epochs; wall time {clock}.",
-        f"Held-out set: {e['episodes']['evaluated']} validation episodes, "
-        f"{ed['takeovers']} takeovers, {ed['onsets']} mistake onsets.",
+        f"Held-out set: {e.episodes.evaluated} validation episodes, "
+        f"{ed.takeovers} takeovers, {ed.onsets} mistake onsets.",
         "",
         "## Every member",
         "",
@@ -164,25 +167,28 @@ def main(argv=None):
              "+ intervention (2-seed ensemble, share 0.2)", "paper: manual", "paper: single",
              "paper: ensemble"],
             [
-                ["average precision", best_manual[5], best_hil[5], ed["average_precision"],
+                ["average precision", best_manual[5], best_hil[5], ed.average_precision,
                  *PAPER["average_precision"]],
-                ["AUROC", best_manual[6], best_hil[6], ed["auroc"], *PAPER["auroc"]],
+                ["AUROC", best_manual[6], best_hil[6], ed.auroc, *PAPER["auroc"]],
                 ["detected before takeover", best_manual[7], best_hil[7],
-                 ed["detected_before_takeover_share"], *PAPER["detected_before_takeover_share"]],
-                ["median lead (s)", best_manual[8], best_hil[8], ed["median_takeover_lead_s"],
+                 ed.detected_before_takeover_share, *PAPER["detected_before_takeover_share"]],
+                ["median lead (s)", best_manual[8], best_hil[8], ed.median_takeover_lead_s,
                  *PAPER["median_takeover_lead_s"]],
-                ["val MSE", best_manual[9], best_hil[9], e["value"]["mse"],
+                ["val MSE", best_manual[9], best_hil[9], e.value.mse,
                  *PAPER["manual_val_mse"]],
             ],
         ),
         "",
         f"Ensemble 95 % bootstrap intervals over episodes: AP "
-        f"[{ci['average_precision']['low']:.3f}, {ci['average_precision']['high']:.3f}], "
-        f"AUROC [{ci['auroc']['low']:.3f}, {ci['auroc']['high']:.3f}]." if ci else "",
+        f"[{ci.average_precision.low:.3f}, {ci.average_precision.high:.3f}], "
+        f"AUROC [{ci.auroc.low:.3f}, {ci.auroc.high:.3f}]." if ci.auroc else "",
         "",
         f"Per-member evaluation with the sweep scatter: `{sweep_report.relative_to(out)}`.",
     ]  # fmt: skip
-    meta = {"detail": detail, "paper": PAPER, "ensemble": {str(k): v for k, v in headline.items()}}
+    meta = {
+        "detail": detail, "paper": PAPER,
+        "ensemble": {str(k): v.to_dict() for k, v in headline.items()},
+    }  # fmt: skip
     cmd = "python experiments/exp_hil.py " + " ".join(sys.argv[1:] if argv is None else argv)
     path = write_report(out, "Manual vs manual + intervention (Table IV)", cmd, body, meta)
     print(f"report: {path}")

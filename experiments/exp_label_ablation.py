@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 
 from vfjax.data import load_corpus
-from vfjax.evaluate import evaluate_sweep
+from vfjax.eval_run import evaluate_sweep
 from vfjax.pipeline import (
     Clock,
     fmt,
@@ -51,14 +51,14 @@ def main(argv=None):
         assets=run_assets(args, fs, stages),
     )  # fmt: skip
     rows, sweep_report = evaluate_sweep(out / "sweep", n_boot=0)
-    by_shape = {r["shape"]: r for r in rows if not r["ensemble_of_run"]}
+    by_shape = {r.shape: r for r in rows if not r.ensemble_of_run}
     own = {r["shape"]: r for r in trained}
     body_rows, paper_rows = [], []
     for shape, paper in PAPER.items():
         r, t = by_shape[shape], own[shape]
         body_rows.append([
-            shape, t["best_val_mse"], t["val_loss_mc"], r["rollout_mae"], r["mean_v_success"],
-            r["mean_v_fail"], r["delta_v"], t["best_epoch"],
+            shape, t["best_val_mse"], t["val_loss_mc"], r.rollout_mae, r.mean_v_success,
+            r.mean_v_fail, r.delta_v, t["best_epoch"],
         ])  # fmt: skip
         paper_rows.append([shape, *paper])
     body = [

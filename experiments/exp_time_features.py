@@ -20,8 +20,9 @@ from __future__ import annotations
 import sys
 
 from vfjax.config import override
-from vfjax.data import build_train_data, load_corpus, n_train_rows
-from vfjax.evaluate import evaluate, load_run, predict, run_inputs
+from vfjax.data import build_train_data, load_corpus
+from vfjax.eval_run import run_inputs
+from vfjax.evaluate import evaluate
 from vfjax.pipeline import (
     Clock,
     fresh,
@@ -32,7 +33,9 @@ from vfjax.pipeline import (
     table,
     write_report,
 )
+from vfjax.predict import predict
 from vfjax.run import fit
+from vfjax.rundir import load_run
 from vfjax.train import HParams, stack_members
 
 
@@ -52,7 +55,7 @@ def main(argv=None):
             cfg, [f"model.time_features={choice}", f"model.nominal_horizon_s={args.horizon}"]
         )
         data, split = build_train_data(corpus, anns, c, stages.n_stages, val_episodes=val)
-        fit(c, data, split, n_train_rows(data), stack_members([HParams.from_config(c)]),
+        fit(c, data, split, stack_members([HParams.from_config(c)]),
             out / choice, assets=assets)  # fmt: skip
         run = load_run(out / choice)
         store, st, a = run_inputs(run)
@@ -60,10 +63,10 @@ def main(argv=None):
         for name, live in variants:
             m = evaluate(predict(run, store, a, st.n_stages, live_time=live), n_boot=args.n_boot)
             results[name] = m
-            v, d = m["value"], m["detection"]
-            rows.append([name, v["mse"], v["mae"], v["delta_v"], v["voc_median"], d["auroc"],
-                         d["average_precision"], d["detected_share"]])  # fmt: skip
-    ci = {k: m["ci"].get("mse") for k, m in results.items()}
+            v, d = m.value, m.detection
+            rows.append([name, v.mse, v.mae, v.delta_v, v.voc_median, d.auroc,
+                         d.average_precision, d.detected_share])  # fmt: skip
+    ci = {k: m.ci.mse for k, m in results.items()}
     body = [
         f"Store: `{args.store}` ({fs.n_episodes} episodes); encoder: {fs.provenance()}.",
         f"Configuration `{cfg.name}`, at most {cfg.train.max_epochs} epochs, nominal horizon "
@@ -85,10 +88,10 @@ def main(argv=None):
         "",
         "Validation MSE with 95 % bootstrap intervals over episodes: "
         + "; ".join(
-            f"{k} {c['estimate']:.2e} [{c['low']:.2e}, {c['high']:.2e}]" for k, c in ci.items() if c
+            f"{k} {c.estimate:.2e} [{c.low:.2e}, {c.high:.2e}]" for k, c in ci.items() if c
         ),
     ]
-    meta = {"rows": rows, "metrics": results}
+    meta = {"rows": rows, "metrics": {k: m.to_dict() for k, m in results.items()}}
     cmd = "python experiments/exp_time_features.py " + " ".join(
         sys.argv[1:] if argv is None else argv
     )

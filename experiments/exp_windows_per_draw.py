@@ -20,8 +20,9 @@ import jax
 import numpy as np
 
 from vfjax.config import override
-from vfjax.data import build_train_data, load_corpus, n_train_rows
-from vfjax.evaluate import evaluate, load_run, predict, run_inputs
+from vfjax.data import build_train_data, load_corpus
+from vfjax.eval_run import run_inputs
+from vfjax.evaluate import evaluate
 from vfjax.pipeline import (
     Clock,
     fresh,
@@ -32,7 +33,9 @@ from vfjax.pipeline import (
     table,
     write_report,
 )
+from vfjax.predict import predict
 from vfjax.run import fit, load_best_params
+from vfjax.rundir import load_run
 from vfjax.train import HParams, stack_members
 
 HEADER = ["windows per draw", "draws per batch", "val MSE", "val MAE", "AUROC", "AP",
@@ -57,7 +60,7 @@ def main(argv=None):
         data, split = build_train_data(corpus, anns, c, stages.n_stages, val_episodes=val)
         members = stack_members([HParams.from_config(c, seed=s) for s in range(args.seeds)])
         t = Clock()
-        res = fit(c, data, split, n_train_rows(data), members, out / f"k{k}", assets=assets)
+        res = fit(c, data, split, members, out / f"k{k}", assets=assets)
         train_s = str(t)
         run = load_run(out / f"k{k}")
         store, st, a = run_inputs(run)
@@ -66,8 +69,8 @@ def main(argv=None):
         for s in range(args.seeds):
             one = jax.tree.map(lambda x, s=s: x[s : s + 1], best)
             m = evaluate(predict(run, store, a, st.n_stages, params=one), n_boot=0)
-            v, d = m["value"], m["detection"]
-            seeds.append([v["mse"], v["mae"], d["auroc"], d["average_precision"]])
+            v, d = m.value, m.detection
+            seeds.append([v.mse, v.mae, d.auroc, d.average_precision])
         seeds = np.asarray(seeds, float)
         mean, sd = seeds.mean(axis=0), seeds.std(axis=0, ddof=1) if args.seeds > 1 else 0 * seeds[0]
         per_k[k] = {
