@@ -107,9 +107,9 @@ def sampling_share(cfg, data, trainer, hp, steps):
 
         return jax.lax.scan(step, 0.0, jax.random.split(key, steps))[0]
 
-    jax.block_until_ready(gather_only(jax.random.PRNGKey(0)))
+    jax.block_until_ready(gather_only(jax.random.key(0)))
     t0 = time.perf_counter()
-    jax.block_until_ready(gather_only(jax.random.PRNGKey(1)))
+    jax.block_until_ready(gather_only(jax.random.key(1)))
     return (time.perf_counter() - t0) / steps
 
 
@@ -121,7 +121,7 @@ def step_flops(cfg):
 
     m, B, K = cfg.model, cfg.train.batch_size, cfg.train.windows_per_draw
     model = ValueFormer(m)
-    params = jax.eval_shape(lambda k: init_params(m, k), jax.random.PRNGKey(0))
+    params = jax.eval_shape(lambda k: init_params(m, k), jax.random.key(0))
     F = m.n_views * m.view_dim
     fdt = jnp.bfloat16 if m.matmul == "bfloat16" else jnp.float32  # as `features_for` gives
     if K == 1:
@@ -141,7 +141,7 @@ def step_flops(cfg):
         )
         return mc_loss(v_mc, v, v, 1.0) + bin_loss(v_bin, v, v)
 
-    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    key = jax.eval_shape(jax.random.key, 0)
     lowered = jax.jit(jax.value_and_grad(loss)).lower(params, frames, index, *x, target, key)
     cost = lowered.compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost

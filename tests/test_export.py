@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from vfjax.cli import app
 from vfjax.config import get_config, override
-from vfjax.data import build_train_data, n_train_rows
+from vfjax.data import build_train_data
 from vfjax.export import export_run, flax_to_torch, key_map, torch_shapes, torch_to_flax
 from vfjax.formats.export import ExportError, read_safetensors, write_safetensors
 from vfjax.model import ValueFormer, init_params, time_dim
@@ -56,7 +56,7 @@ def run_dir(tmp_path_factory):
     members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
     out = tmp_path_factory.mktemp("run") / "run"
     fit(
-        CFG, data, split, n_train_rows(data), members, out,
+        CFG, data, split, members, out,
         assets={"store": {"url": "none", "meta": STORE_META}, "task": "toy"}, log=lambda s: None,
     )  # fmt: skip
     return out

@@ -11,10 +11,11 @@ import pytest
 from toy import toy_corpus
 
 from vfjax.config import ABLATION_SHAPES, get_config, override
-from vfjax.data import build_train_data, n_train_rows
+from vfjax.data import build_train_data
+from vfjax.labels import LabelParams
 from vfjax.run import fit
 from vfjax.sweep import Group, Sweep, member_hparams, run_sweep
-from vfjax.train import stack_members
+from vfjax.train import FIELDS, HParams, member_records, stack_members
 
 CFG = override(get_config("tiny"), ["train.max_epochs=3", "train.patience=3", "train.lr=0.001"])
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,26 +48,10 @@ def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(
 
     data, split = build_train_data(corpus, anns, cfg, 4)
     hps = [member_hparams(cfg, {"shape": s}) for s in ABLATION_SHAPES]
-    together = fit(
-        cfg,
-        data,
-        split,
-        n_train_rows(data),
-        stack_members(hps),
-        tmp_path / "all",
-        log=lambda s: None,
-    )
-    assert together.n_compiles == 1  # three epochs, five shapes, one compiled program
+    together = fit(cfg, data, split, stack_members(hps), tmp_path / "all", log=lambda s: None)
+    assert together.n_traces == 1  # three epochs, five shapes, one compiled program
     i = 2  # cliff
-    alone = fit(
-        cfg,
-        data,
-        split,
-        n_train_rows(data),
-        stack_members([hps[i]]),
-        tmp_path / "one",
-        log=lambda s: None,
-    )
+    alone = fit(cfg, data, split, stack_members([hps[i]]), tmp_path / "one", log=lambda s: None)
     got = [h["val_mse"] for h in together.history if h["member"] == i]
     want = [h["val_mse"] for h in alone.history]
     np.testing.assert_allclose(got, want, rtol=1e-4)
@@ -74,12 +59,11 @@ def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(
 
 
 SHARDED = """
-import json, sys
+import json
 import jax
-sys.path.insert(0, {tests!r})
 from toy import toy_corpus
 from vfjax.config import get_config, override
-from vfjax.data import build_train_data, n_train_rows
+from vfjax.data import build_train_data
 from vfjax.run import fit
 from vfjax.sweep import member_hparams
 from vfjax.train import stack_members
@@ -87,17 +71,21 @@ cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
 corpus, anns = toy_corpus(n_episodes=16)
 data, split = build_train_data(corpus, anns, cfg, 4)
 hps = stack_members([member_hparams(cfg, {{"seed": s}}) for s in (0, 1)])
-res = fit(cfg, data, split, n_train_rows(data), hps, {out!r}, log=lambda s: None)
+res = fit(cfg, data, split, hps, {out!r}, log=lambda s: None)
 print(json.dumps({{"devices": jax.device_count(), "mse": res.best_val_mse}}))
 """
 
 
 @pytest.mark.slow
 def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
+    path = os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])
     env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=path.rstrip(os.pathsep),
     )
-    code = SHARDED.format(tests=str(ROOT / "tests"), out=str(tmp_path / "sharded"))
+    code = SHARDED.format(out=str(tmp_path / "sharded"))
     proc = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
     )
@@ -108,7 +96,7 @@ def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
     corpus, anns = toy
     data, split = build_train_data(corpus, anns, cfg, 4)
     hps = stack_members([member_hparams(cfg, {"seed": s}) for s in (0, 1)])
-    single = fit(cfg, data, split, n_train_rows(data), hps, tmp_path / "single", log=lambda s: None)
+    single = fit(cfg, data, split, hps, tmp_path / "single", log=lambda s: None)
     np.testing.assert_allclose(sharded["mse"], single.best_val_mse, rtol=1e-4)
 
 
@@ -126,3 +114,25 @@ def test_named_sweeps_are_well_formed():
         for g in SWEEPS["seq-len"].groups
     ]
     assert lengths == [8, 16, 32, 64]
+
+
+def test_a_member_sets_and_records_every_swept_field_by_one_list_of_names():
+    # The hil-grid's member values: a label setting (use_takeovers) beside HParams' own fields.
+    cfg = get_config("tiny")
+    values = [{"seed": 0, "use_takeovers": True}, {"seed": 1, "use_takeovers": False, "beta": 0.5}]
+    records = member_records(stack_members([member_hparams(cfg, v) for v in values]))
+    assert [r["use_takeovers"] for r in records] == [True, False]
+    assert [r["beta"] for r in records] == [cfg.train.beta, 0.5]
+    # The keys of runs written before every field was recorded, with the same values.
+    first = list(records[0])
+    assert first[:8] == [
+        "seed", "lr", "weight_decay", "w_fail", "beta", "takeover_share", "label_shape", "gamma"
+    ]  # fmt: skip
+    assert records[0]["label_shape"] == 0 and records[0]["gamma"] == pytest.approx(0.99)
+    assert len(first) == len(FIELDS)
+    # A shape by name or index, a label value or a whole LabelParams: the same member.
+    by_name = member_hparams(cfg, {"shape": "cliff", "gamma": 0.9})
+    whole = HParams.from_config(cfg, labels=LabelParams.from_config(cfg.labels, shape=2, gamma=0.9))
+    assert member_records(stack_members([by_name])) == member_records(stack_members([whole]))
+    with pytest.raises(ValueError, match=r"unknown sweep value\(s\) \['gama'\]"):
+        member_hparams(cfg, {"gama": 0.9})

@@ -8,8 +8,8 @@ from toy import toy_corpus
 
 from vfjax import losses
 from vfjax.config import get_config, override
-from vfjax.data import GROUPS, build_train_data, n_train_rows
-from vfjax.run import RunExistsError, fit, load_best_params
+from vfjax.data import GROUPS, build_train_data
+from vfjax.run import RunExistsError, fit, load_best_params, members_epoch, traced
 from vfjax.sampler import row_probabilities, sample_rows
 from vfjax.train import HParams, make_train, stack_members
 
@@ -19,16 +19,58 @@ CFG = override(get_config("tiny"), ["train.max_epochs=8", "train.patience=8", "t
 @pytest.fixture(scope="module")
 def toy():
     corpus, anns = toy_corpus()
-    data, split = build_train_data(corpus, anns, CFG, n_stages=4)
-    return data, split, n_train_rows(data)
+    return build_train_data(corpus, anns, CFG, n_stages=4)
 
 
 def members(*seeds):
     return stack_members([HParams.from_config(CFG, seed=s) for s in seeds])
 
 
+# One epoch (20 steps of 32 windows) of the `tiny` configuration on the toy corpus, seed 0, on a
+# CPU, as the code computed it when this test was written: a change to any number of the
+# training program (labels, sampler, windows, model, dropout draws, loss, AdamW, schedule, keys,
+# validation) shows here. Biases start at zero, so theirs are the training's alone.
+GOLDEN_KEY = [928981903, 3453687069]  # the state's key data: split(key(0))[1]
+GOLDEN_METRICS = {
+    "loss": 0.8974248170852661,
+    "loss_mc": 0.5573351979255676,
+    "loss_bin": 0.3400895595550537,
+    "val_mse": 0.017306117340922356,
+    "val_loss_bin": 0.40686625242233276,
+}
+GOLDEN_PARAMS = {  # (path, flat index): value
+    (("pos_embed",), 0): 0.020270192995667458,
+    (("vision_proj", "kernel"), 0): -0.07708101719617844,
+    (("layers_0", "self_attn", "in_proj", "kernel"), 0): -0.35196834802627563,
+    (("layers_0", "linear2", "bias"), 0): 0.00026419683126732707,
+    (("mc_head", "out", "bias"), 0): 0.0007843669154681265,
+    (("bin_head", "out", "kernel"), 0): -0.07011492550373077,
+}
+
+
+def test_one_epoch_of_tiny_gives_the_golden_numbers():
+    cfg = get_config("tiny")
+    corpus, anns = toy_corpus()
+    with jax.default_device(jax.devices("cpu")[0]):
+        data, _ = build_train_data(corpus, anns, cfg, n_stages=4)
+        trainer = make_train(cfg, data)
+        hp = HParams.from_config(cfg)
+        state = jax.jit(trainer.init)(hp)
+        np.testing.assert_array_equal(state.key, GOLDEN_KEY)
+        assert trainer.steps_per_epoch == 20
+        state, metrics = jax.jit(trainer.epoch)(state, hp, data)
+    assert int(state.step) == 20
+    got = {k: float(metrics[k]) for k in GOLDEN_METRICS}
+    np.testing.assert_allclose(list(got.values()), list(GOLDEN_METRICS.values()), rtol=1e-6)
+    for (path, i), want in GOLDEN_PARAMS.items():
+        leaf = state.params
+        for name in path:
+            leaf = leaf[name]
+        assert float(np.asarray(leaf).reshape(-1)[i]) == pytest.approx(want, rel=1e-6), path
+
+
 def test_split_is_by_episode_and_seeded(toy):
-    _, split, _ = toy
+    _, split = toy
     assert not set(split.train) & set(split.val)
     assert len(split.val) == round(0.15 * 24)
     corpus, anns = toy_corpus()
@@ -40,8 +82,8 @@ def test_split_is_by_episode_and_seeded(toy):
 
 @pytest.mark.slow
 def test_training_learns_checkpoints_and_keeps_the_best(toy, tmp_path):
-    data, split, n_train = toy
-    res = fit(CFG, data, split, n_train, members(0), tmp_path / "run", log=lambda s: None)
+    data, split = toy
+    res = fit(CFG, data, split, members(0), tmp_path / "run", log=lambda s: None)
     hist = res.history
     assert res.epochs_run == 8 and len(hist) == 8
     assert hist[-1]["loss"] < hist[0]["loss"]
@@ -49,24 +91,22 @@ def test_training_learns_checkpoints_and_keeps_the_best(toy, tmp_path):
     assert res.best_val_mse[0] == min(h["val_mse"] for h in hist)
     assert (tmp_path / "run" / "history.csv").read_text().count("\n") == 9
     best = load_best_params(tmp_path / "run", CFG)
-    trainer = make_train(CFG, data, n_train)
+    trainer = make_train(CFG, data)
     hp = HParams.from_config(CFG, seed=0)
     one = jax.tree.map(lambda x: x[0], best)
     again = trainer.evaluate(one, hp, data)
     assert float(again["val_mse"]) == pytest.approx(res.best_val_mse[0], rel=1e-5)
     with pytest.raises(RunExistsError, match="--resume"):
-        fit(CFG, data, split, n_train, members(0), tmp_path / "run", log=lambda s: None)
+        fit(CFG, data, split, members(0), tmp_path / "run", log=lambda s: None)
 
 
 @pytest.mark.slow
 def test_resume_reaches_the_same_result_as_an_uninterrupted_run(toy, tmp_path):
-    data, split, n_train = toy
+    data, split = toy
     cfg = override(CFG, ["train.max_epochs=4"])
-    full = fit(cfg, data, split, n_train, members(3), tmp_path / "full", log=lambda s: None)
-    fit(cfg, data, split, n_train, members(3), tmp_path / "cut", max_epochs=2, log=lambda s: None)
-    resumed = fit(
-        cfg, data, split, n_train, members(3), tmp_path / "cut", resume=True, log=lambda s: None
-    )
+    full = fit(cfg, data, split, members(3), tmp_path / "full", log=lambda s: None)
+    fit(cfg, data, split, members(3), tmp_path / "cut", max_epochs=2, log=lambda s: None)
+    resumed = fit(cfg, data, split, members(3), tmp_path / "cut", resume=True, log=lambda s: None)
     assert resumed.epochs_run == 4
     assert [h["val_mse"] for h in resumed.history] == [h["val_mse"] for h in full.history]
     a, b = load_best_params(tmp_path / "full", cfg), load_best_params(tmp_path / "cut", cfg)
@@ -74,21 +114,25 @@ def test_resume_reaches_the_same_result_as_an_uninterrupted_run(toy, tmp_path):
         np.testing.assert_array_equal(x, y)
 
 
-def test_no_recompile_after_the_first_epoch(toy):
-    data, _, n_train = toy
-    trainer = make_train(CFG, data, n_train)
-    traces = []
+def test_the_trace_counter_counts_the_programs_jit_compiles():
+    f, traces = traced(lambda x: 2 * x)
+    f = jax.jit(f)
+    f(jnp.float32(1.0)), f(jnp.float32(2.0))
+    assert traces == [1]
+    f(jnp.ones(3))  # a new shape: a second program
+    assert traces == [2]
 
-    def counted(state, hp, data):
-        traces.append(1)
-        return trainer.epoch(state, hp, data)
 
-    epoch = jax.jit(jax.vmap(counted, in_axes=(0, 0, None)), donate_argnums=0)
+def test_no_retrace_after_the_first_epoch(toy):
+    data, _ = toy
+    trainer = make_train(CFG, data)
+    epoch, traces = traced(members_epoch(trainer, "vmap"))
+    epoch = jax.jit(epoch, donate_argnums=0)
     hp = members(0)
     state = jax.jit(jax.vmap(trainer.init))(hp)
     for _ in range(3):
         state, _ = epoch(state, hp, data)
-    assert len(traces) == 1
+    assert traces == [1]
 
 
 def test_sampler_balances_groups_and_caps_takeovers():
@@ -106,7 +150,7 @@ def test_sampler_balances_groups_and_caps_takeovers():
     np.testing.assert_allclose(
         p[:90].sum() / p[90:95].sum(), 2.0, rtol=1e-5
     )  # rest rescaled evenly
-    rows = sample_rows(jax.random.PRNGKey(0), jnp.cumsum(p), 20000)
+    rows = sample_rows(jax.random.key(0), jnp.cumsum(p), 20000)
     assert not np.any(np.asarray(rows) >= 100)
     np.testing.assert_allclose(np.mean(np.asarray(rows) >= 95), 0.1, atol=0.01)
     assert GROUPS[1] == "expert-fail"  # the empty group dropped out above
@@ -130,11 +174,11 @@ def test_losses_match_hand_computed_values():
 
 @pytest.mark.slow
 def test_bf16_matmuls_train_to_the_same_validation_error(toy, tmp_path):
-    data, split, n_train = toy
+    data, split = toy
     results = {}
     for matmul in ("float32", "bfloat16"):
         cfg = override(CFG, [f"model.matmul={matmul}"])
-        res = fit(cfg, data, split, n_train, members(0), tmp_path / matmul, log=lambda s: None)
+        res = fit(cfg, data, split, members(0), tmp_path / matmul, log=lambda s: None)
         results[matmul] = res.best_val_mse[0]
     assert results["bfloat16"] == pytest.approx(results["float32"], rel=0.25, abs=2e-3)
 
@@ -163,10 +207,10 @@ def test_windows_sharing_frames_are_the_windows_of_their_label_rows(toy):
     from vfjax.data import features_for
     from vfjax.windows import window_rows
 
-    data, _, n_train = toy
+    data, _ = toy
     S = CFG.model.seq_len
     cfg = override(CFG, ["train.windows_per_draw=4"])
-    trainer = make_train(cfg, data, n_train)
+    trainer = make_train(cfg, data)
     p = row_probabilities(data.group, data.is_train, data.takeover, jnp.float32(0.2))
     (feats, index, state, tfeat), rows = trainer.sample_batch(
         data, jnp.cumsum(p), jax.random.key(3)
@@ -192,11 +236,9 @@ def test_windows_sharing_frames_are_the_windows_of_their_label_rows(toy):
 
 
 def test_an_epoch_with_windows_sharing_frames_trains_alike_mapped_and_vmapped(toy):
-    from vfjax.run import members_epoch
-
-    data, _, n_train = toy
+    data, _ = toy
     cfg = override(CFG, ["train.windows_per_draw=4"])
-    trainer = make_train(cfg, data, n_train)
+    trainer = make_train(cfg, data)
     hp = stack_members([HParams.from_config(cfg, seed=s) for s in (0, 1)])
     out = {}
     for strategy in ("map", "vmap"):

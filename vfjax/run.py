@@ -11,6 +11,7 @@ stopping as bookkeeping (a stopped member keeps its best; the loop ends when all
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import shutil
 import time
@@ -28,7 +29,7 @@ from vfjax.data import Split, TrainData
 from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
 from vfjax.rundir import HISTORY_COLUMNS, HISTORY_FILE, write_run_files
-from vfjax.train import HParams, make_train
+from vfjax.train import HParams, make_train, member_records
 
 
 class RunExistsError(VfError):
@@ -42,20 +43,7 @@ class RunResult:
     best_val_mse: list[float]
     epochs_run: int
     history: list[dict[str, Any]]
-    n_compiles: int  # programs the epoch compiled to in this call (1: no retrace across epochs)
-
-
-def _hparams_json(hp: HParams) -> list[dict[str, Any]]:
-    flat = {
-        k: np.asarray(v).tolist()
-        for k, v in {
-            "seed": hp.seed, "lr": hp.lr, "weight_decay": hp.weight_decay, "w_fail": hp.w_fail,
-            "beta": hp.beta, "takeover_share": hp.takeover_share,
-            "label_shape": hp.labels.shape, "gamma": hp.labels.gamma,
-        }.items()
-    }  # fmt: skip
-    n = len(flat["seed"])
-    return [{k: v[i] for k, v in flat.items()} for i in range(n)]
+    n_traces: int  # times jax traced the epoch in this call (1: one program for every epoch)
 
 
 def _history_csv(history: list[dict[str, Any]]) -> str:
@@ -130,11 +118,24 @@ def members_epoch(trainer, strategy: str):
     return mapped
 
 
+def traced(fn):
+    """`fn` and a one-element list counting the times jax traced it (big_vision's
+    `assert_max_traces`: the count runs in the Python body, which only a trace executes, so
+    under `jax.jit` it counts the programs compiled)."""
+    count = [0]
+
+    @functools.wraps(fn)
+    def counted(*args):
+        count[0] += 1
+        return fn(*args)
+
+    return counted, count
+
+
 def fit(
     cfg: Config,
     data: TrainData,
     split: Split,
-    n_train_rows: int,
     members: HParams,
     out: Path,
     *,
@@ -144,10 +145,10 @@ def fit(
     max_epochs: int | None = None,
     log=print,
 ) -> RunResult:
-    """Train the stacked `members` (leading axis M) and checkpoint into `out`."""
+    """Train the stacked `members` (leading axis M) on `data` and checkpoint into `out`."""
     out = Path(out).absolute()
     resuming = prepare_run_dir(out, resume=resume, force=force)
-    trainer = make_train(cfg, data, n_train_rows)
+    trainer = make_train(cfg, data)
     n_members = int(np.asarray(members.seed).shape[0])
     max_epochs = cfg.train.max_epochs if max_epochs is None else max_epochs
     patience = cfg.train.patience
@@ -157,7 +158,8 @@ def fit(
     if sharding is not None:
         members, data = place(members), jax.device_put(data, sharding[1])
     init = jax.jit(jax.vmap(trainer.init))
-    epoch_fn = jax.jit(members_epoch(trainer, member_strategy(cfg)), donate_argnums=0)
+    epoch_fn, traces = traced(members_epoch(trainer, member_strategy(cfg)))
+    epoch_fn = jax.jit(epoch_fn, donate_argnums=0)
 
     @jax.jit
     def keep_best(best, params, improved):
@@ -183,7 +185,7 @@ def fit(
         state, best, meta = place(restored.state), place(restored.best), restored.meta
         log(f"resuming {out} after epoch {meta['epoch']}")
     else:
-        write_run_files(out, cfg, vars(split), _hparams_json(members), assets)
+        write_run_files(out, cfg, vars(split), member_records(members), assets)
         state = place(init(members))
         best = place(jax.tree.map(jnp.copy, state.params))
         meta = {
@@ -243,7 +245,7 @@ def fit(
         best_val_mse=list(meta["best_val_mse"]),
         epochs_run=meta["epoch"],
         history=meta["history"],
-        n_compiles=epoch_fn._cache_size(),
+        n_traces=traces[0],
     )
 
 
@@ -253,7 +255,7 @@ def load_best_params(run_dir: Path, cfg: Config, n_members: int = 1):
 
     run_dir = Path(run_dir).absolute()
     manager = ocp.CheckpointManager(run_dir / "checkpoints", item_names=("state", "best", "meta"))
-    one = jax.eval_shape(lambda k: init_params(cfg.model, k), jax.random.PRNGKey(0))
+    one = jax.eval_shape(lambda k: init_params(cfg.model, k), jax.random.key(0))
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_members, *x.shape), x.dtype), one)
     restored = manager.restore(
         manager.latest_step(), args=ocp.args.Composite(best=ocp.args.StandardRestore(abstract))

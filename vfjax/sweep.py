@@ -1,17 +1,16 @@
 """Sweeps: a grid of members trained as one vmapped XLA program per static shape.
 
 A `Sweep` is a list of `Group`s. A group fixes everything that decides shapes (its configuration
-overrides: model size, `seq_len`, batch) and lists members that differ only in `HParams` (seed,
-learning rate, weight decay, `w_fail`, `beta`, takeover share, and the label settings: shape
-index, `gamma`, ...). Each group trains with `vfjax.run.fit`, in chunks of at most `chunk`
-members (to fit memory), with the member axis sharded over the available devices. Named sweeps
-live in `vfjax/sweeps.py`.
+overrides: model size, `seq_len`, batch) and lists members that differ only in `HParams` (any of
+`vfjax.train.FIELDS`: seed, learning rate, ..., and the label settings by their `LabelParams`
+names; a shape by name or index). Each group trains with `vfjax.run.fit`, in chunks of at most
+`chunk` members (to fit memory), with the member axis sharded over the available devices. Named
+sweeps live in `vfjax/sweeps.py`.
 """
 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import json
 from collections.abc import Callable
@@ -22,19 +21,16 @@ from typing import Any
 import jax
 
 from vfjax.config import SHAPE_NAMES, Config, override
-from vfjax.data import build_train_data, n_train_rows
-from vfjax.labels import LabelParams
+from vfjax.data import build_train_data
 from vfjax.run import fit
-from vfjax.train import HParams, stack_members
-
-LABEL_FIELDS = tuple(f.name for f in dataclasses.fields(LabelParams))
+from vfjax.train import FIELDS, HParams, stack_members
 
 
 @dataclass(frozen=True)
 class Group:
     name: str
     overrides: tuple[str, ...] = ()  # static: "section.field=value" for this group's program
-    members: tuple[dict[str, Any], ...] = ({},)  # traced: HParams fields and LABEL_FIELDS
+    members: tuple[dict[str, Any], ...] = ({},)  # traced: values of vfjax.train.FIELDS
 
 
 @dataclass(frozen=True)
@@ -47,13 +43,10 @@ class Sweep:
 
 def member_hparams(cfg: Config, values: dict[str, Any]) -> HParams:
     """One member's HParams: the configuration's values with `values` replacing some."""
-    label_kw = {k: v for k, v in values.items() if k in LABEL_FIELDS}
-    other = {k: v for k, v in values.items() if k not in LABEL_FIELDS}
-    unknown = set(other) - {"seed", "lr", "weight_decay", "w_fail", "beta", "takeover_share"}
+    unknown = set(values) - set(FIELDS)
     if unknown:
-        raise ValueError(f"unknown sweep value(s) {sorted(unknown)}")
-    labels = LabelParams.from_config(cfg.labels, **label_kw)
-    return HParams.from_config(cfg, labels=labels, **other)
+        raise ValueError(f"unknown sweep value(s) {sorted(unknown)} (known: {', '.join(FIELDS)})")
+    return HParams.from_config(cfg, **values)
 
 
 def _chunks(n: int, chunk: int, n_devices: int) -> list[range]:
@@ -91,7 +84,7 @@ def run_sweep(
             run_dir = out / group.name / f"chunk-{c}"
             log(f"[{sweep.name}] group {group.name}: members {idx.start}..{idx.stop - 1}")
             result = fit(
-                cfg, data, split, n_train_rows(data), stack_members([hps[i] for i in idx]), run_dir,
+                cfg, data, split, stack_members([hps[i] for i in idx]), run_dir,
                 resume=resume and run_dir.exists(), force=force, assets=assets, log=log,
             )  # fmt: skip
             for j, i in enumerate(idx):

@@ -13,17 +13,20 @@ The swept values live in `HParams`, a small pytree; a single run is a sweep of o
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from vfjax import labels as L
 from vfjax.config import Config
 from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
+from vfjax.data import n_train_rows as count_train_rows
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
 from vfjax.model import ValueFormer, init_params
 from vfjax.sampler import row_probabilities, sample_rows
@@ -32,7 +35,12 @@ from vfjax.windows import shared_windows, window_rows
 
 @flax.struct.dataclass
 class HParams:
-    """The values a sweep varies (each a scalar array; stacked along a member axis in a sweep)."""
+    """The values a sweep varies (each a scalar array; stacked along a member axis in a sweep).
+
+    The fields other than `labels` default to `cfg.train`'s fields of the same names; `labels`
+    holds every `LabelParams` field. `FIELDS` names them all, once: what a sweep member may set
+    and what a run records of each member (`member_records`).
+    """
 
     seed: jax.Array  # int32
     lr: jax.Array
@@ -43,27 +51,48 @@ class HParams:
     labels: L.LabelParams
 
     @classmethod
-    def from_config(cls, cfg: Config, **overrides) -> HParams:
-        t = cfg.train
-        values = dict(
-            seed=t.seed,
-            lr=t.lr,
-            weight_decay=t.weight_decay,
-            w_fail=t.w_fail,
-            beta=t.beta,
-            takeover_share=t.takeover_share,
+    def from_config(cls, cfg: Config, **values) -> HParams:
+        """The configuration's values with `values` replacing some, by name: any of `FIELDS`
+        (a label setting by its LabelParams name), or `labels`, a whole LabelParams."""
+        unknown = set(values) - set(FIELDS) - {"labels"}
+        if unknown:
+            raise ValueError(
+                f"unknown hyperparameter(s) {sorted(unknown)} (known: {', '.join(FIELDS)})"
+            )
+        label_values = {k: v for k, v in values.items() if k in LABEL_FIELDS}
+        if "labels" in values and label_values:
+            raise ValueError(f"labels= and label values {sorted(label_values)} given together")
+        labels = (
+            values["labels"]
+            if "labels" in values
+            else L.LabelParams.from_config(cfg.labels, **label_values)
         )
-        values.update({k: v for k, v in overrides.items() if k != "labels"})
-        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-        return cls(
-            seed=jnp.asarray(values["seed"], jnp.int32),
-            lr=f32(values["lr"]),
-            weight_decay=f32(values["weight_decay"]),
-            w_fail=f32(values["w_fail"]),
-            beta=f32(values["beta"]),
-            takeover_share=f32(values["takeover_share"]),
-            labels=overrides.get("labels", L.LabelParams.from_config(cfg.labels)),
-        )
+        own = {
+            name: jnp.asarray(
+                values.get(name, getattr(cfg.train, name)),
+                jnp.int32 if name == "seed" else jnp.float32,
+            )
+            for name in TRAIN_FIELDS
+        }
+        return cls(**own, labels=labels)
+
+
+TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(HParams) if f.name != "labels")
+LABEL_FIELDS = tuple(f.name for f in dataclasses.fields(L.LabelParams))
+FIELDS = TRAIN_FIELDS + LABEL_FIELDS
+# A field's name in a run's per-member record (assets.json "members", read by evaluation's
+# reports): the label shape is `label_shape` there, every other field keeps its name.
+RECORD_NAMES = {name: "label_shape" if name == "shape" else name for name in FIELDS}
+
+
+def member_records(members: HParams) -> list[dict[str, Any]]:
+    """One dict per member of the stacked `members`: every field by its record name, as plain
+    Python values (the label shape as its index)."""
+    values = {name: getattr(members, name) for name in TRAIN_FIELDS}
+    values |= {name: getattr(members.labels, name) for name in LABEL_FIELDS}
+    flat = {RECORD_NAMES[k]: np.asarray(v).tolist() for k, v in values.items()}
+    n = len(flat["seed"])
+    return [{k: v[i] for k, v in flat.items()} for i in range(n)]
 
 
 def stack_members(members: list[HParams]) -> HParams:
@@ -75,7 +104,9 @@ class TrainState:
     step: jax.Array  # int32, optimizer steps taken
     params: Any
     opt_state: Any
-    key: jax.Array  # uint32[2]: the member's training key; step keys are fold_in(key, step)
+    # The member's training key as its raw data, uint32[2] (`jax.random.key_data`: what the
+    # checkpoints hold); step keys are fold_in(wrap_key_data(key), step).
+    key: jax.Array
 
 
 @dataclass(frozen=True)
@@ -105,9 +136,13 @@ def _optimizer(cfg: Config, hp: HParams, steps_per_epoch: int) -> optax.Gradient
     return optax.adamw(lambda step: hp.lr * schedule(step), weight_decay=hp.weight_decay)
 
 
-def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
+def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) -> Trainer:
+    """The training program for `data`: an epoch is as many steps as `n_train_rows` (by
+    default the data's training rows) fill batches."""
     model = ValueFormer(cfg.model)
     B, S = cfg.train.batch_size, cfg.model.seq_len
+    if n_train_rows is None:
+        n_train_rows = count_train_rows(data)
     steps_per_epoch = max(1, -(-n_train_rows // B))
     n_val = int(data.val_rows.shape[0])
     clip = cfg.train.pos_weight_clip
@@ -132,14 +167,13 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
         return (feats, index, data.state[win], data.time[win]), ends
 
     def init(hp: HParams) -> TrainState:
-        key = jax.random.PRNGKey(hp.seed)
-        k_init, k_train = jax.random.split(key)
+        k_init, k_train = jax.random.split(jax.random.key(hp.seed))
         params = init_params(cfg.model, k_init)
         return TrainState(
             step=jnp.zeros((), jnp.int32),
             params=params,
             opt_state=_optimizer(cfg, hp, steps_per_epoch).init(params),
-            key=k_train,
+            key=jax.random.key_data(k_train),
         )
 
     def loss_fn(params, batch, key, hp: HParams):
@@ -164,7 +198,8 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int) -> Trainer:
         tx = _optimizer(cfg, hp, steps_per_epoch)
 
         def step(state: TrainState, _):
-            k_sample, k_drop = jax.random.split(jax.random.fold_in(state.key, state.step))
+            key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
+            k_sample, k_drop = jax.random.split(key)
             inputs, rows = sample_batch(data, cdf, k_sample)
             batch = (*inputs, jax.tree.map(lambda x: x[rows], labels))
             (loss, (l_mc, l_bin)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
