@@ -79,7 +79,7 @@ def train(
     ] = False,
 ) -> None:
     """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept."""
-    from vfjax.data import build_train_data, describe, load_corpus, n_train_rows
+    from vfjax.data import build_train_data, describe, load_corpus
     from vfjax.run import fit
     from vfjax.train import HParams, stack_members
 
@@ -96,7 +96,6 @@ def train(
         cfg,
         data,
         split,
-        n_train_rows(data),
         stack_members([HParams.from_config(cfg)]),
         out,
         resume=resume,
