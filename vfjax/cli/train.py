@@ -41,16 +41,6 @@ def _store_inputs(store, config, set_, task_file, annotations):
     return fs, cfg, stages, anns
 
 
-def _assets(store: str, fs, stages, annotations) -> dict:
-    """What a run records of its inputs beside its checkpoints (assets.json)."""
-    return {
-        "store": {"url": str(store), "meta": fs.meta},
-        "encoder": fs.provenance(),
-        "task": stages.name,
-        "annotations": [str(a) for a in annotations] if annotations else None,
-    }
-
-
 def train(
     store: Annotated[
         str, typer.Argument(help="Feature store written by `vf extract` (path or URL).")
@@ -81,6 +71,7 @@ def train(
     """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept."""
     from vfjax.data import build_train_data, describe, load_corpus
     from vfjax.run import fit
+    from vfjax.rundir import run_assets
     from vfjax.train import HParams, stack_members
 
     fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
@@ -100,7 +91,7 @@ def train(
         out,
         resume=resume,
         force=force,
-        assets=_assets(store, fs, stages, annotations),
+        assets=run_assets(fs, stages, store, annotations),
     )
     typer.echo(
         f"best val MSE {result.best_val_mse[0]:.5f} at epoch {result.best_epoch[0]} of "
@@ -163,6 +154,7 @@ def sweep(
     """Train a named grid of members, one vmapped program per static shape."""
     from vfjax.data import load_corpus
     from vfjax.run import RunExistsError
+    from vfjax.rundir import run_assets
     from vfjax.sweep import run_sweep
 
     spec = _named_sweep(sweep_name, sweep_file)
@@ -179,6 +171,6 @@ def sweep(
         chunk=chunk,
         resume=resume,
         force=force,
-        assets=_assets(store, fs, stages, annotations),
+        assets=run_assets(fs, stages, store, annotations),
     )
     typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")

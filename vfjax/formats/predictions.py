@@ -2,8 +2,8 @@
 (`vf weights`): their columns, tags and readers, defined once (docs/evaluation.md,
 docs/weights.md).
 
-Both are parquet files keyed like LeRobot's frame tables (`FRAME_KEYS`), so a LeRobot training
-loop can join them on `index`.
+Both are parquet files keyed like LeRobot's frame tables (`vfjax.formats.lerobot.FRAME_KEYS`),
+so a LeRobot training loop can join them on `index`.
 """
 
 from __future__ import annotations
@@ -18,8 +18,6 @@ import pyarrow.parquet as pq
 
 from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
-
-FRAME_KEYS = ("index", "episode_index", "frame_index")  # how a LeRobot frame table is keyed
 
 # ------------------------------------------------------------------------- predictions
 
