@@ -37,7 +37,8 @@ from vfjax.pipeline import (
 )
 from vfjax.predict import members_subset, predict
 from vfjax.rundir import load_run
-from vfjax.sweep import Group, Sweep, run_sweep
+from vfjax.sweep import run_sweep
+from vfjax.sweeps import Group, Sweep
 
 PAPER = {  # Table IV: manual only, manual + intervention single, ensemble
     "average_precision": (0.38, 0.79, 0.82),

@@ -33,6 +33,12 @@ os.environ.setdefault("USE_TF", "0")
 from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
 from features.views import ViewSet
+from vfjax.formats.errors import VfError
+
+
+class EncoderError(VfError):
+    """Encoder weights or settings that cannot be used; the message names the file."""
+
 
 PATCH = 16
 DEFAULT_SIZE = "vit-l16"
@@ -69,14 +75,14 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 def dinov3_config(size: str, **overrides) -> DINOv3ViTConfig:
     """transformers' config of a named size; overrides make small test models of the same kind."""
     if size not in SIZES:
-        raise ValueError(f"unknown DINOv3 size {size!r}; one of {', '.join(SIZES)}")
+        raise EncoderError(f"unknown DINOv3 size {size!r}; one of {', '.join(SIZES)}")
     return DINOv3ViTConfig(**{**_COMMON, **SIZES[size], **overrides})
 
 
 def check_resolution(resolution: int, patch: int = PATCH) -> None:
     if resolution < patch or resolution % patch:
         near = max(patch, round(resolution / patch) * patch)
-        raise ValueError(
+        raise EncoderError(
             f"resolution {resolution} px is not a multiple of DINOv3's {patch}-px patch: the patch "
             f"embedding would drop {resolution % patch} px of every row and column (the paper's "
             f"518 is DINOv2's 37 x 14). Use {near}."
@@ -131,18 +137,18 @@ def hub_to_hf(hub: dict[str, torch.Tensor], config: DINOv3ViTConfig) -> dict[str
     optional = {"rope_embed.periods"} | {f"blocks.{i}.attn.qkv.bias_mask" for i in range(n_layers)}
     unknown = sorted(set(hub) - required - optional)
     if unknown:
-        raise ValueError(
+        raise EncoderError(
             f"checkpoint has keys this DINOv3 layout does not know: {', '.join(unknown[:6])}"
         )
     missing = sorted(required - set(hub))
     if missing:
-        raise ValueError(
+        raise EncoderError(
             f"checkpoint lacks {', '.join(missing[:6])} (is it a {n_layers}-layer DINOv3 ViT?)"
         )
     if "rope_embed.periods" in hub and not torch.allclose(
         hub["rope_embed.periods"].float(), rope_periods(config)
     ):
-        raise ValueError(f"checkpoint's RoPE periods do not match rope_theta={config.rope_theta}")
+        raise EncoderError(f"checkpoint's RoPE periods do not match rope_theta={config.rope_theta}")
     out = {new: hub[old] for old, new in _TOP_KEYS.items()}
     out["embeddings.mask_token"] = hub["mask_token"].reshape(1, 1, d)  # Meta keeps it (1, d)
     for i in range(n_layers):
@@ -150,13 +156,13 @@ def hub_to_hf(hub: dict[str, torch.Tensor], config: DINOv3ViTConfig) -> dict[str
         out |= {dst + new: hub[src + old] for old, new in _BLOCK_KEYS.items()}
         weight, bias = hub[src + "attn.qkv.weight"], hub[src + "attn.qkv.bias"]
         if weight.shape != (3 * d, d):
-            raise ValueError(
+            raise EncoderError(
                 f"{src}attn.qkv.weight is {tuple(weight.shape)}, expected {(3 * d, d)}"
             )
         mask = hub.get(src + "attn.qkv.bias_mask")
         k_bias = bias[d : 2 * d] if mask is None else bias[d : 2 * d] * mask[d : 2 * d]
         if torch.any(k_bias != 0):
-            raise ValueError(
+            raise EncoderError(
                 f"{src}attn.qkv has a live key bias, which DINOv3ViTModel (key_bias=False) lacks"
             )
         for part, (w, b) in zip(
@@ -241,12 +247,12 @@ def load_model(
     architecture, with transformers' own initialisation under torch.manual_seed(seed).
     """
     if weights is None and not random_init:
-        raise ValueError(
+        raise EncoderError(
             "no encoder weights: pass a DINOv3 Hugging Face folder or Meta's .pth checkpoint, or "
             "ask for a random-initialised encoder explicitly (features then mean nothing)"
         )
     if weights is not None and random_init:
-        raise ValueError("weights and a random-initialised encoder are exclusive: choose one")
+        raise EncoderError("weights and a random-initialised encoder are exclusive: choose one")
     if weights is None:
         config = config or dinov3_config(size)
         torch.manual_seed(seed)
@@ -264,7 +270,7 @@ def load_model(
             model, files = _load_hub_file(weights, config), [weights]
             info = dict(weights_format="torch-hub")
         else:
-            raise ValueError(f"encoder weights {weights}: no such file or folder")
+            raise EncoderError(f"encoder weights {weights}: no such file or folder")
         info |= dict(
             weights=str(weights), weights_sha256=_sha256(files), random_init=False, seed=None
         )
@@ -276,7 +282,7 @@ def load_model(
 
 def _load_hf_folder(folder: Path) -> tuple[DINOv3ViTModel, list[Path]]:
     if not (folder / "config.json").is_file():
-        raise ValueError(
+        raise EncoderError(
             f"encoder weights {folder}: not a Hugging Face model folder (no config.json)"
         )
     files = sorted(
@@ -287,9 +293,9 @@ def _load_hf_folder(folder: Path) -> tuple[DINOv3ViTModel, list[Path]]:
     try:
         model = DINOv3ViTModel.from_pretrained(folder, local_files_only=True)
     except (OSError, ValueError) as e:
-        raise ValueError(f"encoder weights {folder}: transformers cannot load it ({e})") from e
+        raise EncoderError(f"encoder weights {folder}: transformers cannot load it ({e})") from e
     if model.config.model_type != "dinov3_vit":
-        raise ValueError(
+        raise EncoderError(
             f"encoder weights {folder}: a {model.config.model_type} model, not dinov3_vit"
         )
     return model, files
@@ -299,11 +305,11 @@ def _load_hub_file(path: Path, config: DINOv3ViTConfig) -> DINOv3ViTModel:
     try:
         hub = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises pickle, zip and runtime errors for a bad file
-        raise ValueError(f"encoder weights {path}: not a torch checkpoint ({e})") from e
+        raise EncoderError(f"encoder weights {path}: not a torch checkpoint ({e})") from e
     if isinstance(hub, dict) and "model" in hub and isinstance(hub["model"], dict):
         hub = hub["model"]  # a training checkpoint wraps the weights
     if "cls_token" in hub and hub["cls_token"].shape[-1] != config.hidden_size:
-        raise ValueError(
+        raise EncoderError(
             f"encoder weights {path}: width {hub['cls_token'].shape[-1]}, but the size asks for "
             f"{config.hidden_size} (pass the matching --size)"
         )
@@ -315,7 +321,7 @@ def _load_hub_file(path: Path, config: DINOv3ViTConfig) -> DINOv3ViTModel:
         state = hub_to_hf(hub, config)
         model.load_state_dict(state, strict=True)
     except (ValueError, RuntimeError, KeyError) as e:
-        raise ValueError(f"encoder weights {path}: {e}") from e
+        raise EncoderError(f"encoder weights {path}: {e}") from e
     return model
 
 

@@ -15,6 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from vfjax.formats.errors import VfError
+
+
+class ViewsError(VfError):
+    """A views file or view set that is not valid; the message names the file and the view."""
+
+
 Box = tuple[float, float, float, float]
 
 
@@ -49,11 +56,11 @@ class ViewSet:
 
     def __post_init__(self):
         if not self.views:
-            raise ValueError(f"{self.source}: no views")
+            raise ViewsError(f"{self.source}: no views")
         names = [v.name for v in self.views]
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
-            raise ValueError(
+            raise ViewsError(
                 f"{self.source}: view names must be unique, repeated: {', '.join(dupes)}"
             )
 
@@ -104,15 +111,15 @@ def load_views(path: str | Path | None) -> ViewSet:
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ValueError(f"{path}: no such views file") from None
+        raise ViewsError(f"{path}: no such views file") from None
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML ({e})") from None
+        raise ViewsError(f"{path}: not valid TOML ({e})") from None
     entries = doc.get("views")
     if not isinstance(entries, list) or not entries:
-        raise ValueError(f"{path}: needs one or more [[views]] tables")
+        raise ViewsError(f"{path}: needs one or more [[views]] tables")
     unknown = sorted(set(doc) - {"views"})
     if unknown:
-        raise ValueError(f"{path}: unknown top-level keys {', '.join(unknown)}")
+        raise ViewsError(f"{path}: unknown top-level keys {', '.join(unknown)}")
     return ViewSet(tuple(_view(path, k, e) for k, e in enumerate(entries, 1)), source=str(path))
 
 
@@ -120,12 +127,12 @@ def _view(path: Path, k: int, entry: dict) -> View:
     where = f"{path}: view {k}"
     unknown = sorted(set(entry) - {"name", "camera", "box"})
     if unknown:
-        raise ValueError(f"{where}: unknown keys {', '.join(unknown)} (name, camera, box)")
+        raise ViewsError(f"{where}: unknown keys {', '.join(unknown)} (name, camera, box)")
     name, camera = entry.get("name"), entry.get("camera")
     if not isinstance(name, str) or not name:
-        raise ValueError(f"{where}: needs a name")
+        raise ViewsError(f"{where}: needs a name")
     if not isinstance(camera, str) or not camera:
-        raise ValueError(
+        raise ViewsError(
             f"{where} ({name}): needs a camera (a LeRobot key such as {_camera('cam_high')})"
         )
     box = entry.get("box")
@@ -134,10 +141,10 @@ def _view(path: Path, k: int, entry: dict) -> View:
     if not (
         isinstance(box, list) and len(box) == 4 and all(isinstance(x, int | float) for x in box)
     ):
-        raise ValueError(f"{where} ({name}): box must be [left, top, right, bottom], got {box!r}")
+        raise ViewsError(f"{where} ({name}): box must be [left, top, right, bottom], got {box!r}")
     left, top, right, bottom = (float(x) for x in box)
     if not (0.0 <= left < right <= 1.0 and 0.0 <= top < bottom <= 1.0):
-        raise ValueError(
+        raise ViewsError(
             f"{where} ({name}): box {box} must satisfy 0 <= left < right <= 1 and "
             "0 <= top < bottom <= 1 (fractions of the image width and height)"
         )

@@ -234,6 +234,8 @@ def test_help_config_and_argument_errors_answer_without_jax_or_torch(tmp_path):
         ["serve", str(tmp_path), "--threshold-rule", "best"],
         ["replay", str(tmp_path), "--episode", "0", "--out", str(tmp_path), "--speed", "-1"],
         ["sim", "--task", "stacking", "--out", str(tmp_path / "d")],
+        ["labels", "show", "--frames", "5", "--n-stages", "4", "--shape", "clif"],
+        ["sweep", str(tmp_path), "--out", str(tmp_path / "w"), "--sweep", "seedz"],
     ]
     result, stderr = _probe(ok + refused)
     assert result["codes"] == [0] * len(ok) + [2] * len(refused), stderr
@@ -311,7 +313,8 @@ def test_jax_side_options_restate_the_library_defaults():
     from vfjax.eval_run import evaluate_run, evaluate_sweep
     from vfjax.export import export_run
     from vfjax.plots import plot_label_shapes
-    from vfjax.sweep import Sweep, run_sweep
+    from vfjax.sweep import run_sweep
+    from vfjax.sweeps import Sweep
 
     same = dict(frames="frames", n_stages="n_stages", gamma="gamma")
     _same(_defaults(labels.labels_plot), _defaults(plot_label_shapes), same)

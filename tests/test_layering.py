@@ -5,8 +5,9 @@ library, no `features`, nothing of vfjax outside the formats. The JAX core (ever
 `vfjax.*` but the app): no torch-side library, no `features`, no `vfjax.cli`. `features.*`: no
 jax-side library, from vfjax only the formats and the client. Only the app (`vfjax.cli.*`) imports
 both sides; experiments/ may import anything but never edit `sys.path`. No import cycle among
-vfjax modules, and `vfjax.config` is a leaf. The checker is static (ast, nothing imported), so a
-function-level or string import (`importlib.import_module("...")`) counts like a top-level one.
+vfjax modules, and `vfjax.config` is a leaf (of vfjax it imports only the error base,
+`vfjax.formats.errors`). The checker is static (ast, nothing imported), so a function-level or
+string import (`importlib.import_module("...")`) counts like a top-level one.
 """
 
 from __future__ import annotations
@@ -116,8 +117,8 @@ def forbidden(edge: Edge) -> str | None:
             return "the JAX core imports nothing of features"
         if _within(target, "vfjax.cli"):
             return "the JAX core imports nothing of the app (vfjax.cli)"
-        if edge.module == "vfjax.config" and top == "vfjax":
-            return "vfjax.config is a leaf: it imports nothing of vfjax"
+        if edge.module == "vfjax.config" and top == "vfjax" and target != "vfjax.formats.errors":
+            return "vfjax.config is a leaf: it imports nothing of vfjax but the error base"
     elif source == "features":
         if top in JAX_SIDE:
             return "features imports no jax-side library"
@@ -244,7 +245,7 @@ def _tree(root: Path, files: dict[str, str]) -> Path:
 
 CLEAN = {
     "vfjax/__init__.py": "",
-    "vfjax/config.py": "import dataclasses\n",
+    "vfjax/config.py": "import dataclasses\nfrom vfjax.formats.errors import VfError\n",
     "vfjax/formats/__init__.py": "",
     "vfjax/formats/store.py": "import numpy\nfrom . import errors\n",
     "vfjax/formats/errors.py": "",
@@ -281,8 +282,8 @@ def test_a_clean_fake_tree_passes(tmp_path):
         ("vfjax/labels.py", "from vfjax.cli import demo\n", "vfjax.labels -> vfjax.cli (line 1)"),
         ("vfjax/train.py", "import importlib\nimportlib.import_module('features.extract')\n",
          "vfjax.train -> features.extract (line 2)"),
-        ("vfjax/config.py", "from vfjax.formats import errors\n",
-         "vfjax.config -> vfjax.formats.errors (line 1)"),
+        ("vfjax/config.py", "from vfjax.formats import store\n",
+         "vfjax.config -> vfjax.formats.store (line 1)"),
         # features: jax, the core
         ("features/extract.py", "def f():\n    import flax.linen\n",
          "features.extract -> flax.linen (line 2)"),

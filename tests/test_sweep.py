@@ -14,7 +14,8 @@ from vfjax.config import ABLATION_SHAPES, get_config, override
 from vfjax.data import build_train_data
 from vfjax.labels import LabelParams
 from vfjax.run import fit
-from vfjax.sweep import Group, Sweep, member_hparams, run_sweep
+from vfjax.sweep import member_hparams, run_sweep
+from vfjax.sweeps import Group, Sweep
 from vfjax.train import FIELDS, HParams, member_records, stack_members
 
 CFG = override(get_config("tiny"), ["train.max_epochs=3", "train.patience=3", "train.lr=0.001"])

@@ -16,6 +16,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from vfjax.formats.errors import VfError
+
 # The label shapes, in the order that is part of the contract: a shape's index is what sweeps
 # trace and checkpoints record. `vfjax.labels.SHAPES` maps each name to its function (and checks
 # at import that its keys are these, in this order). The last is the naive baseline.
@@ -31,9 +33,22 @@ SHAPE_NAMES: tuple[str, ...] = (
 ABLATION_SHAPES: tuple[str, ...] = SHAPE_NAMES[:5]
 
 
+def shape_index(name: str) -> int:
+    """The traced index of a shape name, with a 'did you mean' for typos (no jax needed)."""
+    if name in SHAPE_NAMES:
+        return SHAPE_NAMES.index(name)
+    close = difflib.get_close_matches(name, SHAPE_NAMES, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise ConfigError(f"unknown label shape {name!r} (known: {', '.join(SHAPE_NAMES)}){hint}")
+
+
+class ConfigError(VfError):
+    """A configuration, an override or a name that is not valid; the message says which."""
+
+
 def _check(ok: bool, message: str) -> None:
     if not ok:
-        raise ValueError(message)
+        raise ConfigError(message)
 
 
 @dataclass(frozen=True)
@@ -229,7 +244,7 @@ def override(cfg: Config, assignments: list[str]) -> Config:
         if name not in fields:
             close = difflib.get_close_matches(name, fields, n=1)
             hint = f"; did you mean {section}.{close[0]}?" if close else ""
-            raise ValueError(f"override {assignment!r}: {section} has no field {name!r}{hint}")
+            raise ConfigError(f"override {assignment!r}: {section} has no field {name!r}{hint}")
         hints = typing.get_type_hints(type(sub))
         value = _parse(raw.strip(), hints[name], assignment)
         cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(sub, **{name: value})})
@@ -240,20 +255,20 @@ def _parse(raw: str, kind: Any, assignment: str) -> Any:
     try:
         if kind is bool:
             if raw.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(raw)
+                raise ConfigError(raw)
             return raw.lower() in ("true", "1")
         if kind is int:
             return int(raw)
         if kind is float:
             value = float(raw)
             if not math.isfinite(value):
-                raise ValueError(raw)
+                raise ConfigError(raw)
             return value
         if typing.get_origin(kind) is tuple:
             return tuple(float(x) for x in raw.strip("()").split(","))
         return raw
     except ValueError:
-        raise ValueError(f"override {assignment!r}: {raw!r} is not a valid {kind}") from None
+        raise ConfigError(f"override {assignment!r}: {raw!r} is not a valid {kind}") from None
 
 
 # ------------------------------------------------------------------------------ the registry
@@ -272,7 +287,7 @@ def get_config(name: str) -> Config:
         return CONFIGS[name]
     close = difflib.get_close_matches(name, CONFIGS, n=1)
     hint = f"; did you mean {close[0]!r}?" if close else ""
-    raise ValueError(f"unknown configuration {name!r} (known: {', '.join(CONFIGS)}){hint}")
+    raise ConfigError(f"unknown configuration {name!r} (known: {', '.join(CONFIGS)}){hint}")
 
 
 register(

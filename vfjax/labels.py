@@ -20,7 +20,6 @@ All four are 0 on padding. Names follow docs/labels.md and shared/DESIGN.md.
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable
 from typing import Any
 
@@ -29,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vfjax.config import SHAPE_NAMES, LabelConfig
+from vfjax.config import SHAPE_NAMES, LabelConfig, shape_index
 
 Array = jax.Array
 
@@ -102,15 +101,6 @@ SHAPES: dict[str, ShapeFn] = {
 }
 if tuple(SHAPES) != SHAPE_NAMES:  # the names are the configuration's, the functions these
     raise ImportError(f"vfjax.labels.SHAPES {tuple(SHAPES)} != vfjax.config.SHAPE_NAMES")
-
-
-def shape_index(name: str) -> int:
-    """The registry index of a shape name, with a 'did you mean' for typos."""
-    if name in SHAPES:
-        return SHAPE_NAMES.index(name)
-    close = difflib.get_close_matches(name, SHAPE_NAMES, n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    raise ValueError(f"unknown label shape {name!r} (known: {', '.join(SHAPE_NAMES)}){hint}")
 
 
 def k_fail_index(stages_done: Array, n_stages: Array, n: Array) -> Array:

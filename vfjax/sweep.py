@@ -14,7 +14,6 @@ import csv
 import io
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,22 +22,8 @@ import jax
 from vfjax.config import SHAPE_NAMES, Config, override
 from vfjax.data import build_train_data
 from vfjax.run import fit
+from vfjax.sweeps import Sweep
 from vfjax.train import FIELDS, HParams, stack_members
-
-
-@dataclass(frozen=True)
-class Group:
-    name: str
-    overrides: tuple[str, ...] = ()  # static: "section.field=value" for this group's program
-    members: tuple[dict[str, Any], ...] = ({},)  # traced: values of vfjax.train.FIELDS
-
-
-@dataclass(frozen=True)
-class Sweep:
-    name: str
-    description: str
-    groups: tuple[Group, ...]
-    base: str = "paper-main"  # configuration the overrides apply to
 
 
 def member_hparams(cfg: Config, values: dict[str, Any]) -> HParams:

@@ -1,7 +1,33 @@
-"""Named sweeps for `vf sweep --sweep NAME` (see vfjax/sweep.py for the format)."""
+"""A sweep's definition (`Sweep`, `Group`) and the named sweeps of `vf sweep --sweep NAME`.
+
+No jax here, so that `vf sweep`'s arguments (a sweep name, a typo) are checked before the JAX
+core loads; `vfjax.sweep.run_sweep` trains one.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+from typing import Any
 
 from vfjax.config import ABLATION_SHAPES
-from vfjax.sweep import Group, Sweep
+from vfjax.formats.errors import VfError
+
+
+@dataclass(frozen=True)
+class Group:
+    name: str
+    overrides: tuple[str, ...] = ()  # static: "section.field=value" for this group's program
+    members: tuple[dict[str, Any], ...] = ({},)  # traced: values of vfjax.train.FIELDS
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    description: str
+    groups: tuple[Group, ...]
+    base: str = "paper-main"  # configuration the overrides apply to
+
 
 SWEEPS = {
     s.name: s
@@ -48,3 +74,17 @@ SWEEPS = {
         ),
     )
 }
+
+
+class SweepError(VfError):
+    """A sweep name or sweep file that cannot be used."""
+
+
+def get_sweep(name: str, sweeps: dict[str, Sweep] | None = None, where: str = "vfjax.sweeps"):
+    """The sweep `name` of `sweeps` (default: the named ones), with a 'did you mean'."""
+    sweeps = SWEEPS if sweeps is None else sweeps
+    if name not in sweeps:
+        close = difflib.get_close_matches(name, sweeps, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise SweepError(f"unknown sweep {name!r} in {where} (known: {', '.join(sweeps)}){hint}")
+    return sweeps[name]

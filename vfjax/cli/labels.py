@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from vfjax.cli.errors import check
-from vfjax.config import SHAPE_NAMES, LabelConfig
+from vfjax.config import SHAPE_NAMES, LabelConfig, shape_index
 
 labels_app = typer.Typer(
     help="The per-frame labels: inspect and plot the label shapes.", no_args_is_help=True
@@ -41,6 +41,7 @@ def labels_show(
         f"--stages-done must be in [0, {n_stages}], got {stages_done}",
     )
     check(0.0 < gamma < 1.0, f"--gamma must be in (0, 1), got {gamma}")
+    shape_index(shape)  # a typo answers before jax loads
     import numpy as np
 
     from vfjax import labels as L

@@ -101,28 +101,20 @@ def train(
 
 def _named_sweep(name: str, sweep_file: Path | None):
     """A sweep from the package's registry (`vfjax.sweeps.SWEEPS`), or from a Python file of
-    the user's that defines a SWEEPS dict."""
-    import difflib
+    the user's that defines a SWEEPS dict (no jax imported either way)."""
     import importlib.util
 
     from vfjax.cli.errors import ArgumentError
+    from vfjax.sweeps import get_sweep
 
     if sweep_file is None:
-        from vfjax.sweeps import SWEEPS as sweeps
-
-        where = "vfjax.sweeps"
-    else:
-        if not sweep_file.is_file():
-            raise ArgumentError(f"{sweep_file}: no sweep file")
-        spec = importlib.util.spec_from_file_location("vf_user_sweeps", sweep_file)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        sweeps, where = module.SWEEPS, str(sweep_file)
-    if name not in sweeps:
-        close = difflib.get_close_matches(name, sweeps, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ArgumentError(f"unknown sweep {name!r} in {where} (known: {', '.join(sweeps)}){hint}")
-    return sweeps[name]
+        return get_sweep(name)
+    if not sweep_file.is_file():
+        raise ArgumentError(f"{sweep_file}: no sweep file")
+    spec = importlib.util.spec_from_file_location("vf_user_sweeps", sweep_file)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return get_sweep(name, module.SWEEPS, str(sweep_file))
 
 
 def sweep(
@@ -152,12 +144,12 @@ def sweep(
     force: Annotated[bool, typer.Option(help="Delete an existing sweep in --out first.")] = False,
 ) -> None:
     """Train a named grid of members, one vmapped program per static shape."""
+    spec = _named_sweep(sweep_name, sweep_file)  # before the JAX core loads
     from vfjax.data import load_corpus
     from vfjax.run import RunExistsError
     from vfjax.rundir import run_assets
     from vfjax.sweep import run_sweep
 
-    spec = _named_sweep(sweep_name, sweep_file)
     fs, cfg, stages, anns = _store_inputs(store, config or spec.base, set_, None, annotations)
     if out.exists() and any(out.iterdir()) and not (resume or force):
         raise RunExistsError(f"{out} exists; pass --resume to continue it or --force to start over")

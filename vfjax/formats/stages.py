@@ -21,6 +21,10 @@ from types import MappingProxyType
 from vfjax.formats.errors import VfError
 
 
+class TaskError(VfError):
+    """A task (stage vocabulary and rules) that is not valid; the message names the file."""
+
+
 class StageMatchError(VfError):
     """A reason that names no stage (and matches no rule), or names several different stages."""
 
@@ -54,14 +58,14 @@ class TaskStages:
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.strip():
-            raise ValueError(f"task name must be a non-empty string, not {self.name!r}")
+            raise TaskError(f"task name must be a non-empty string, not {self.name!r}")
         where = f"task {self.name!r}"
         if isinstance(self.stages, str) or not self.stages:
-            raise ValueError(f"{where}: stages must be a non-empty list of stage names")
+            raise TaskError(f"{where}: stages must be a non-empty list of stage names")
         if not isinstance(self.keywords, Mapping):
-            raise ValueError(f"{where}: keywords must map stage names to lists of synonyms")
+            raise TaskError(f"{where}: keywords must map stage names to lists of synonyms")
         if any(isinstance(terms, str) for terms in self.keywords.values()):
-            raise ValueError(f"{where}: each stage's keywords must be a list of strings")
+            raise TaskError(f"{where}: each stage's keywords must be a list of strings")
         # Freeze what callers (or TOML) pass as lists, so a registered task cannot change later.
         object.__setattr__(self, "stages", tuple(self.stages))
         object.__setattr__(self, "rules", tuple(self.rules))
@@ -69,11 +73,11 @@ class TaskStages:
         object.__setattr__(self, "keywords", MappingProxyType(frozen))
 
         if any(not isinstance(s, str) or not s.strip() for s in self.stages):
-            raise ValueError(f"{where}: stage names must be non-empty strings: {self.stages}")
+            raise TaskError(f"{where}: stage names must be non-empty strings: {self.stages}")
         if dupes := sorted({s for s in self.stages if self.stages.count(s) > 1}):
-            raise ValueError(f"{where}: stage names must be unique; repeated: {', '.join(dupes)}")
+            raise TaskError(f"{where}: stage names must be unique; repeated: {', '.join(dupes)}")
         if unknown := sorted(set(self.keywords) - set(self.stages)):
-            raise ValueError(
+            raise TaskError(
                 f"{where}: keywords for unknown stage(s) {', '.join(unknown)} "
                 f"(stages: {', '.join(self.stages)})"
             )
@@ -81,29 +85,29 @@ class TaskStages:
         for stage in self.stages:
             for term in self._terms(stage):
                 if not isinstance(term, str) or not term.strip(" _-"):
-                    raise ValueError(f"{where}: keywords of {stage!r} must be non-empty strings")
+                    raise TaskError(f"{where}: keywords of {stage!r} must be non-empty strings")
                 key = _term_regex(term)
                 if owner.setdefault(key, stage) != stage:
                     # A term shared by two stages would make every reason using it ambiguous.
-                    raise ValueError(
+                    raise TaskError(
                         f"{where}: keyword {term!r} belongs to both {owner[key]!r} and {stage!r}"
                     )
         for i, rule in enumerate(self.rules, 1):
             if not isinstance(rule, PhraseRule):
-                raise ValueError(f"{where}: rule {i} must be a PhraseRule, not {rule!r}")
+                raise TaskError(f"{where}: rule {i} must be a PhraseRule, not {rule!r}")
             count = rule.stages_done
             if isinstance(count, bool) or not isinstance(count, int):
-                raise ValueError(f"{where}: rule {i} stages_done must be an integer, not {count!r}")
+                raise TaskError(f"{where}: rule {i} stages_done must be an integer, not {count!r}")
             if not 0 <= count <= self.n_stages:
-                raise ValueError(
+                raise TaskError(
                     f"{where}: rule {i} stages_done {count} is outside 0 to {self.n_stages}"
                 )
             if not isinstance(rule.pattern, str) or not rule.pattern:
-                raise ValueError(f"{where}: rule {i} pattern must be a non-empty regex string")
+                raise TaskError(f"{where}: rule {i} pattern must be a non-empty regex string")
             try:
                 re.compile(rule.pattern, re.IGNORECASE)
             except re.error as e:
-                raise ValueError(f"{where}: rule {i} pattern {rule.pattern!r}: {e}") from e
+                raise TaskError(f"{where}: rule {i} pattern {rule.pattern!r}: {e}") from e
 
     def __hash__(self):
         return hash((self.name, self.stages, tuple(self.keywords.items()), self.rules))
@@ -211,7 +215,7 @@ def get_task(name: str) -> TaskStages:
         return TASKS[name]
     close = difflib.get_close_matches(name, TASKS, n=1)
     hint = f"; did you mean {close[0]!r}?" if close else ""
-    raise ValueError(
+    raise TaskError(
         f"unknown task {name!r}{hint} (known tasks: {', '.join(sorted(TASKS))}; "
         "a task of your own can be loaded from a TOML file)"
     )
@@ -227,21 +231,21 @@ def load_task(path: str | Path) -> TaskStages:
         with path.open("rb") as f:
             data = tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from e
+        raise TaskError(f"{path}: not valid TOML: {e}") from e
     if unknown := sorted(set(data) - {"name", "stages", "keywords", "rules"}):
-        raise ValueError(
+        raise TaskError(
             f"{path}: unknown key(s) {', '.join(unknown)} (known: name, stages, keywords, rules)"
         )
     if missing := [key for key in ("name", "stages") if key not in data]:
-        raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
+        raise TaskError(f"{path}: missing key(s) {', '.join(missing)}")
     rules = data.get("rules", [])
     if not isinstance(rules, list):
-        raise ValueError(f"{path}: rules must be an array of tables ([[rules]])")
+        raise TaskError(f"{path}: rules must be an array of tables ([[rules]])")
     for i, rule in enumerate(rules, 1):
         if not isinstance(rule, dict) or set(rule) != {"pattern", "stages_done"}:
-            raise ValueError(f"{path}: rule {i} must have exactly the keys pattern and stages_done")
+            raise TaskError(f"{path}: rule {i} must have exactly the keys pattern and stages_done")
     if not isinstance(data["stages"], list):
-        raise ValueError(f"{path}: stages must be a list of stage names")
+        raise TaskError(f"{path}: stages must be a list of stage names")
     try:
         return TaskStages(
             name=data["name"],
@@ -250,4 +254,4 @@ def load_task(path: str | Path) -> TaskStages:
             rules=tuple(PhraseRule(**rule) for rule in rules),
         )
     except ValueError as e:
-        raise ValueError(f"{path}: {e}") from e
+        raise TaskError(f"{path}: {e}") from e
