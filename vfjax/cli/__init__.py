@@ -2,9 +2,9 @@
 
 Each step's commands live in a module of this package, imported here by name; a module imports
 at its top only typer and stdlib-only modules (`vfjax.config`, `vfjax.formats.errors`), and
-numpy, jax, torch, lerobot or MuJoCo inside the command that needs them, so
-`vf --help`, `vf config` and a refused argument answer without loading any of them. Errors reach one handler
-(`vfjax.cli.errors`): `error: ...` in red on stderr, exit code 2.
+numpy, jax, torch, lerobot or MuJoCo inside the command that needs them, so `vf --help`,
+`vf config` and a refused argument answer without loading any of them. Errors reach one
+handler (`vfjax.cli.errors`): `error: ...` in red on stderr, exit code 2.
 """
 
 from __future__ import annotations
