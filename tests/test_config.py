@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vfjax import labels as L
-from vfjax.config import CONFIGS, LabelConfig, ModelConfig, get_config, override
+from vfjax.config import CONFIGS, ConfigError, LabelConfig, ModelConfig, get_config, override
 
 
 def test_paper_main_holds_the_papers_defaults():
@@ -77,10 +77,43 @@ def test_overrides_parse_to_the_field_type_and_revalidate():
     )
     assert (cfg.labels.gamma, cfg.model.seq_len, cfg.labels.use_takeovers) == (0.95, 32, False)
     assert get_config("paper-main").labels.gamma == 0.99  # the registry is untouched
-    with pytest.raises(ValueError, match="not a valid"):
+    with pytest.raises(ValueError, match="'long' is not an integer"):
         override(cfg, ["model.seq_len=long"])
     with pytest.raises(ValueError, match="gamma must be in"):
         override(cfg, ["labels.gamma=1.5"])
+
+
+def test_overrides_do_not_depend_on_their_order():
+    # labels.ambiguous_s must stay >= labels.lead_s: each order of the two reaches the same config.
+    pairs = ["labels.lead_s=6", "labels.ambiguous_s=8"]
+    a = override(get_config("paper-main"), pairs)
+    b = override(get_config("paper-main"), pairs[::-1])
+    assert a == b and (a.labels.lead_s, a.labels.ambiguous_s) == (6.0, 8.0)
+    assert override(a, ["train.lr=1e-3", "train.lr=2e-3"]).train.lr == 2e-3  # the last one wins
+
+
+@pytest.mark.parametrize(
+    "assignment, message",
+    [
+        ("train.pos_weight_clip=0.1", r"'0\.1' is not 2 numbers, e\.g\. 0\.1,10"),
+        ("train.pos_weight_clip=0.1,nan", "is not 2 numbers"),
+        ("train.seeed=1", r"train has no field 'seeed'; did you mean train\.seed\? \(fields: lr, "),
+        ("trian.lr=1", r"no section 'trian' \(sections: labels, model, train, data\)"),
+        ("train.lr", "is not of the form section.field=value"),
+        ("labels.use_takeovers=maybe", "'maybe' is not true or false"),
+        ("labels.lead_s=9", r"--set: labels.ambiguous_s \(5.0\) must be >= labels.lead_s \(9.0\)"),
+    ],
+)
+def test_bad_overrides_say_what_a_value_must_be(assignment, message):
+    with pytest.raises(ConfigError, match=message):
+        override(get_config("paper-main"), [assignment])
+
+
+def test_the_live_configuration_needs_no_episode_length():
+    live, main = get_config("paper-live"), get_config("paper-main")
+    assert live.model.time_features == "horizon" and main.model.time_features == "paper"
+    assert dataclasses.replace(live.model, time_features="paper") == main.model
+    assert (live.labels, live.train, live.data) == (main.labels, main.train, main.data)
 
 
 def test_label_config_becomes_traced_parameters():

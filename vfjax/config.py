@@ -228,47 +228,74 @@ def config_from_dict(d: dict[str, Any]) -> Config:
 
 
 def override(cfg: Config, assignments: list[str]) -> Config:
-    """Apply `section.field=value` assignments (values parsed to the field's type)."""
+    """Apply `section.field=value` assignments (values parsed to the field's type).
+
+    All assignments are applied before any section is validated, so their order never matters
+    (`labels.lead_s=6 labels.ambiguous_s=8` works either way round); a later assignment of the
+    same field wins.
+    """
+    sections = {name: dataclasses.asdict(getattr(cfg, name)) for name in _SECTIONS}
     for assignment in assignments:
         key, sep, raw = assignment.partition("=")
         section, _, name = key.strip().partition(".")
         _check(
-            bool(sep and name), f"override {assignment!r} is not of the form section.field=value"
+            bool(sep and name),
+            f"--set {assignment!r} is not of the form section.field=value (e.g. train.lr=3e-4)",
         )
         _check(
-            section in ("labels", "model", "train", "data"),
-            f"override {assignment!r}: no section {section!r} (labels, model, train, data)",
+            section in _SECTIONS,
+            f"--set {assignment!r}: no section {section!r} (sections: {', '.join(_SECTIONS)})",
         )
-        sub = getattr(cfg, section)
-        fields = {f.name: f for f in dataclasses.fields(sub)}
+        kind = type(getattr(cfg, section))
+        fields = [f.name for f in dataclasses.fields(kind)]
         if name not in fields:
             close = difflib.get_close_matches(name, fields, n=1)
             hint = f"; did you mean {section}.{close[0]}?" if close else ""
-            raise ConfigError(f"override {assignment!r}: {section} has no field {name!r}{hint}")
-        hints = typing.get_type_hints(type(sub))
-        value = _parse(raw.strip(), hints[name], assignment)
-        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(sub, **{name: value})})
-    return cfg
+            raise ConfigError(
+                f"--set {assignment!r}: {section} has no field {name!r}{hint} "
+                f"(fields: {', '.join(fields)})"
+            )
+        hints = typing.get_type_hints(kind)
+        sections[section][name] = _parse(raw.strip(), hints[name], assignment)
+    built = {}
+    for section in _SECTIONS:
+        kind = type(getattr(cfg, section))
+        try:
+            built[section] = kind(**sections[section])
+        except ConfigError as e:
+            raise ConfigError(f"--set: {e}") from None
+    return dataclasses.replace(cfg, **built)
+
+
+_SECTIONS = ("labels", "model", "train", "data")
 
 
 def _parse(raw: str, kind: Any, assignment: str) -> Any:
+    what = {bool: "true or false", int: "an integer", float: "a finite number"}
     try:
         if kind is bool:
             if raw.lower() not in ("true", "false", "1", "0"):
-                raise ConfigError(raw)
+                raise ValueError(raw)
             return raw.lower() in ("true", "1")
         if kind is int:
             return int(raw)
         if kind is float:
             value = float(raw)
             if not math.isfinite(value):
-                raise ConfigError(raw)
+                raise ValueError(raw)
             return value
         if typing.get_origin(kind) is tuple:
-            return tuple(float(x) for x in raw.strip("()").split(","))
+            n = len(typing.get_args(kind))
+            what[kind] = f"{n} numbers, e.g. {','.join(['0.1', '10'][:n])}"
+            values = tuple(float(x) for x in raw.strip("()").split(","))
+            if len(values) != n or not all(map(math.isfinite, values)):
+                raise ValueError(raw)
+            return values
         return raw
     except ValueError:
-        raise ConfigError(f"override {assignment!r}: {raw!r} is not a valid {kind}") from None
+        raise ConfigError(
+            f"--set {assignment!r}: {raw!r} is not {what.get(kind, f'a valid {kind}')}"
+        ) from None
 
 
 # ------------------------------------------------------------------------------ the registry
@@ -297,6 +324,17 @@ register(
             "The paper's main dual-head configuration (Table I): six views of DINOv3 ViT-L/16 "
             "CLS, d_model 256, 2 layers, 4 heads, seq_len 16, MC-smooth labels, single-point V_bin."
         ),
+    )
+)
+register(
+    Config(
+        name="paper-live",
+        description=(
+            "paper-main with time features a live robot can supply: seconds elapsed and t over a "
+            "nominal horizon (model.nominal_horizon_s: set it to your episodes' time limit) in "
+            "place of the fraction of the episode, whose length is known only afterwards."
+        ),
+        model=ModelConfig(time_features="horizon"),
     )
 )
 register(
