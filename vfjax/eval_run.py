@@ -21,7 +21,7 @@ from vfjax.formats import atomic
 from vfjax.formats.predictions import PREDICTIONS_FILE
 from vfjax.predict import members_subset, pred_member, predict
 from vfjax.report import member_title, write_members_index, write_report, write_sweep_report
-from vfjax.rundir import RunInfo, load_run
+from vfjax.rundir import RunDirError, RunInfo, load_run
 
 SWEEP_MARKER = "sweep.json"  # what `vf sweep` writes in a sweep directory
 
@@ -29,17 +29,17 @@ SWEEP_MARKER = "sweep.json"  # what `vf sweep` writes in a sweep directory
 def run_inputs(run: RunInfo, store_url=None, annotation_dirs=None, task_file=None):
     """(store, stages, annotations) of a run: its own store and task unless given others."""
     from vfjax.data import store_annotations
-    from vfjax.formats.stages import get_task, load_task
+    from vfjax.formats.stages import load_task
     from vfjax.formats.store import open_store
 
     url = store_url or run.store_url
     if url is None:
-        raise ValueError(f"{run.run_dir}: assets.json names no feature store; pass --store")
+        raise RunDirError(f"{run.run_dir}: assets.json names no feature store; pass --store")
     fs = open_store(url)
     for key, want in (("n_views", run.cfg.model.n_views), ("view_dim", run.cfg.model.view_dim)):
         if getattr(fs, key) != want:
-            raise ValueError(f"{url}: {key} is {getattr(fs, key)}, the run was trained on {want}")
-    stages = load_task(task_file) if task_file else get_task(run.task)
+            raise RunDirError(f"{url}: {key} is {getattr(fs, key)}, the run was trained on {want}")
+    stages = load_task(task_file) if task_file else run.stages()
     dirs = annotation_dirs or run.assets.get("annotations")
     anns, _ = store_annotations(fs, stages, dirs)
     return fs, stages, anns

@@ -39,12 +39,14 @@ class RunDirError(VfError):
 
 def run_assets(fs, stages, store_url: str, annotations=None) -> dict[str, Any]:
     """The assets a run records about its inputs: the store (its URL and header, so that
-    export and evaluation work without it), the encoder, the task and the annotation
+    export and evaluation work without it), the encoder, the task (its name and the whole
+    vocabulary, so that a task file need not be passed again) and the annotation
     directories (None: each dataset's own `annotations/`)."""
     return {
         "store": {"url": str(store_url), "meta": fs.meta},
         "encoder": fs.provenance(),
         "task": stages.name,
+        "task_stages": stages.to_dict(),  # the whole vocabulary: a task file's is not registered
         "annotations": [str(a) for a in annotations] if annotations else None,
     }
 
@@ -83,6 +85,16 @@ class RunInfo:
     @property
     def task(self) -> str:
         return self.assets.get("task") or self.cfg.data.task
+
+    def stages(self):
+        """The run's task (vfjax.formats.stages.TaskStages): the one it was trained with, kept in
+        assets.json, or for a run of an older version the registered task of its name."""
+        from vfjax.formats.stages import get_task, task_from_dict
+
+        kept = self.assets.get("task_stages")
+        if kept is None:
+            return get_task(self.task)
+        return task_from_dict(kept, f"{self.run_dir}/{ASSETS_FILE} task_stages")
 
     def store_meta(self) -> dict[str, Any]:
         """The feature store's header: kept in assets.json by `vf train`, else read from the

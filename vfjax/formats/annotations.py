@@ -24,11 +24,19 @@ from vfjax.formats.errors import VfError
 from vfjax.formats.stages import StageMatchError, TaskStages
 
 OUTCOMES = ("success", "failure")
+# The outcome of an intervals.csv row not annotated yet (what `vf annotations init` writes): the
+# row is read as if it were absent, so the episode's outcome is the dataset's or stays unknown.
+UNKNOWN = "unknown"
+# An optional intervals.csv column: the episode's length as the template was written. When given
+# it must match the dataset's (within DURATION_TOL_S), which catches a table of another dataset.
+DURATION_COLUMN = "duration_s"
+DURATION_TOL_S = 0.05
 MAX_INTERVALS = 3
 FAILURES_CSV, INTERVALS_CSV, SEVERITY_CSV = "failures.csv", "intervals.csv", "severity.csv"
 PAIR_COLUMNS = tuple(f"{end}_{j}" for j in range(1, MAX_INTERVALS + 1) for end in ("start", "end"))
 FAILURES_COLUMNS = ("episode", "t_fail", "stages_done", "reason")
 INTERVALS_COLUMNS = ("episode", "outcome", *PAIR_COLUMNS, "stages_done", "reason")
+TEMPLATE_COLUMNS = ("episode", "outcome", DURATION_COLUMN, *PAIR_COLUMNS, "stages_done", "reason")
 SEVERITY_COLUMNS = ("episode", "interval", "severity")
 # Columns a file must have; the others may be left out of a hand-written file and read as blank.
 _REQUIRED = {
@@ -38,7 +46,7 @@ _REQUIRED = {
 }
 _KNOWN = {
     FAILURES_CSV: FAILURES_COLUMNS,
-    INTERVALS_CSV: INTERVALS_COLUMNS,
+    INTERVALS_CSV: (*INTERVALS_COLUMNS, DURATION_COLUMN),
     SEVERITY_CSV: SEVERITY_COLUMNS,
 }
 _PAIR = re.compile(r"(start|end)_([1-9]\d*)")
@@ -334,12 +342,30 @@ def _parse_intervals(rows, episodes, task) -> dict[int, _Outcome]:
         episode = _episode(row, episodes, seen)
         if episode is None:
             continue
+        duration_s = episodes[episode].duration_s
+        recorded = row.number(DURATION_COLUMN)
+        if recorded is not None and abs(recorded - duration_s) > DURATION_TOL_S:
+            row.problem(
+                f"{DURATION_COLUMN} {_seconds(recorded)} s does not match the episode's "
+                f"{_seconds(duration_s)} s (a table written for another dataset?)"
+            )
         word = row.cells.get("outcome", "").lower()
+        if word == UNKNOWN:
+            filled = [c for c in (*PAIR_COLUMNS, "stages_done") if row.cells.get(c)]
+            if filled:
+                row.problem(
+                    f"outcome unknown, but {', '.join(filled)} filled in "
+                    "(set the outcome to success or failure)"
+                )
+            continue  # not annotated yet: as if the row were absent
         outcome = word if word in OUTCOMES else None
         if outcome is None:
             shown = repr(row.cells.get("outcome", "")) if word else "blank"
-            row.problem(f"outcome {shown} is not one of {', '.join(OUTCOMES)}")
-        pairs = _parse_pairs(row, episodes[episode].duration_s)
+            row.problem(
+                f"outcome {shown} is not one of {', '.join(OUTCOMES)} (or {UNKNOWN}, not yet "
+                "annotated)"
+            )
+        pairs = _parse_pairs(row, duration_s)
         stages_done = row.stages_done(task)
         if outcome == "success" and stages_done is not None:
             row.problem(
@@ -601,6 +627,67 @@ def write_annotations(
     finally:
         for tmp, _ in written:
             tmp.unlink(missing_ok=True)
+
+
+TASK_FILE = "task.toml"  # a task file beside the tables: the dataset's own stage vocabulary
+SIM_RECORD = "sim.json"  # what `vf sim` writes beside its tables (it names a registered task)
+
+
+def directory_task(directory: str | Path) -> TaskStages | None:
+    """The task an annotation directory declares: its `task.toml`, else the registered task that
+    `vf sim`'s record names; None when it declares none."""
+    import json
+
+    from vfjax.formats.stages import TASKS, load_task
+
+    directory = Path(directory)
+    if (directory / TASK_FILE).is_file():
+        return load_task(directory / TASK_FILE)
+    try:
+        name = json.loads((directory / SIM_RECORD).read_text()).get("task")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return TASKS.get(name) if isinstance(name, str) else None
+
+
+def write_template(directory: str | Path, episodes: Mapping[int, EpisodeInfo]) -> list[Path]:
+    """Start the annotation tables of a dataset: intervals.csv with one row per episode (its
+    `duration_s`, the outcome the dataset records or `unknown`, everything else blank to fill in)
+    and failures.csv and severity.csv with their header only. Existing tables are never
+    overwritten (AnnotationError names them); returns the files written."""
+    _check_inputs(episodes, {})
+    directory = Path(directory)
+    names = (FAILURES_CSV, INTERVALS_CSV, SEVERITY_CSV)
+    if existing := [directory / n for n in names if (directory / n).exists()]:
+        raise AnnotationError(
+            [
+                Problem(str(p), None, None, "exists; not overwritten (edit it instead)")
+                for p in existing
+            ]
+        )
+    blank = [""] * (len(TEMPLATE_COLUMNS) - 3)
+    body = [
+        [str(e), info.outcome or UNKNOWN, _seconds(info.duration_s), *blank]
+        for e, info in sorted(episodes.items())
+    ]
+    tables = {
+        FAILURES_CSV: [list(FAILURES_COLUMNS)],
+        INTERVALS_CSV: [list(TEMPLATE_COLUMNS), *body],
+        SEVERITY_CSV: [list(SEVERITY_COLUMNS)],
+    }
+    directory.mkdir(parents=True, exist_ok=True)
+    written: list[tuple[Path, Path]] = []
+    try:
+        for name, rows in tables.items():
+            tmp = atomic.tmp_path(directory / name)
+            written.append((tmp, directory / name))
+            with tmp.open("w", encoding="utf-8", newline="") as f:
+                csv.writer(f, lineterminator="\n").writerows(rows)
+        atomic.replace_files(written)
+    finally:
+        for tmp, _ in written:
+            tmp.unlink(missing_ok=True)
+    return [final for _, final in written]
 
 
 def takeover_segments(flag, t, end_s: float) -> list[tuple[float, float]]:

@@ -10,6 +10,7 @@ one they name ("dropped the peg"), are handled by per-task phrase rules, which a
 from __future__ import annotations
 
 import difflib
+import json
 import re
 import tomllib
 from collections.abc import Mapping
@@ -108,6 +109,31 @@ class TaskStages:
                 re.compile(rule.pattern, re.IGNORECASE)
             except re.error as e:
                 raise TaskError(f"{where}: rule {i} pattern {rule.pattern!r}: {e}") from e
+
+    def to_dict(self) -> dict:
+        """The task as plain JSON values (what a run keeps in assets.json); `task_from_dict`
+        reads it back."""
+        return {
+            "name": self.name,
+            "stages": list(self.stages),
+            "keywords": {stage: list(terms) for stage, terms in self.keywords.items()},
+            "rules": [{"pattern": r.pattern, "stages_done": r.stages_done} for r in self.rules],
+        }
+
+    def to_toml(self) -> str:
+        """The task as a TOML file `load_task` reads back (the format of docs/annotations.md)."""
+
+        def q(text: str) -> str:
+            return json.dumps(text)  # a JSON string is a TOML basic string
+
+        lines = [f"name = {q(self.name)}", f"stages = [{', '.join(map(q, self.stages))}]"]
+        if self.keywords:
+            lines += ["", "[keywords]"]
+            lines += [f"{q(k)} = [{', '.join(map(q, v))}]" for k, v in self.keywords.items()]
+        for rule in self.rules:
+            lines += ["", "[[rules]]", f"pattern = {q(rule.pattern)}"]
+            lines += [f"stages_done = {rule.stages_done}"]
+        return "\n".join(lines) + "\n"
 
     def __hash__(self):
         return hash((self.name, self.stages, tuple(self.keywords.items()), self.rules))
@@ -221,15 +247,32 @@ def get_task(name: str) -> TaskStages:
     )
 
 
+def task_from_dict(data: Mapping, where: str = "task") -> TaskStages:
+    """A task from `TaskStages.to_dict`'s form (a run's assets.json); TaskError names `where`."""
+    try:
+        return TaskStages(
+            name=data["name"],
+            stages=tuple(data["stages"]),
+            keywords=dict(data.get("keywords") or {}),
+            rules=tuple(PhraseRule(**rule) for rule in data.get("rules") or ()),
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise TaskError(f"{where}: not a task ({e})") from e
+
+
 def load_task(path: str | Path) -> TaskStages:
     """A task from a TOML file: name, stages, optional [keywords] and [[rules]].
 
-    The format is in docs/annotations.md; a bad file raises ValueError naming it.
+    The format is in docs/annotations.md; a missing or bad file raises TaskError naming it.
     """
     path = Path(path)
     try:
         with path.open("rb") as f:
             data = tomllib.load(f)
+    except FileNotFoundError:
+        raise TaskError(f"{path}: no such task file (vf task init writes one)") from None
+    except IsADirectoryError:
+        raise TaskError(f"{path}: is a directory, not a task file") from None
     except tomllib.TOMLDecodeError as e:
         raise TaskError(f"{path}: not valid TOML: {e}") from e
     if unknown := sorted(set(data) - {"name", "stages", "keywords", "rules"}):
