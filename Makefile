@@ -63,7 +63,7 @@ format: setup
 	$(BIN)/ruff check --fix vfjax features experiments tests
 	$(BIN)/ruff format vfjax features experiments tests
 
-# The main job end to end on data the project makes itself; DEMO_ARGS="--weights DIR" for real
+# The main job end to end on data the project makes itself; DEMO_ARGS="--encoder-weights DIR" for real
 # DINOv3 weights (or set VF_DINOV3_WEIGHTS). An interrupted demo continues where it stopped.
 DEMO_ARGS ?=
 demo: setup

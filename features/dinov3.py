@@ -311,7 +311,7 @@ def _load_hub_file(path: Path, config: DINOv3ViTConfig) -> DINOv3ViTModel:
     if "cls_token" in hub and hub["cls_token"].shape[-1] != config.hidden_size:
         raise EncoderError(
             f"encoder weights {path}: width {hub['cls_token'].shape[-1]}, but the size asks for "
-            f"{config.hidden_size} (pass the matching --size)"
+            f"{config.hidden_size} (pass the matching --encoder-size)"
         )
     if "storage_tokens" in hub:
         config = copy.deepcopy(config)

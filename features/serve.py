@@ -104,13 +104,13 @@ def build_encoder(
         raise ExportError("the export's encoder has no named size; pass --encoder vit-s16/b16/l16")
     if enc.get("size") and size != enc["size"] and not allow_other_encoder:
         raise ExportError(
-            f"--encoder {size}, but the feature store was encoded with {enc['name']} "
+            f"--encoder-size {size}, but the feature store was encoded with {enc['name']} "
             f"({encoder_provenance(enc)})"
         )
     if weights is None:
         if not enc.get("random_init"):
             raise ExportError(
-                f"the export's features come from {encoder_provenance(enc)}; pass --weights "
+                f"the export's features come from {encoder_provenance(enc)}; pass --encoder-weights "
                 "with those weights"
             )
         model, info = load_model(None, size=size, random_init=True, seed=int(enc.get("seed") or 0))
@@ -119,7 +119,7 @@ def build_encoder(
         want = enc.get("weights_sha256")
         if want != info["weights_sha256"] and not allow_other_encoder:
             raise ExportError(
-                f"--weights {weights} (sha256 {info['weights_sha256'][:12]}...) are not the "
+                f"--encoder-weights {weights} (sha256 {info['weights_sha256'][:12]}...) are not the "
                 f"weights the feature store was made with ({encoder_provenance(enc)}); pass "
                 "--allow-other-encoder to serve anyway"
             )
@@ -231,7 +231,7 @@ class Critic:
         if o.threshold is not None:
             if not 0.0 <= o.threshold <= 1.0:
                 raise ExportError(f"--threshold {o.threshold} is not in [0, 1]")
-            return float(o.threshold), "--threshold"
+            return float(o.threshold), "--p-fail-threshold"
         if o.threshold_rule == "conformal":
             if alert.get("conformal_threshold") is None:
                 raise ExportError("the export's evaluation recorded no conformal threshold")

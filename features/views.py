@@ -103,6 +103,20 @@ ALOHA_VIEWS = ViewSet(
 )
 
 
+# Where a new views file puts each camera's ROI before the user moves it: the centre of the
+# image, lower half (where a wrist camera sees the fingers and a fixed camera the table).
+DEFAULT_ROI: Box = (0.25, 0.35, 0.75, 0.95)
+
+
+def views_for_cameras(cameras, source: str = "the dataset's cameras") -> ViewSet:
+    """A start for a dataset's views: every camera whole, then one ROI of each (DEFAULT_ROI),
+    named after the camera key's last part, in the paper's order (cameras, then their ROIs)."""
+    names = [c.removeprefix("observation.images.").replace(".", "_") for c in cameras]
+    whole = [View(n, c) for n, c in zip(names, cameras, strict=True)]
+    rois = [View(f"{n}_roi", c, DEFAULT_ROI) for n, c in zip(names, cameras, strict=True)]
+    return ViewSet(tuple(whole + rois), source=source)
+
+
 def load_views(path: str | Path | None) -> ViewSet:
     """The views of a TOML file, or the ALOHA default when path is None."""
     if path is None:

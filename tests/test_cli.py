@@ -136,12 +136,17 @@ def test_annotations_check_summarises_a_valid_directory(shared_dir, tmp_path):
         str(tmp_path),
         "--source",
         "expert",
+        "--task",
+        "sandwich",
     )
     assert res.exit_code == 0, res.output
     assert "12 episodes" in res.stdout
     assert "12 (11 success, 1 failure)" in res.stdout
     assert "4: 1" in res.stdout and "1 successful episodes with a recovered mistake" in res.stdout
-    res = run("annotations", "check", str(shared_dir / G1), "--annotations", str(tmp_path))
+    res = run(
+        "annotations", "check", str(shared_dir / G1), "--annotations", str(tmp_path),
+        "--task", "sandwich",
+    )  # fmt: skip
     assert "outcome unknown, left out: 10 episode(s)" in res.stdout
 
 
@@ -149,7 +154,10 @@ def test_annotations_check_lists_every_problem_with_file_and_line(shared_dir, tm
     (tmp_path / "failures.csv").write_text(
         "episode,t_fail,stages_done,reason\n3,1000,,couldn't pick lettuce\n44,1.0,2,two patties\n"
     )
-    res = run("annotations", "check", str(shared_dir / G1), "--annotations", str(tmp_path))
+    res = run(
+        "annotations", "check", str(shared_dir / G1), "--annotations", str(tmp_path),
+        "--task", "sandwich",
+    )  # fmt: skip
     assert res.exit_code == 2
     assert "2 annotation problem(s)" in res.output
     assert "failures.csv:2: episode 3: t_fail 1000.0 s is outside the episode" in res.output
@@ -161,13 +169,14 @@ def test_annotations_check_lists_every_problem_with_file_and_line(shared_dir, tm
 # ------------------------------------------------------------------------ the app shell
 
 
-JOB_ORDER = ["views", "annotations", "extract", "labels", "train", "sweep", "eval", "weights",
-             "export", "serve", "replay", "sim", "demo", "config"]  # fmt: skip
+JOB_ORDER = ["views", "task", "annotations", "extract", "config", "labels", "train", "sweep",
+             "eval", "weights", "export", "serve", "replay", "sim", "demo"]  # fmt: skip
+PANELS = ["1. Set up", "2. Features", "3. Train", "4. Evaluate", "Data of its own"]
 
 
 def _help_rows(text: str) -> dict[str, str]:
-    """The Commands table of `vf --help`: each command's summary, its wrapped lines joined."""
-    table = text[text.index("Commands") :]
+    """The command panels of `vf --help`: each command's summary, its wrapped lines joined."""
+    table = text[text.index("1. Set up") :]
     rows: dict[str, str] = {}
     for line in table.splitlines():
         m = re.match(r"^│ (\S+)?\s+(.*?)\s*│$", line)
@@ -187,7 +196,9 @@ def test_help_lists_the_steps_in_the_order_of_the_job_with_whole_summaries():
     assert res.exit_code == 0
     rows = _help_rows(res.stdout)
     assert list(rows) == JOB_ORDER
-    for name, target, _ in COMMANDS:
+    titles = [line for line in res.stdout.splitlines() if line.startswith("╭─ ")][1:]
+    assert [t.removeprefix("╭─ ")[: len(p)] for t, p in zip(titles, PANELS, strict=True)] == PANELS
+    for name, target, _, _ in COMMANDS:
         doc = target.info.help if isinstance(target, typer.Typer) else inspect.getdoc(target)
         first = " ".join(doc.split("\n\n")[0].split())
         assert rows[name] == first, name  # the whole first paragraph, not a cut
@@ -268,7 +279,7 @@ def test_a_missing_extra_is_named_in_one_line(tmp_path, missing, args, extra):
 def test_every_extra_a_command_names_is_one_of_pyproject():
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     declared = set(pyproject["project"]["optional-dependencies"])
-    assert {e for _, _, extras in COMMANDS for e in extras} <= declared
+    assert {e for _, _, extras, _ in COMMANDS for e in extras} <= declared
 
 
 def test_an_error_is_one_red_line_and_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
@@ -341,14 +352,14 @@ def test_torch_side_options_restate_the_library_defaults():
     options = dict(stride_s="stride_s", batch_size="batch_size", features_dtype="features_dtype",
                    skip_bad_episodes="skip_bad_episodes", force="force")  # fmt: skip
     _same(cli, _fields(Options), options)
-    _same(cli, _defaults(dinov3.load_model), {"seed": "seed", "size": "size"})
+    _same(cli, _defaults(dinov3.load_model), {"seed": "seed", "encoder_size": "size"})
     _same(cli, _defaults(dinov3.ViewEncoder.__init__), {"bf16": "bf16", "tf32": "tf32"})
-    assert cli["size"] == dinov3.DEFAULT_SIZE and cli["resolution"] == dinov3.DEFAULT_RESOLUTION
+    assert cli["encoder_size"] == dinov3.DEFAULT_SIZE and cli["resolution"] == dinov3.DEFAULT_RESOLUTION
 
     cli = _defaults(serve.serve)
     _same(cli, _defaults(CriticServer.__init__), {"host": "host", "port": "port"})
     _same(cli, _defaults(build_encoder), {"bf16": "bf16", "tf32": "tf32"})
-    same = dict(threshold="threshold", threshold_rule="threshold_rule", sustain="sustain",
+    same = dict(p_fail_threshold="threshold", threshold_rule="threshold_rule", sustain="sustain",
                 duration_s="duration_s", max_sessions="max_sessions")  # fmt: skip
     _same(cli, _fields(ServeOptions), same)
     assert int(cli["max_message_mb"] * (1 << 20)) == _fields(ServeOptions)["max_message_bytes"]

@@ -31,7 +31,7 @@ name = "cam_high_roi"
 camera = "observation.images.cam_high"
 box = [0.3, 0.2, 0.7, 0.8]
 """
-FAST = ["--random-init", "--size", "vit-s16", "--resolution", "32", "--batch-size", "8"]
+FAST = ["--random-init", "--encoder-size", "vit-s16", "--resolution", "32", "--batch-size", "8"]
 
 
 def run(*args):
@@ -47,7 +47,7 @@ def views_file(tmp_path):
 
 def test_extract_refuses_to_run_without_weights(shared_dir, tmp_path, views_file):
     res = run("extract", shared_dir / G1, "--out", tmp_path / "s", "--views", views_file)
-    assert res.exit_code == 2 and "error: no encoder weights: pass --weights" in res.stderr
+    assert res.exit_code == 2 and "error: no encoder weights: pass --encoder-weights" in res.stderr
     assert not (tmp_path / "s").exists()
 
 
@@ -55,8 +55,11 @@ def test_extract_refuses_to_run_without_weights(shared_dir, tmp_path, views_file
     "args, message",
     [
         (["--resolution", "518"], "resolution 518 px is not a multiple of DINOv3's 16-px patch"),
-        (["--size", "vit-h16"], "--size must be one of vit-s16, vit-b16, vit-l16"),
-        (["--weights", "/no/such.pth"], "--weights and --random-init are exclusive"),
+        (["--encoder-size", "vit-h16"], "--encoder-size must be one of vit-s16, vit-b16, vit-l16"),
+        (
+            ["--encoder-weights", "/no/such.pth"],
+            "--encoder-weights and --random-init are exclusive",
+        ),
     ],
 )
 def test_extract_bad_settings(shared_dir, tmp_path, views_file, args, message):

@@ -44,7 +44,7 @@ def chain(tmp_path_factory):
     dataset = tiny.write_v2(tmp / "ds", lengths=(30, 45, 70))
     run(
         "extract", dataset, "--out", tmp / "store", "--views", tmp / "views.toml",
-        "--random-init", "--size", "vit-s16", "--resolution", "32", "--batch-size", "8",
+        "--random-init", "--encoder-size", "vit-s16", "--resolution", "32", "--batch-size", "8",
         "--features-dtype", "float32", "--stride-s", "0.5",
     )  # fmt: skip
     run(
@@ -213,10 +213,11 @@ def test_serve_refuses_a_missing_export_and_an_encoder_it_cannot_rebuild(chain, 
     config["encoder"] |= {"random_init": False, "weights": "/w/dinov3", "weights_sha256": "ab" * 32}
     (other / "config.json").write_text(json.dumps(config))
     res = runner.invoke(app, ["serve", str(other)])
-    assert res.exit_code == 2 and "pass --weights with those weights" in res.output
-    res = runner.invoke(app, ["serve", str(chain["tmp"] / "export"), "--encoder", "vit-b16"])
-    assert res.exit_code == 2 and "--encoder vit-b16, but the feature store was encoded with" in (
-        res.output
+    assert res.exit_code == 2 and "pass --encoder-weights with those weights" in res.output
+    res = runner.invoke(app, ["serve", str(chain["tmp"] / "export"), "--encoder-size", "vit-b16"])
+    assert (
+        res.exit_code == 2
+        and "--encoder-size vit-b16, but the feature store was encoded with" in (res.output)
     )
 
 
@@ -231,7 +232,7 @@ def test_vf_serve_as_a_process_answers_a_client(chain, vf_exe):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cmd = [vf_exe, "serve", str(chain["tmp"] / "export"), "--host", "127.0.0.1", "--port",
-           str(port), "--threshold", "0.25"]  # fmt: skip
+           str(port), "--p-fail-threshold", "0.25"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     uri = f"ws://127.0.0.1:{port}"
     try:
@@ -241,7 +242,7 @@ def test_vf_serve_as_a_process_answers_a_client(chain, vf_exe):
         assert health(uri), proc.stdout.read() if proc.poll() is not None else "no health"
         with CriticClient(uri) as c:
             assert c.metadata["threshold"] == 0.25
-            assert c.metadata["threshold_source"] == "--threshold"
+            assert c.metadata["threshold_source"] == "--p-fail-threshold"
             answer = c.infer(*_tick(0))
             assert answer["window"] == 1 and answer["alert"] == (answer["p_fail"] >= 0.25)
     finally:

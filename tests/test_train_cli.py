@@ -24,7 +24,7 @@ def store(shared_dir, tmp_path_factory):
     (tmp / "views.toml").write_text(VIEWS)
     res = run(
         "extract", shared_dir / G1, "--out", tmp / "store", "--views", tmp / "views.toml",
-        "--random-init", "--size", "vit-s16", "--resolution", "32", "--batch-size", "16",
+        "--random-init", "--encoder-size", "vit-s16", "--resolution", "32", "--batch-size", "16",
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     return tmp / "store"

@@ -47,7 +47,7 @@ def test_vf_mask_zeros_exactly_where_v_bin_below_threshold():
     expected = np.where(flag, 9.0, np.where(v_bin < 0.5, 0.0, 1.0))
     np.testing.assert_array_equal(w, expected)
     assert w[2] == 1.0 and w[3] == 0.0  # 0.5 is kept, 0.49 is masked
-    w = W.vf_mask(flag, v_bin, W.WeightParams(threshold=0.25))
+    w = W.vf_mask(flag, v_bin, W.WeightParams(v_bin_threshold=0.25))
     np.testing.assert_array_equal(w[~flag] == 0, (v_bin < 0.25)[~flag])
 
 
@@ -76,7 +76,7 @@ def test_awr_flat_is_one_and_clips_at_both_ends():
     assert np.all(w[10:60] == pytest.approx(0.1))
     # in between, exp(A / beta) exactly; beta and H_A are parameters
     ramp = np.linspace(0.0, 0.3, n)
-    p = W.WeightParams(horizon=10, beta=0.5)
+    p = W.WeightParams(horizon=10, awr_beta=0.5)
     w = W.awr(flag, ramp, p)
     a = W.advantage(ramp, 10)
     np.testing.assert_allclose(w[:90], np.exp(a[:90] / 0.5))
@@ -154,7 +154,7 @@ def test_params_are_checked():
     with pytest.raises(ValueError, match="did you mean 'vf-mask'"):
         W.WeightParams(scheme="vfmask")
     with pytest.raises(ValueError, match="beta"):
-        W.WeightParams(beta=0)
+        W.WeightParams(awr_beta=0)
     with pytest.raises(ValueError, match="horizon"):
         W.WeightParams(horizon=0)
 
@@ -381,8 +381,8 @@ def test_cli_passes_every_option_to_the_params(v30, tmp_path):
     from vfjax.cli import app
 
     root, run, _ = v30
-    p = W.WeightParams(scheme="soft", takeover_weight=5.0, threshold=0.4, soft_floor=0.2,
-                       horizon=7, beta=0.5, w_min=0.2, w_max=4.0, all_episodes=True)  # fmt: skip
+    p = W.WeightParams(scheme="soft", takeover_weight=5.0, v_bin_threshold=0.4, soft_floor=0.2,
+                       horizon=7, awr_beta=0.5, w_min=0.2, w_max=4.0, all_episodes=True)  # fmt: skip
     flags = [f"--{k.replace('_', '-')}={v}" for k, v in dataclasses.asdict(p).items()]
     flags = [f for f in flags if not f.startswith("--all-episodes")] + ["--all-episodes"]
     out = tmp_path / "w.parquet"

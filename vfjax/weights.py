@@ -141,7 +141,7 @@ def _iwr(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
 def _vf_mask(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
     flag = _flag(takeover)
     vb = _signal(v_bin, len(flag), "v_bin")
-    return _apply(flag, (vb >= p.threshold).astype(np.float64), p, episode)
+    return _apply(flag, (vb >= p.v_bin_threshold).astype(np.float64), p, episode)
 
 
 def _soft(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
@@ -153,7 +153,7 @@ def _soft(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
 def _awr(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
     flag = _flag(takeover)
     a = advantage(_signal(v_mc, len(flag), "v_mc"), p.horizon, episode)
-    return _apply(flag, np.clip(np.exp(a / p.beta), p.w_min, p.w_max), p, episode)
+    return _apply(flag, np.clip(np.exp(a / p.awr_beta), p.w_min, p.w_max), p, episode)
 
 
 SchemeFn = Callable[[Any, Any, Any, "WeightParams", Any], np.ndarray]
@@ -187,10 +187,10 @@ class WeightParams:
 
     scheme: str = "awr"  # iwr, vf-mask, soft or awr (SCHEMES)
     takeover_weight: float = 9.0  # w on human-takeover frames, every scheme
-    threshold: float = 0.5  # vf-mask: w = 0 where V_bin < threshold
+    v_bin_threshold: float = 0.5  # vf-mask: w = 0 where V_bin < v_bin_threshold
     soft_floor: float = 0.1  # soft: w = floor + (1 - floor) V_bin
     horizon: int = 50  # awr: H_A, in frames of the dataset
-    beta: float = 0.3  # awr: temperature beta_awr
+    awr_beta: float = 0.3  # awr: temperature beta_awr
     w_min: float = 0.1  # awr: clip range of exp(A / beta)
     w_max: float = 9.0
     # False (the paper): takeover-free episodes keep w = 1. True: the critic weight applies to
@@ -205,16 +205,16 @@ class WeightParams:
                 raise WeightsError(f"{name} must be finite, got {value}")
         if self.takeover_weight < 0:
             raise WeightsError(f"takeover_weight must be >= 0, got {self.takeover_weight}")
-        if not 0.0 <= self.threshold <= 1.0:
-            raise WeightsError(f"threshold must be in [0, 1], got {self.threshold}")
+        if not 0.0 <= self.v_bin_threshold <= 1.0:
+            raise WeightsError(f"v_bin_threshold must be in [0, 1], got {self.v_bin_threshold}")
         if not 0.0 <= self.soft_floor <= 1.0:
             raise WeightsError(f"soft_floor must be in [0, 1], got {self.soft_floor}")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
             raise WeightsError(f"horizon must be a whole number of frames, got {self.horizon!r}")
         if self.horizon < 1:
             raise WeightsError(f"horizon must be >= 1 frame, got {self.horizon}")
-        if not self.beta > 0:
-            raise WeightsError(f"beta must be > 0, got {self.beta}")
+        if not self.awr_beta > 0:
+            raise WeightsError(f"awr_beta must be > 0, got {self.awr_beta}")
         if not 0 <= self.w_min <= self.w_max:
             raise WeightsError(f"w_min must be in [0, w_max = {self.w_max}], got {self.w_min}")
 
@@ -368,7 +368,7 @@ def plot_schemes(
     shade(ax)
     ax.plot(t, vm, color="tab:purple", label="$V_{mc}$")
     ax.plot(t, 1 - vb, color="tab:orange", label="$p_{fail} = 1 - V_{bin}$")
-    ax.axhline(1 - p.threshold, color="tab:orange", ls=":", lw=0.8)
+    ax.axhline(1 - p.v_bin_threshold, color="tab:orange", ls=":", lw=0.8)
     ax.set_ylim(-0.05, 1.05)
     ax.set_ylabel("critic")
     ax.legend(loc="upper left", fontsize=8)

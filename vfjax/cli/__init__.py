@@ -18,36 +18,60 @@ from vfjax.cli import annotations, config, demo, evaluate, extract, labels, serv
 from vfjax.cli import weights as weights_cli
 from vfjax.cli.errors import handle
 
-# The steps of the job, in order: each a command function or a group of commands, with the
-# extras of pyproject.toml it needs beyond the core (named when a module of them is missing).
-COMMANDS: tuple[tuple[str, object, tuple[str, ...]], ...] = (
-    ("views", extract.views_app, ("torch",)),
-    ("annotations", annotations.annotations_app, ()),
-    ("extract", extract.extract, ("torch",)),
-    ("labels", labels.labels_app, ("jax",)),
-    ("train", train.train, ("jax",)),
-    ("sweep", train.sweep, ("jax",)),
-    ("eval", evaluate.eval_, ("jax",)),
-    ("weights", weights_cli.weights, ("jax",)),  # its figure is matplotlib's
-    ("export", serve.export, ("jax",)),
-    ("serve", serve.serve, ("torch",)),
-    ("replay", serve.replay, ("torch",)),
-    ("sim", sim.sim, ("sim",)),
-    ("demo", demo.demo, ("jax", "torch", "sim")),
-    ("config", config.config_app, ()),
+# The steps of the job, in order, in the panels of `vf --help`: each a command function or a
+# group of commands, with the extras of pyproject.toml it needs beyond the core (named when a
+# module of them is missing).
+SETUP, FEATURES, TRAIN, USE, WHOLE = (
+    "1. Set up: your robot's views, its task, the annotations",
+    "2. Features: a frozen DINOv3 over every camera view",
+    "3. Train: configurations, labels, runs and sweeps",
+    "4. Evaluate and use the critic",
+    "Data of its own and the whole job",
 )
-EXTRAS = {name: extras for name, _, extras in COMMANDS}
+COMMANDS: tuple[tuple[str, object, tuple[str, ...], str], ...] = (
+    ("views", extract.views_app, ("torch",), SETUP),  # `views draw` decodes video with torch
+    ("task", annotations.task_app, (), SETUP),
+    ("annotations", annotations.annotations_app, (), SETUP),
+    ("extract", extract.extract, ("torch",), FEATURES),
+    ("config", config.config_app, (), TRAIN),
+    ("labels", labels.labels_app, ("jax",), TRAIN),
+    ("train", train.train, ("jax",), TRAIN),
+    ("sweep", train.sweep, ("jax",), TRAIN),
+    ("eval", evaluate.eval_, ("jax",), USE),
+    ("weights", weights_cli.weights, ("jax",), USE),  # its figure is matplotlib's
+    ("export", serve.export, ("jax",), USE),
+    ("serve", serve.serve, ("torch",), USE),
+    ("replay", serve.replay, ("torch",), USE),
+    ("sim", sim.sim, ("sim",), WHOLE),
+    ("demo", demo.demo, ("jax", "torch", "sim"), WHOLE),
+)
+EXTRAS = {name: extras for name, _, extras, _ in COMMANDS}
 
 
 class _Vf(TyperGroup):
     def list_commands(self, ctx) -> list[str]:
-        return [name for name, _, _ in COMMANDS]
+        return [name for name, _, _, _ in COMMANDS]
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except Exception as e:  # a user's error becomes one line; a bug keeps its traceback
             handle(e, EXTRAS.get(ctx.invoked_subcommand, ()))
+
+
+def _help(fn) -> str:
+    """A command's docstring for its --help: each paragraph on one line for the terminal to wrap,
+    except indented ones (the examples), kept as written."""
+    paragraphs = inspect.getdoc(fn).split("\n\n")
+    return "\n\n".join(
+        p if p.startswith("    ") else " ".join(p.split()) for p in paragraphs
+    )
+
+
+def _reflow(group: typer.Typer) -> None:
+    for info in group.registered_commands:
+        if info.help is None and info.callback is not None:
+            info.help = _help(info.callback)
 
 
 def _summary(fn) -> str:
@@ -57,16 +81,22 @@ def _summary(fn) -> str:
 
 app = typer.Typer(
     cls=_Vf,
-    help="vfjax: ValueFormer, a causal transformer value function for robot rollouts.",
+    help="vfjax: ValueFormer, a causal transformer value function for robot rollouts.\n\n"
+    "The steps of the job on your own LeRobot dataset, in order: views init, task init, "
+    "annotations init and check, extract, train (or sweep), eval, weights, export, serve, "
+    "replay. Every command has --help with an example.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-for _name, _target, _ in COMMANDS:
+for _name, _target, _, _panel in COMMANDS:
     if isinstance(_target, typer.Typer):
-        app.add_typer(_target, name=_name)
+        _reflow(_target)
+        app.add_typer(_target, name=_name, rich_help_panel=_panel)
     else:
-        app.command(_name, short_help=_summary(_target))(_target)
+        app.command(
+            _name, help=_help(_target), short_help=_summary(_target), rich_help_panel=_panel
+        )(_target)
 
 
 def main() -> None:

@@ -37,6 +37,7 @@ from typing import Annotated, Any
 
 import typer
 
+from vfjax.cli.encoder import SIZE_NAMES
 from vfjax.cli.errors import check
 from vfjax.formats.errors import VfError
 
@@ -239,11 +240,11 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
                           "--width", str(s.width)]),
              output=dataset, force=["--force"])  # fmt: skip
     if demo.weights is None:
-        enc = ["--random-init", "--size", demo.dinov3_size]
+        enc = ["--random-init", "--encoder-size", demo.dinov3_size]
     elif demo.weights.is_file():  # Meta's .pth names no size; a Hugging Face folder does
-        enc = ["--weights", str(demo.weights), "--size", demo.dinov3_size]
+        enc = ["--encoder-weights", str(demo.weights), "--encoder-size", demo.dinov3_size]
     else:
-        enc = ["--weights", str(demo.weights)]
+        enc = ["--encoder-weights", str(demo.weights)]
     # An interrupted extraction resumes by itself when run again with the same arguments.
     demo.run(Step("extract", ["extract", f"{dataset}=rollout", "--out", str(store), *enc,
                               "--resolution", str(s.resolution)]),
@@ -293,7 +294,7 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
         port = _free_port()
         serve = ["serve", str(out / "export"), "--host", "127.0.0.1", "--port", str(port)]
         if demo.weights:
-            serve += ["--weights", str(demo.weights)]
+            serve += ["--encoder-weights", str(demo.weights)]
         log_path = out / "logs" / "serve.log"
         demo.log("[serve] vf " + " ".join(serve) + "   (in the background)")
         t0 = time.perf_counter()
@@ -371,7 +372,7 @@ def write_demo_report(
     if random_init:
         lines += [
             "> **The encoder was random-initialised** (no DINOv3 weights were given: pass "
-            f"`--weights` or set `{WEIGHTS_ENV}`). Its features carry no visual meaning, so the "
+            f"`--encoder-weights` or set `{WEIGHTS_ENV}`). Its features carry no visual meaning, so the "
             "figures below show the pipeline working end to end, not how well ValueFormer "
             "reads real images; the joint state and the time features still carry the task's "
             "progress.",
@@ -461,15 +462,15 @@ def demo(
     epochs: Annotated[
         int, typer.Option(help="Training epochs (at most; early stopping).")
     ] = DemoSize.epochs,
-    weights: Annotated[
+    encoder_weights: Annotated[
         Path | None,
         typer.Option(
             help="Real DINOv3 weights (Hugging Face folder or Meta's .pth); default: "
             f"${WEIGHTS_ENV}, else a random-initialised encoder (the demo says so)."
         ),
     ] = None,
-    dinov3_size: Annotated[
-        str, typer.Option(help="DINOv3 size: vit-s16, vit-b16 or vit-l16.")
+    encoder_size: Annotated[
+        str, typer.Option(help=f"DINOv3 size: {SIZE_NAMES}.")
     ] = Demo.dinov3_size,
     resolution: Annotated[
         int | None,
@@ -484,24 +485,27 @@ def demo(
     """The whole job on data the project makes itself, from simulation to a live replay.
 
     Simulate, extract, train, evaluate, weight, export, serve and replay; ends with DIR/report.md.
+    An interrupted demo continues where it stopped. Example:
+
+        vf demo --out demo --encoder-weights DINOV3_DIR
     """
     check(epochs >= 2, f"--epochs must be >= 2 (one of warm-up), got {epochs}")
     check(
         episodes >= 8,
         f"--episodes must be >= 8 (train and validation need several), got {episodes}",
     )
-    w = weights_from_env(weights)
+    w = weights_from_env(encoder_weights)
     check(w is None or w.exists(), f"DINOv3 weights {w} do not exist")
     if w is None:
         typer.secho(
-            f"note: no DINOv3 weights given (--weights or ${WEIGHTS_ENV}): using a "
+            f"note: no DINOv3 weights given (--encoder-weights or ${WEIGHTS_ENV}): using a "
             "random-initialised encoder; the report says so.",
             fg="yellow",
         )
     if resolution is None:
         resolution = DemoSize.resolution if w is None else REAL_WEIGHTS_RESOLUTION
     size = DemoSize(episodes=episodes, epochs=epochs, resolution=resolution)
-    report = run_demo(Demo(out, size, weights=w, dinov3_size=dinov3_size), force=force)
+    report = run_demo(Demo(out, size, weights=w, dinov3_size=encoder_size), force=force)
     print_summary(json.loads((report.parent / "summary.json").read_text()), report)
 
 

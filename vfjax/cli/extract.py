@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from vfjax.cli.encoder import Bf16, Device, Tf32, offline
+from vfjax.cli.encoder import SIZE_NAMES, Bf16, Device, EncoderWeights, Tf32, offline
 from vfjax.cli.errors import check
 
 views_app = typer.Typer(
@@ -38,12 +38,7 @@ def extract(
         Path | None,
         typer.Option(help="Views file (TOML); default: the six ALOHA views (`vf views show`)."),
     ] = None,
-    weights: Annotated[
-        Path | None,
-        typer.Option(
-            help="DINOv3 weights: a Hugging Face model folder, or Meta's torch.hub .pth file."
-        ),
-    ] = None,
+    encoder_weights: EncoderWeights = None,
     random_init: Annotated[
         bool,
         typer.Option(
@@ -51,11 +46,8 @@ def extract(
         ),
     ] = False,
     seed: Annotated[int, typer.Option(help="Seed of the random-initialised encoder.")] = 0,
-    size: Annotated[
-        str,
-        typer.Option(
-            help="DINOv3 size for a .pth file or --random-init: vit-s16, vit-b16 or vit-l16."
-        ),
+    encoder_size: Annotated[
+        str, typer.Option(help=f"DINOv3 size for a .pth file or --random-init: {SIZE_NAMES}.")
     ] = "vit-l16",
     resolution: Annotated[
         int,
@@ -89,20 +81,30 @@ def extract(
     """Encode every stride_s-th second of each episode through a frozen DINOv3 into a feature store.
 
     An interrupted run resumes where it stopped when run again with the same arguments.
+    Example (a rollout dataset and an expert one, six views of DINOv3 ViT-L/16):
+
+        vf extract ROLLOUTS=rollout DEMOS=expert --views views.toml --encoder-weights DINOV3_DIR --out STORE
     """
     check(
-        weights is not None or random_init,
-        "no encoder weights: pass --weights (a DINOv3 Hugging Face folder or Meta's .pth), or "
-        "--random-init for a random-initialised encoder (features then carry no meaning)",
+        encoder_weights is not None or random_init,
+        "no encoder weights: pass --encoder-weights (a DINOv3 Hugging Face folder or Meta's "
+        ".pth), or --random-init for a random-initialised encoder (features then carry no "
+        "meaning)",
     )
-    check(weights is None or not random_init, "--weights and --random-init are exclusive")
+    check(
+        encoder_weights is None or not random_init,
+        "--encoder-weights and --random-init are exclusive",
+    )
     offline()
     from features.dinov3 import SIZES, ViewEncoder, check_resolution, load_model, pick_device
     from features.extract import DatasetSpec, Options
     from features.extract import extract as run_extract
     from features.views import load_views
 
-    check(size in SIZES, f"--size must be one of {', '.join(SIZES)}, got {size!r}")
+    check(
+        encoder_size in SIZES,
+        f"--encoder-size must be one of {', '.join(SIZES)}, got {encoder_size!r}",
+    )
     check_resolution(resolution)
     specs = [DatasetSpec.parse(d) for d in datasets]
     options = Options(
@@ -113,12 +115,46 @@ def extract(
         force=force,
     )
     view_set = load_views(views)
-    model, info = load_model(weights, size=size, random_init=random_init, seed=seed)
+    model, info = load_model(encoder_weights, size=encoder_size, random_init=random_init, seed=seed)
     encoder = ViewEncoder(
         model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32
     )
     report = run_extract(out, specs, view_set, encoder, options)
     typer.echo("\n".join(report.lines))
+
+
+@views_app.command("init")
+def views_init(
+    dataset: Annotated[
+        Path, typer.Argument(help="A local LeRobot dataset root.", show_default=False)
+    ],
+    out: Annotated[Path, typer.Option(help="Views file (TOML) to write.")],
+    force: Annotated[bool, typer.Option(help="Overwrite an existing file.")] = False,
+) -> None:
+    """Start a views file from the dataset's own cameras: each whole, and an ROI box of each to
+    edit (check the boxes with `vf views draw`).
+
+    The paper's six views are three cameras and a gripper ROI in each; a box is [left, top,
+    right, bottom] in fractions of the image. Example:
+
+        vf views init DATASET --out views.toml && vf views draw DATASET --views views.toml --out boxes.png
+    """
+    from features.views import views_for_cameras
+    from vfjax.formats import atomic
+    from vfjax.formats.lerobot import DatasetError, open_dataset
+
+    check(force or not out.exists(), f"{out} exists; pass --force to overwrite it")
+    ds = open_dataset(dataset)
+    if not ds.video_keys:
+        raise DatasetError(ds.root, "no video cameras in meta/info.json (only video is read)")
+    view_set = views_for_cameras(ds.video_keys, source=f"the cameras of {ds.root.name}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(out, view_set.to_toml())
+    typer.echo(
+        f"wrote {out}: {len(view_set.views)} views of {len(ds.video_keys)} camera(s) "
+        f"({', '.join(ds.video_keys)}); move the ROI boxes, then check them with "
+        f"vf views draw {dataset} --views {out} --out boxes.png"
+    )
 
 
 @views_app.command("show")

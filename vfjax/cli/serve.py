@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from vfjax.cli.encoder import Bf16, Device, Tf32, offline
+from vfjax.cli.encoder import SIZE_NAMES, Bf16, Device, EncoderWeights, Tf32, offline
 from vfjax.cli.errors import ArgumentError, check
 
 
@@ -31,10 +31,25 @@ def export(
     ] = False,
     force: Annotated[bool, typer.Option(help="Overwrite an existing export in --out.")] = False,
 ) -> None:
-    """Write the run's best checkpoint for the PyTorch twin: model.safetensors + config.json."""
+    """Write the run's best checkpoint for the PyTorch twin: model.safetensors + config.json.
+
+    Example:
+
+        vf export runs/main --out critic/
+    """
     from vfjax.export import export_run
 
     config = export_run(run, out, member=member, ensemble=ensemble, force=force)
+    if config["time_features"] == "paper":
+        typer.secho(
+            "warning: this critic uses the paper's time features (the fraction of the episode "
+            "elapsed), which need each episode's length; live, the server substitutes the "
+            "client's episode_duration_s, --duration-s or the model's nominal horizon. For a "
+            "critic meant to run live, train with --config paper-live "
+            "(or --set model.time_features=horizon).",
+            fg="yellow",
+            err=True,
+        )
     alert = config["alert"]
     typer.echo(
         f"wrote {out}: {config['n_tensors']} tensors, member(s) {config['members']}; "
@@ -45,22 +60,14 @@ def export(
 
 def serve(
     export_dir: Annotated[Path, typer.Argument(help="A directory written by `vf export`.")],
-    encoder: Annotated[
+    encoder_size: Annotated[
         str | None,
-        typer.Option(
-            help="DINOv3 size: vit-s16, vit-b16 or vit-l16 (default: the one the store records)."
-        ),
+        typer.Option(help=f"DINOv3 size: {SIZE_NAMES} (default: the one the store records)."),
     ] = None,
-    weights: Annotated[
-        Path | None,
-        typer.Option(
-            help="DINOv3 weights (Hugging Face folder or Meta's .pth); omit only for an export "
-            "whose store was made with a random-initialised encoder."
-        ),
-    ] = None,
+    encoder_weights: EncoderWeights = None,
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "0.0.0.0",
     port: Annotated[int, typer.Option(help="Port of the websocket and of GET /healthz.")] = 8765,
-    threshold: Annotated[
+    p_fail_threshold: Annotated[
         float | None,
         typer.Option(help="p_fail alert threshold (default: the export's, from evaluation)."),
     ] = None,
@@ -97,7 +104,17 @@ def serve(
         typer.Option(help="Serve with weights other than those the feature store was made with."),
     ] = False,
 ) -> None:
-    """Serve the critic over a websocket: per-session windows, V_mc, p_fail and the alert."""
+    """Serve the critic over a websocket: per-session windows, V_mc, p_fail and the alert.
+
+    --encoder-weights may be left out only for an export whose store was made with a
+    random-initialised encoder. Example:
+
+        vf serve critic/ --encoder-weights DINOV3_DIR --port 8765
+    """
+    check(
+        p_fail_threshold is None or 0.0 < p_fail_threshold < 1.0,
+        f"--p-fail-threshold must be in (0, 1), got {p_fail_threshold}",
+    )
     check(
         threshold_rule in ("export", "conformal"),
         f"--threshold-rule must be export or conformal, got {threshold_rule!r}",
@@ -117,22 +134,22 @@ def serve(
     from vfjax.formats.export import load_export_config
 
     check(
-        encoder is None or encoder in SIZES,
-        f"--encoder must be one of {', '.join(SIZES)}, got {encoder!r}",
+        encoder_size is None or encoder_size in SIZES,
+        f"--encoder-size must be one of {', '.join(SIZES)}, got {encoder_size!r}",
     )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     config = load_export_config(export_dir)
     enc = build_encoder(
         config,
-        weights,
-        encoder,
+        encoder_weights,
+        encoder_size,
         pick_device(device),
         bf16=bf16,
         tf32=tf32,
         allow_other_encoder=allow_other_encoder,
     )
     options = ServeOptions(
-        threshold=threshold,
+        threshold=p_fail_threshold,
         threshold_rule=threshold_rule,
         sustain=sustain,
         duration_s=duration_s,

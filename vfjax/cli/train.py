@@ -7,8 +7,9 @@ from typing import Annotated
 
 import typer
 
-from vfjax.cli.annotations import task_stages
+from vfjax.cli.annotations import TaskFile, task_stages
 from vfjax.cli.config import SetOverrides
+from vfjax.cli.errors import check
 
 AnnotationDirs = Annotated[
     list[Path] | None,
@@ -17,26 +18,37 @@ AnnotationDirs = Annotated[
         "(default: each dataset's annotations/ folder)."
     ),
 ]
+ValEpisodes = Annotated[
+    list[int] | None,
+    typer.Option(help="Store episode to validate on, repeatable (default: a seeded split)."),
+]
 
 
 def _store_inputs(store, config, set_, task_file, annotations):
     """(store, config, task stages, annotations) for training on a feature store.
 
-    The store fixes the input widths; the configuration fixes everything else. Episodes of
-    unknown outcome get no annotation and are reported by `vfjax.data.describe`.
+    The store fixes the input widths; the configuration fixes everything else. The task is
+    --task-file's, else the one the annotation directories declare (their task.toml), else the
+    configuration's `data.task`. Episodes of unknown outcome get no annotation and are reported
+    by `vfjax.data.describe`.
     """
     from vfjax.config import get_config, override
-    from vfjax.data import store_annotations
     from vfjax.formats.store import open_store
 
+    base = get_config(config)  # a typo, or a missing task file, answers before the store opens
+    given = task_stages(None, task_file, default=None) if task_file is not None else None
     fs = open_store(store)
     widths = [
         f"model.n_views={fs.n_views}",
         f"model.view_dim={fs.view_dim}",
         f"model.state_dim={fs.meta['state_dim']}",
     ]
-    cfg = override(get_config(config), widths + (set_ or []))
-    stages = task_stages(cfg.data.task, task_file)
+    cfg = override(base, widths + (set_ or []))
+    dirs = annotations or [Path(src["root"]) / "annotations" for src in fs.meta["sources"]]
+    stages = given or task_stages(None, None, dirs, default=cfg.data.task)
+    typer.echo(f"task {stages.name!r}: {', '.join(stages.stages)}")
+    from vfjax.data import store_annotations  # jax from here on
+
     anns, _ = store_annotations(fs, stages, annotations)
     return fs, cfg, stages, anns
 
@@ -53,14 +65,8 @@ def train(
     ] = "paper-main",
     set_: SetOverrides = None,
     annotations: AnnotationDirs = None,
-    task_file: Annotated[
-        Path | None,
-        typer.Option(help="Stage vocabulary as TOML (default: the config's data.task)."),
-    ] = None,
-    val_episode: Annotated[
-        list[int] | None,
-        typer.Option(help="Store episode to validate on, repeatable (default: a seeded split)."),
-    ] = None,
+    task_file: TaskFile = None,
+    val_episode: ValEpisodes = None,
     resume: Annotated[
         bool, typer.Option(help="Continue the run in --out from its checkpoint.")
     ] = False,
@@ -68,13 +74,19 @@ def train(
         bool, typer.Option(help="Delete an existing run in --out and start over.")
     ] = False,
 ) -> None:
-    """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept."""
+    """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept.
+
+    The run keeps its configuration, its task and where its inputs are, so `vf eval RUN`,
+    `vf weights RUN` and `vf export RUN` need nothing else. Example:
+
+        vf train STORE --out runs/main --config paper-live --task-file task.toml
+    """
+    fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
     from vfjax.data import build_train_data, describe, load_corpus
     from vfjax.run import fit
     from vfjax.rundir import run_assets
     from vfjax.train import HParams, stack_members
 
-    fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
     typer.echo(
         f"store {store}: {fs.n_rows} rows, {fs.n_episodes} episodes; encoder: {fs.provenance()}"
     )
@@ -136,23 +148,31 @@ def sweep(
     ] = None,
     set_: SetOverrides = None,
     sweep_file: Annotated[
-        Path | None, typer.Option(help="Python file with a SWEEPS dict of vfjax.sweep.Sweep.")
+        Path | None, typer.Option(help="Python file with a SWEEPS dict of vfjax.sweeps.Sweep.")
     ] = None,
     chunk: Annotated[int, typer.Option(help="At most this many members per program.")] = 16,
     annotations: AnnotationDirs = None,
+    task_file: TaskFile = None,
+    val_episode: ValEpisodes = None,
     resume: Annotated[bool, typer.Option(help="Continue an interrupted sweep.")] = False,
     force: Annotated[bool, typer.Option(help="Delete an existing sweep in --out first.")] = False,
 ) -> None:
-    """Train a named grid of members, one vmapped program per static shape."""
+    """Train a named grid of members, one vmapped program per static shape.
+
+    Example (five seeds of a configuration, on your own task):
+
+        vf sweep STORE --sweep seeds --out runs/seeds --config paper-live --task-file task.toml
+    """
     spec = _named_sweep(sweep_name, sweep_file)  # before the JAX core loads
+    check(
+        not (out.exists() and any(out.iterdir())) or resume or force,
+        f"{out} exists; pass --resume to continue it or --force to start over",
+    )
+    fs, cfg, stages, anns = _store_inputs(store, config or spec.base, set_, task_file, annotations)
     from vfjax.data import load_corpus
-    from vfjax.run import RunExistsError
     from vfjax.rundir import run_assets
     from vfjax.sweep import run_sweep
 
-    fs, cfg, stages, anns = _store_inputs(store, config or spec.base, set_, None, annotations)
-    if out.exists() and any(out.iterdir()) and not (resume or force):
-        raise RunExistsError(f"{out} exists; pass --resume to continue it or --force to start over")
     rows = run_sweep(
         spec,
         cfg,
@@ -163,6 +183,7 @@ def sweep(
         chunk=chunk,
         resume=resume,
         force=force,
+        val_episodes=val_episode or (),
         assets=run_assets(fs, stages, store, annotations),
     )
     typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")

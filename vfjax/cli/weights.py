@@ -44,8 +44,9 @@ def weights(
     takeover_weight: Annotated[
         float, typer.Option(help="Weight of human-takeover frames, every scheme.")
     ] = 9.0,
-    threshold: Annotated[
-        float, typer.Option(help="vf-mask: weight 0 where V_bin is below this.")
+    v_bin_threshold: Annotated[
+        float,
+        typer.Option(help="vf-mask: weight 0 where V_bin is below this (p_fail above 1 - it)."),
     ] = 0.5,
     soft_floor: Annotated[
         float, typer.Option(help="soft: weight = floor + (1 - floor) V_bin.")
@@ -53,7 +54,9 @@ def weights(
     horizon: Annotated[
         int, typer.Option(help="awr: advantage lookahead H_A in dataset frames.")
     ] = 50,
-    beta: Annotated[float, typer.Option(help="awr: temperature beta_awr of exp(A / beta).")] = 0.3,
+    awr_beta: Annotated[
+        float, typer.Option(help="awr: temperature beta_awr of exp(A / beta_awr).")
+    ] = 0.3,
     w_min: Annotated[float, typer.Option(help="awr: lower clip of the weight.")] = 0.1,
     w_max: Annotated[float, typer.Option(help="awr: upper clip of the weight.")] = 9.0,
     all_episodes: Annotated[
