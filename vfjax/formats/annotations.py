@@ -106,6 +106,8 @@ class AnnotationError(VfError):
         super().__init__("\n".join(map(str, self.problems)))
 
     def cli_message(self) -> str:
+        if len(self.problems) == 1:
+            return str(self)
         return f"{len(self.problems)} annotation problem(s):\n{self}"
 
 
@@ -658,13 +660,9 @@ def write_template(directory: str | Path, episodes: Mapping[int, EpisodeInfo]) -
     _check_inputs(episodes, {})
     directory = Path(directory)
     names = (FAILURES_CSV, INTERVALS_CSV, SEVERITY_CSV)
-    if existing := [directory / n for n in names if (directory / n).exists()]:
-        raise AnnotationError(
-            [
-                Problem(str(p), None, None, "exists; not overwritten (edit it instead)")
-                for p in existing
-            ]
-        )
+    if existing := [n for n in names if (directory / n).exists()]:
+        message = f"{', '.join(existing)} exist already; not overwritten (edit them instead)"
+        raise AnnotationError([Problem(str(directory), None, None, message)])
     blank = [""] * (len(TEMPLATE_COLUMNS) - 3)
     body = [
         [str(e), info.outcome or UNKNOWN, _seconds(info.duration_s), *blank]
