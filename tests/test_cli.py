@@ -191,6 +191,26 @@ def _help_rows(text: str) -> dict[str, str]:
     return rows
 
 
+def _leaf_commands():
+    for name, target, _, _ in COMMANDS:
+        if isinstance(target, typer.Typer):
+            for info in target.registered_commands:
+                yield [name, info.name or info.callback.__name__], info.callback
+        else:
+            yield [name], target
+
+
+@pytest.mark.parametrize(
+    "path, fn", list(_leaf_commands()), ids=lambda x: x if isinstance(x, str) else None
+)
+def test_every_command_shows_an_example_of_itself(path, fn):
+    res = run(*path, "--help")
+    assert res.exit_code == 0, res.output
+    doc = inspect.getdoc(fn)
+    example = next(p for p in doc.split("\n\n") if p.startswith("    vf "))  # one indented
+    assert " ".join(example.split()) in " ".join(res.stdout.split())  # whole, after wrapping
+
+
 def test_help_lists_the_steps_in_the_order_of_the_job_with_whole_summaries():
     res = run("--help")
     assert res.exit_code == 0
@@ -232,7 +252,8 @@ def _probe(commands, setup=""):
 
 
 def test_help_config_and_argument_errors_answer_without_jax_or_torch(tmp_path):
-    ok = [["--help"], ["config", "list"], ["config", "show", "paper-main"], ["labels", "--help"]]
+    ok = [["--help"], ["config", "list"], ["config", "show", "paper-main"], ["labels", "--help"],
+          ["task", "init", "--out", str(tmp_path / "task.toml")]]  # fmt: skip
     refused = [
         ["config", "show", "paper-mian"],
         ["labels", "show", "--frames", "0", "--n-stages", "6"],
@@ -247,6 +268,11 @@ def test_help_config_and_argument_errors_answer_without_jax_or_torch(tmp_path):
         ["sim", "--task", "stacking", "--out", str(tmp_path / "d")],
         ["labels", "show", "--frames", "5", "--n-stages", "4", "--shape", "clif"],
         ["sweep", str(tmp_path), "--out", str(tmp_path / "w"), "--sweep", "seedz"],
+        ["train", str(tmp_path), "--out", str(tmp_path / "r"), "--task-file", str(tmp_path / "t")],
+        ["config", "show", "paper-live", "--set", "train.pos_weight_clip=0.1"],
+        ["task", "check", str(tmp_path / "missing.toml")],
+        ["views", "init", str(tmp_path), "--out", str(tmp_path / "v.toml")],
+        ["annotations", "init", str(tmp_path)],
     ]
     result, stderr = _probe(ok + refused)
     assert result["codes"] == [0] * len(ok) + [2] * len(refused), stderr
@@ -354,7 +380,10 @@ def test_torch_side_options_restate_the_library_defaults():
     _same(cli, _fields(Options), options)
     _same(cli, _defaults(dinov3.load_model), {"seed": "seed", "encoder_size": "size"})
     _same(cli, _defaults(dinov3.ViewEncoder.__init__), {"bf16": "bf16", "tf32": "tf32"})
-    assert cli["encoder_size"] == dinov3.DEFAULT_SIZE and cli["resolution"] == dinov3.DEFAULT_RESOLUTION
+    assert (
+        cli["encoder_size"] == dinov3.DEFAULT_SIZE
+        and cli["resolution"] == dinov3.DEFAULT_RESOLUTION
+    )
 
     cli = _defaults(serve.serve)
     _same(cli, _defaults(CriticServer.__init__), {"host": "host", "port": "port"})

@@ -63,9 +63,7 @@ def _help(fn) -> str:
     """A command's docstring for its --help: each paragraph on one line for the terminal to wrap,
     except indented ones (the examples), kept as written."""
     paragraphs = inspect.getdoc(fn).split("\n\n")
-    return "\n\n".join(
-        p if p.startswith("    ") else " ".join(p.split()) for p in paragraphs
-    )
+    return "\n\n".join(p if p.startswith("    ") else " ".join(p.split()) for p in paragraphs)
 
 
 def _reflow(group: typer.Typer) -> None:

@@ -17,7 +17,12 @@ SetOverrides = Annotated[
 
 @config_app.command("list")
 def config_list() -> None:
-    """List the named configurations with a one-line description each."""
+    """List the named configurations with a one-line description each.
+
+    Example:
+
+        vf config list
+    """
     from vfjax.config import CONFIGS
 
     for name, cfg in CONFIGS.items():
@@ -29,7 +34,12 @@ def config_show(
     name: Annotated[str, typer.Argument(help="A name from `vf config list`.")],
     set_: SetOverrides = None,
 ) -> None:
-    """Print a configuration as JSON, after any --set overrides (validated)."""
+    """Print a configuration as JSON, after any --set overrides (validated).
+
+    Example:
+
+        vf config show paper-live --set model.nominal_horizon_s=40
+    """
     from vfjax.config import get_config, override
 
     typer.echo(override(get_config(name), set_ or []).to_json())

@@ -46,7 +46,13 @@ def eval_(
         ),
     ] = 1000,
 ) -> None:
-    """Evaluate a run: metrics.json, predictions.parquet and report.md with its figures."""
+    """Evaluate a run: metrics.json, predictions.parquet and report.md with its figures.
+
+    The run names its store, annotations and task; --store, --annotations and --task-file
+    evaluate it on others. Example:
+
+        vf eval runs/main --fpr 0.05
+    """
     check(0.0 < fpr < 1.0, f"--fpr must be in (0, 1), got {fpr}")
     check(sustain >= 1, f"--sustain must be >= 1, got {sustain}")
     check(window > 0, f"--window must be > 0 seconds, got {window}")

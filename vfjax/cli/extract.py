@@ -163,7 +163,12 @@ def views_show(
         Path | None, typer.Option(help="Views file (TOML); default: the six ALOHA views.")
     ] = None,
 ) -> None:
-    """Print a views file (the default ALOHA layout unless --views): a start for your own."""
+    """Print a views file (the default ALOHA layout unless --views): a start for your own.
+
+    Example:
+
+        vf views show > views.toml
+    """
     from features.views import load_views
 
     typer.echo(load_views(views).to_toml(), nl=False)
@@ -184,7 +189,12 @@ def views_draw(
     ] = 0.0,
     force: Annotated[bool, typer.Option(help="Overwrite an existing file.")] = False,
 ) -> None:
-    """Draw every view's crop box on a frame of each camera, so you can set the boxes."""
+    """Draw every view's crop box on a frame of each camera, so you can set the boxes.
+
+    Example (the frame 5 s into episode 0):
+
+        vf views draw DATASET --views views.toml --time-s 5 --out boxes.png
+    """
     check(force or not out.exists(), f"{out} exists; pass --force to overwrite it")
     offline()
     import numpy as np

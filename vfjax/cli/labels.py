@@ -33,7 +33,12 @@ def labels_show(
         float, typer.Option(help="C-late's late fraction of the window.")
     ] = LabelConfig.rho,
 ) -> None:
-    """Print the per-frame V_mc of one synthetic episode as CSV (header `k,v_mc`)."""
+    """Print the per-frame V_mc of one synthetic episode as CSV (header `k,v_mc`).
+
+    Example (a failure after two of six stages, the cliff shape):
+
+        vf labels show --frames 60 --n-stages 6 --stages-done 2 --shape cliff
+    """
     check(frames >= 1, f"--frames must be >= 1, got {frames}")
     check(n_stages >= 1, f"--n-stages must be >= 1, got {n_stages}")
     check(
@@ -64,7 +69,12 @@ def labels_plot(
     gamma: Annotated[float, typer.Option(help="Horizon discount per sample.")] = 0.99,
     force: Annotated[bool, typer.Option(help="Overwrite an existing file.")] = False,
 ) -> None:
-    """Draw the paper's label figures: gamma panel, success, the five failure shapes."""
+    """Draw the paper's label figures: gamma panel, success, the five failure shapes.
+
+    Example:
+
+        vf labels plot --out labels.png
+    """
     check(force or not out.exists(), f"{out} exists; pass --force to overwrite it")
     check(
         n_stages >= 4 and frames >= 2,

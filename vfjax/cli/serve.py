@@ -196,7 +196,12 @@ def replay(
     ] = True,
     force: Annotated[bool, typer.Option(help="Overwrite existing files in --out.")] = False,
 ) -> None:
-    """Stream a recorded episode through a running critic server as a policy client would."""
+    """Stream a recorded episode through a running critic server as a policy client would.
+
+    Example (as fast as the server answers):
+
+        vf replay DATASET --episode 3 --out replay/ --server ws://localhost:8765 --speed 0
+    """
     check(speed >= 0, f"--speed must be >= 0, got {speed}")
     offline()
     from features.replay import replay as run_replay

@@ -56,6 +56,9 @@ def sim(
     """Simulate ALOHA episodes with real failures, retries and takeovers into a LeRobot dataset.
 
     The dataset is LeRobot v3.0, with its ground-truth annotations beside it (docs/sim.md).
+    Example:
+
+        vf sim --task transfer-cube --episodes 40 --out data/sim-transfer-cube
     """
     for name in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE"):
         os.environ.setdefault(name, "1")  # nothing is fetched from a hub, ever

@@ -80,7 +80,12 @@ def weights(
     force: Annotated[bool, typer.Option(help="Overwrite an existing sidecar.")] = False,
 ) -> None:
     """Write per-frame training weights for every frame of DATASET, keyed like LeRobot's frame
-    tables (index, episode_index, frame_index), with v_mc, p_fail, advantage and weight."""
+    tables (index, episode_index, frame_index), with v_mc, p_fail, advantage and weight.
+
+    Example (the paper's AWR weights; join the sidecar on `index`, docs/weights.md):
+
+        vf weights runs/main --dataset DATASET --scheme awr --out weights.parquet
+    """
     options = locals()  # the parameters, before any other name is bound
     from dataclasses import fields
 
