@@ -1,5 +1,7 @@
 """The metrics against hand-computed cases."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -22,6 +24,27 @@ def test_auroc_and_average_precision_on_the_textbook_case():
     assert np.isnan(M.auroc([0.1, 0.2], np.array([True, True])))
     fpr, tpr, _ = M.roc_curve(score, pos)
     assert fpr[-1] == 1.0 and tpr[-1] == 1.0 and np.all(np.diff(fpr) >= 0)
+
+
+def test_roc_curve_and_sustained_alerts_equal_their_definitions_at_any_size():
+    rng = np.random.default_rng(0)
+    for n in (1, 7, 500):
+        score = rng.integers(0, 20, n) / 20.0  # many ties
+        pos = rng.random(n) < 0.3
+        fpr, tpr, thr = M.roc_curve(score, pos)
+        want = np.unique(score)[::-1]
+        np.testing.assert_array_equal(thr, np.r_[np.inf, want])
+        with warnings.catch_warnings():  # the definition's mean of no negatives is NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            np.testing.assert_array_equal(tpr[1:], [(score[pos] >= t).mean() for t in want])
+            np.testing.assert_array_equal(fpr[1:], [(score[~pos] >= t).mean() for t in want])
+        alert = rng.random(n) < 0.6
+        for k in (1, 2, 3):
+            run = [0] * n
+            for i, a in enumerate(alert):
+                run[i] = (run[i - 1] + 1 if i else 1) if a else 0
+            assert M.sustained_alerts(alert, k).tolist() == [r >= k for r in run]
+    assert M.sustained_alerts([], 2).tolist() == []
 
 
 def test_threshold_at_a_matched_false_positive_rate():

@@ -84,12 +84,18 @@ def average_precision(score: np.ndarray, positive: np.ndarray) -> float:
 
 
 def roc_curve(score, positive):
-    """(false-positive rate, true-positive rate, thresholds), thresholds descending."""
+    """(false-positive rate, true-positive rate, thresholds), thresholds descending: at each
+    distinct score t, the shares of negatives and positives with `score >= t`. One sort and
+    cumulative sums, O(n log n) (NaN rates where a class is empty)."""
     score, positive = np.asarray(score, float), np.asarray(positive, bool)
-    thresholds = np.unique(score)[::-1]
-    tpr = np.array([(score[positive] >= t).mean() for t in thresholds])
-    fpr = np.array([(score[~positive] >= t).mean() for t in thresholds])
-    return np.r_[0.0, fpr], np.r_[0.0, tpr], np.r_[np.inf, thresholds]
+    order = np.argsort(-score, kind="mergesort")
+    s, y = score[order], positive[order]
+    last = np.r_[np.flatnonzero(np.diff(s)), len(s) - 1] if len(s) else np.zeros(0, int)
+    tp = np.cumsum(y)[last]
+    fp = (last + 1) - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tpr, fpr = tp / positive.sum(), fp / (~positive).sum()
+    return np.r_[0.0, fpr], np.r_[0.0, tpr], np.r_[np.inf, s[last]]
 
 
 def threshold_at_fpr(score: np.ndarray, positive: np.ndarray, fpr: float = 0.05) -> float:
@@ -114,12 +120,10 @@ def sustained_alerts(alert: np.ndarray, min_samples: int) -> np.ndarray:
     rest of that run.
     """
     alert = np.asarray(alert, bool)
-    run = np.zeros(len(alert), int)
-    count = 0
-    for i, a in enumerate(alert):  # one pass; episodes are a few hundred samples
-        count = count + 1 if a else 0
-        run[i] = count
-    return run >= min_samples
+    # The length of the run each sample ends: its index minus that of the last False before it.
+    index = np.arange(len(alert))
+    last_off = np.maximum.accumulate(np.where(alert, -1, index)) if len(alert) else index
+    return (index - last_off) >= min_samples
 
 
 def alert_starts(alert: np.ndarray, min_samples: int) -> np.ndarray:
