@@ -42,6 +42,7 @@ import torch
 from features.dinov3 import ViewEncoder, load_model
 from features.model_torch import load_exported
 from features.views import View, ViewSet
+from vfjax.formats.auth import HEADER, key_matches
 from vfjax.formats.export import ExportError, load_export_config
 from vfjax.formats.store import encoder_provenance
 from vfjax.formats.wire import (
@@ -67,6 +68,10 @@ class ServeOptions:
     duration_s: float | None = None  # nominal episode length for time_features "paper"
     max_message_bytes: int = 32 << 20  # larger requests get an error reply
     max_sessions: int = 32
+    # Requests per second one connection may send on average, with a second's worth of burst
+    # (0: no limit); above it a request gets an error reply at once, without being encoded. A
+    # policy queries the critic at about 2 Hz.
+    max_rate_hz: float = 0.0
 
 
 # --------------------------------------------------------------------------------- encoder
@@ -416,8 +421,12 @@ class Critic:
 class CriticServer:
     """The websocket server around a Critic: sessions, size limits, the health check."""
 
-    def __init__(self, critic: Critic, host: str = "0.0.0.0", port: int = 8765):
-        self.critic, self.host, self.port = critic, host, port
+    def __init__(
+        self, critic: Critic, host: str = "127.0.0.1", port: int = 8765, api_key: str | None = None
+    ):
+        """`api_key`: when set, a websocket must send the header `Authorization: Api-Key KEY`
+        (what openpi's client sends) or is refused with 401; /healthz stays open."""
+        self.critic, self.host, self.port, self.api_key = critic, host, port, api_key
         self.sessions: dict[int, Session] = {}
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="critic")
         self._thread: threading.Thread | None = None
@@ -430,6 +439,10 @@ class CriticServer:
         if request.path == "/healthz":
             body = {"status": "ok", "sessions": len(self.sessions), "protocol": PROTOCOL}
             return connection.respond(HTTPStatus.OK, json.dumps(body) + "\n")
+        if self.api_key is not None:
+            if not key_matches(request.headers.get(HEADER), self.api_key):
+                log.info("refused a connection without the API key")
+                return connection.respond(HTTPStatus.UNAUTHORIZED, "Unauthorized\n")
         return None
 
     async def _handler(self, ws) -> None:
@@ -444,10 +457,24 @@ class CriticServer:
         self.sessions[session.id] = session
         log.info("session %d opened from %s", session.id, ws.remote_address)
         loop = asyncio.get_running_loop()
+        # A token bucket per connection: `rate` tokens a second, at most max(1, rate) saved up
+        # (a second's worth of burst); a request without a token is refused at once.
+        rate = self.critic.options.max_rate_hz
+        tokens, last = max(1.0, rate), time.monotonic()
         try:
             await ws.send(pack(self.critic.metadata(session)))
             async for message in ws:
-                if isinstance(message, str):
+                now = time.monotonic()
+                tokens, last = min(max(1.0, rate), tokens + (now - last) * rate), now
+                limited = rate > 0 and tokens < 1.0
+                if not limited:
+                    tokens -= 1.0
+                if limited:
+                    reply = {
+                        "type": "error",
+                        "error": f"over the server's rate limit of {rate:g} requests per second",
+                    }
+                elif isinstance(message, str):
                     reply = {"type": "error", "error": "text message: send binary msgpack"}
                 elif len(message) > limit:
                     reply = {

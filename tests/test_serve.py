@@ -253,3 +253,45 @@ def test_vf_serve_as_a_process_answers_a_client(chain, vf_exe):
             os.kill(proc.pid, signal.SIGKILL)
             out, _ = proc.communicate()
     assert f"serving {chain['tmp'] / 'export'} on ws://127.0.0.1:{port}" in out
+
+
+def test_serve_listens_on_loopback_unless_told_and_then_wants_a_key(tmp_path, monkeypatch):
+    monkeypatch.delenv("VF_API_KEY", raising=False)
+    res = runner.invoke(app, ["serve", str(tmp_path), "--host", "0.0.0.0"])
+    assert res.exit_code == 2 and "--host 0.0.0.0 would accept connections from other" in res.output
+    res = runner.invoke(app, ["serve", str(tmp_path), "--host", "0.0.0.0", "--allow-remote"])
+    assert res.exit_code == 2 and "--allow-remote needs an API key" in res.output
+    res = runner.invoke(app, ["serve", str(tmp_path), "--max-rate-hz", "-1"])
+    assert res.exit_code == 2 and "--max-rate-hz must be >= 0" in res.output
+    # With a key (flag or environment) the bind is allowed: the export is what fails next.
+    monkeypatch.setenv("VF_API_KEY", "k")
+    res = runner.invoke(app, ["serve", str(tmp_path), "--host", "0.0.0.0", "--allow-remote"])
+    assert res.exit_code == 2 and "not an export (no config.json)" in res.output
+
+
+def test_a_server_with_a_key_refuses_clients_without_it_and_limits_rates(chain, monkeypatch):
+    from features.serve import Critic, CriticServer, ServeOptions, build_encoder
+    from vfjax.formats.export import load_export_config
+
+    monkeypatch.delenv("VF_API_KEY", raising=False)
+    config = load_export_config(chain["tmp"] / "export")
+    critic = Critic(chain["tmp"] / "export", build_encoder(config), ServeOptions(max_rate_hz=1))
+    server = CriticServer(critic, "127.0.0.1", 0, api_key="s3cret")
+    uri = f"ws://127.0.0.1:{server.start_in_thread()}"
+    try:
+        assert health(uri)  # the health check needs no key
+        with pytest.raises(CriticError, match="the server wants an API key"):
+            CriticClient(uri)
+        with pytest.raises(CriticError, match="the server wants an API key"):
+            CriticClient(uri, api_key="wrong")
+        monkeypatch.setenv("VF_API_KEY", "s3cret")  # the client finds the key in the environment
+        with CriticClient(uri) as c:
+            # One token a second: the first tick is served, the next, sent as soon as it is
+            # answered (well within the second), is refused without being encoded.
+            assert c.infer(*_tick(0))["type"] == "value"
+            with pytest.raises(CriticError, match="over the server's rate limit of 1 requests"):
+                c.infer(*_tick(1))
+            time.sleep(1.05)  # a token again: served, the session intact
+            assert c.infer(*_tick(2))["type"] == "value"
+    finally:
+        server.stop()

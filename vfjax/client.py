@@ -18,7 +18,8 @@ stride, the threshold, the time-feature rule). Then each tick is one request and
     or       {"type": "error", "error": "<what was wrong>"}  (the session goes on)
 
 `{"reset": true}` alone starts a new episode without a tick. `GET /healthz` on the same port
-answers 200 while the server runs.
+answers 200 while the server runs. A server started with an API key wants the header
+`Authorization: Api-Key KEY` on the websocket (`api_key=` or $VF_API_KEY); /healthz stays open.
 
     with CriticClient("ws://robot-gpu:8765") as critic:
         print(critic.metadata["cameras"])
@@ -32,8 +33,10 @@ import urllib.request
 from typing import Any
 
 import numpy as np
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from vfjax.formats.auth import API_KEY_ENV, auth_headers, env_key
 from vfjax.formats.errors import VfError
 from vfjax.formats.wire import BadRequest, EpisodeState, TickSpec, advance, check_tick, pack, unpack
 
@@ -46,16 +49,33 @@ class CriticClient:
     """One session with a critic server: its own rolling window, freed on close."""
 
     def __init__(
-        self, uri: str = "ws://localhost:8765", *, timeout_s: float = 30.0, check: bool = False
+        self,
+        uri: str = "ws://localhost:8765",
+        *,
+        timeout_s: float = 30.0,
+        check: bool = False,
+        api_key: str | None = None,
     ):
         """`check=True`: `infer` checks each tick against the server's metadata before sending
         it (the server's own rules, `vfjax.formats.wire.check_tick`) and raises CriticError
-        without a round trip; the server checks every request either way."""
+        without a round trip; the server checks every request either way. `api_key`: sent as
+        `Authorization: Api-Key KEY`, as openpi's client sends it (default: $VF_API_KEY)."""
         self.uri = uri
         self.check = check
         self._timeout = timeout_s
+        headers = auth_headers(api_key if api_key is not None else env_key())
         # No size limit here: the server's replies are small, its limit is its own.
-        self._connection = connect(uri, max_size=None, compression=None, open_timeout=timeout_s)
+        try:
+            self._connection = connect(
+                uri, max_size=None, compression=None, open_timeout=timeout_s,
+                additional_headers=headers,
+            )  # fmt: skip
+        except InvalidStatus as e:
+            if e.response.status_code == 401:
+                raise CriticError(
+                    f"{uri}: the server wants an API key (pass api_key, or set ${API_KEY_ENV})"
+                ) from None
+            raise
         self._ws = self._connection.__enter__()  # the context-manager form, on every version
         first = unpack(self._ws.recv(timeout=timeout_s))
         if isinstance(first, dict) and first.get("type") == "error":  # too many sessions, say

@@ -266,14 +266,16 @@ def export_run(
         "view_dim": int(meta["view_dim"]),
         # Training saw the features as stored: the server rounds its CLS features the same way.
         "features_dtype": str(meta.get("features_dtype", "float32")),
-        "encoder": meta["encoder"],
-        "encoder_provenance": encoder_provenance(meta["encoder"]),
+        # Only what serving needs, and nothing of this machine: the encoder weights are named
+        # by file name and checked by their sha256, the run by its directory's name.
+        "encoder": _portable_encoder(meta["encoder"]),
+        "encoder_provenance": encoder_provenance(_portable_encoder(meta["encoder"])),
         "alert": _alert(run_dir),
         "ensemble": bool(ensemble),
         "members": chosen,
         "member_hparams": [hparams[m] for m in chosen],
         "n_tensors": len(tensors),
-        "run": {"dir": str(run_dir), "config_name": cfg.name, "task": assets.get("task")},
+        "run": {"name": run_dir.name, "config_name": cfg.name, "task": assets.get("task")},
     }
     # The weights first, then config.json, each atomically; readers require config.json
     # (`load_export_config`), and the old config is removed before the new weights land, so a
@@ -286,6 +288,14 @@ def export_run(
     )
     atomic.write_json(out / CONFIG_FILE, config)
     return config
+
+
+def _portable_encoder(encoder: dict[str, Any]) -> dict[str, Any]:
+    """The store's encoder record with its weights' path cut to the file or folder name."""
+    out = dict(encoder)
+    if out.get("weights"):
+        out["weights"] = Path(str(out["weights"])).name
+    return out
 
 
 def _member(params, m: int) -> dict:

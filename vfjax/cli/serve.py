@@ -13,6 +13,21 @@ import typer
 
 from vfjax.cli.encoder import SIZE_NAMES, Bf16, Device, EncoderWeights, Tf32, offline
 from vfjax.cli.errors import ArgumentError, check
+from vfjax.formats.auth import API_KEY_ENV, env_key
+
+REMOTE_RATE_HZ = 20.0  # a policy queries the critic at about 2 Hz; replays may go faster
+
+
+def is_loopback(host: str) -> bool:
+    """Whether `host` is a loopback address or name (only this machine can connect)."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def export(
@@ -65,7 +80,24 @@ def serve(
         typer.Option(help=f"DINOv3 size: {SIZE_NAMES} (default: the one the store records)."),
     ] = None,
     encoder_weights: EncoderWeights = None,
-    host: Annotated[str, typer.Option(help="Address to listen on.")] = "0.0.0.0",
+    host: Annotated[
+        str,
+        typer.Option(help="Address to listen on; one other than loopback needs --allow-remote."),
+    ] = "127.0.0.1",
+    allow_remote: Annotated[
+        bool,
+        typer.Option(
+            help="Listen on a non-loopback address; then clients must send the API key "
+            f"(--api-key or ${API_KEY_ENV})."
+        ),
+    ] = False,
+    api_key: Annotated[
+        str | None,
+        typer.Option(
+            help="Clients must send `Authorization: Api-Key KEY` (openpi's way; default: "
+            f"${API_KEY_ENV} if set)."
+        ),
+    ] = None,
     port: Annotated[int, typer.Option(help="Port of the websocket and of GET /healthz.")] = 8765,
     p_fail_threshold: Annotated[
         float | None,
@@ -99,6 +131,13 @@ def serve(
         float, typer.Option(help="Requests larger than this get an error reply.")
     ] = 32.0,
     max_sessions: Annotated[int, typer.Option(help="Sessions served at once.")] = 32,
+    max_rate_hz: Annotated[
+        float,
+        typer.Option(
+            help="Requests per second one connection may send (0: no limit; with "
+            f"--allow-remote the default is {REMOTE_RATE_HZ:g})."
+        ),
+    ] = 0.0,
     allow_other_encoder: Annotated[
         bool,
         typer.Option(help="Serve with weights other than those the feature store was made with."),
@@ -125,6 +164,19 @@ def serve(
         max_message_mb > 0 and max_sessions >= 1,
         "--max-message-mb must be > 0 and --max-sessions >= 1",
     )
+    check(max_rate_hz >= 0, f"--max-rate-hz must be >= 0, got {max_rate_hz}")
+    api_key = api_key or env_key()
+    check(
+        is_loopback(host) or allow_remote,
+        f"--host {host} would accept connections from other machines: pass --allow-remote "
+        f"(with --api-key or ${API_KEY_ENV}), or listen on 127.0.0.1",
+    )
+    check(
+        not allow_remote or api_key,
+        f"--allow-remote needs an API key: pass --api-key KEY or set ${API_KEY_ENV}",
+    )
+    if allow_remote and not max_rate_hz:
+        max_rate_hz = REMOTE_RATE_HZ
     offline()
     import asyncio
     import logging
@@ -155,9 +207,10 @@ def serve(
         duration_s=duration_s,
         max_message_bytes=int(max_message_mb * (1 << 20)),
         max_sessions=max_sessions,
+        max_rate_hz=max_rate_hz,
     )
     critic = Critic(export_dir, enc, options)
-    server = CriticServer(critic, host, port)
+    server = CriticServer(critic, host, port, api_key=api_key)
     meta = critic.metadata(Session(0, critic.seq_len))
     typer.echo(
         f"serving {export_dir} on ws://{host}:{port} (health: http://{host}:{port}/healthz)\n"
