@@ -187,6 +187,13 @@ def test_vf_export_threshold_default_and_from_evaluation(run_dir, tmp_path):
     assert config["model"]["seq_len"] == 8 and config["time_features"] == "paper"
     assert config["cameras"] == ["observation.images.cam_high"] and config["stride_s"] == 0.5
     assert "RANDOM-INITIALISED" in config["encoder_provenance"]
+    # The paper's time features need each episode's length: the export says so.
+    assert "warning: this critic uses the paper's time features" in res.stderr
+    assert "--config paper-live" in res.stderr
+    # Nothing of this machine: no absolute path anywhere in what is shared.
+    text = (tmp_path / "a" / "config.json").read_text()
+    assert str(run_dir) not in text and str(tmp_path) not in text
+    assert config["run"] == {"name": "run", "config_name": CFG.name, "task": "toy"}
     # An existing export is kept unless --force.
     res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "a")])
     assert res.exit_code == 2 and "--force" in res.output
@@ -215,6 +222,14 @@ def test_vf_export_threshold_default_and_from_evaluation(run_dir, tmp_path):
     assert res.exit_code == 2 and "--member 2: the run has 2 member(s)" in res.output
     res = runner.invoke(app, ["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "c")])
     assert res.exit_code == 2 and "not a run directory" in res.output
+
+
+def test_an_export_names_encoder_weights_by_file_not_by_path():
+    from vfjax.export import _portable_encoder
+
+    enc = {"name": "dinov3-vit-l16", "weights": "/home/me/models/dinov3-vitl16", "seed": None}
+    assert _portable_encoder(enc) == {**enc, "weights": "dinov3-vitl16"}
+    assert _portable_encoder({"name": "x", "weights": None}) == {"name": "x", "weights": None}
 
 
 def test_vf_export_runs_without_torch(run_dir, tmp_path):
