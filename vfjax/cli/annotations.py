@@ -93,7 +93,7 @@ def task_init(
         name=name,
         stages=names,
         keywords={s: () for s in names},
-        rules=(PhraseRule(r"\b(drop\w*|slip\w*|fell|lost)\b", min(len(names), 2)),),
+        rules=(PhraseRule(r"\b(drop\w*|slip\w*|fell|lost)\b", min(len(names) - 1, 2)),),
     )
     text = (
         "# A task's stage vocabulary (docs/annotations.md). stages: in the order they are done;\n"
@@ -165,14 +165,14 @@ def annotations_init(
 
         vf annotations init DATASET && vf annotations check DATASET --task-file task.toml
     """
+    import dataclasses
+
     from vfjax.formats.annotations import write_template
     from vfjax.formats.lerobot import open_dataset, read_lerobot_episodes
 
     episodes = read_lerobot_episodes(dataset)  # names a missing or broken dataset first
     ds = open_dataset(dataset)
     recorded = {e.episode_index: e.outcome for e in ds.episodes}
-    import dataclasses
-
     episodes = {k: dataclasses.replace(v, outcome=recorded.get(k)) for k, v in episodes.items()}
     directory = _directory(dataset, annotations)
     written = write_template(directory, episodes)
