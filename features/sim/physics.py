@@ -195,6 +195,8 @@ class Replay:
     on_table: np.ndarray  # [T, n_objects] bool after the step
     state: np.ndarray  # [n_frames, 14] observation.state at each kept frame
     frames: list[dict[str, np.ndarray]] = field(default_factory=list)  # images, if rendered
+    # [n_frames, 7 * n_objects] each object's free-joint pose (xyz, quat wxyz) at each kept frame
+    objects: np.ndarray | None = None
 
 
 def replay(sim: Sim, plan: Plan, ee: EEPass, render: bool = False) -> Replay:
@@ -216,10 +218,11 @@ def replay(sim: Sim, plan: Plan, ee: EEPass, render: bool = False) -> Replay:
     rewards = np.zeros(T, dtype=np.int64)
     touch = np.zeros((T, 2, len(slices)), dtype=bool)
     on_table = np.zeros((T, len(slices)), dtype=bool)
-    states, frames = [], []
+    states, frames, objects = [], [], []
     for t in range(T):
         if t % frame_steps == 0:
             states.append(scene.joint_obs(data))
+            objects.append(np.concatenate([data.qpos[s] for s in slices]))
             if render:
                 t0 = time.perf_counter()
                 frames.append(sim.cameras.render(data))
@@ -232,4 +235,4 @@ def replay(sim: Sim, plan: Plan, ee: EEPass, render: bool = False) -> Replay:
         mujoco.mj_step(model, data, SUBSTEPS)
         rewards[t] = reward_fn(data)
         touch[t], on_table[t] = contacts.touch(data)
-    return Replay(rewards, touch, on_table, np.asarray(states), frames)
+    return Replay(rewards, touch, on_table, np.asarray(states), frames, np.asarray(objects))
