@@ -256,7 +256,20 @@ def run_variant(args, data, weights, variant: str, seed: int, objects) -> dict:
     return rec
 
 
-def data_summary(frames, masks, weights: dict[str, Path]) -> tuple[list, dict]:
+def motionless(root: Path, frames: dict) -> np.ndarray:
+    """Frames whose action equals the previous frame's (within 1e-4 rad): a pause."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(sorted((root / "data").rglob("*.parquet")),
+                      columns=["index", "action"])  # fmt: skip
+    action = np.stack(t["action"].to_numpy(zero_copy_only=False))
+    action = action[np.argsort(t["index"].to_numpy())]  # the frame table is sorted by index too
+    step = np.abs(np.diff(action, axis=0)).max(axis=1)
+    same_episode = frames["episode_index"][1:] == frames["episode_index"][:-1]
+    return np.r_[False, (step < 1e-4) & same_episode]
+
+
+def data_summary(frames, masks, weights: dict[str, Path], still: np.ndarray) -> tuple[list, dict]:
     import pyarrow.parquet as pq
 
     auto, bad = masks["autonomous"], masks["bad"]
@@ -271,6 +284,7 @@ def data_summary(frames, masks, weights: dict[str, Path]) -> tuple[list, dict]:
         "critic_flagged_share": float(flagged.sum() / max(auto.sum(), 1)),
         "critic_precision": tp / flagged.sum() if flagged.sum() else float("nan"),
         "critic_recall": tp / bad.sum() if bad.sum() else float("nan"),
+        "motionless_takeover_frames": int((still & masks["takeover"]).sum()),
     }  # fmt: skip
     take = masks["takeover"]
     rows = []
@@ -469,7 +483,9 @@ def main(argv=None):
     if todo:
         steps.record("policies", time.perf_counter() - t0)
 
-    weight_rows, dsum = data_summary(frames, masks, weights)
+    if not np.array_equal(np.sort(frames["index"]), frames["index"]):
+        raise RuntimeError("the companion dataset's index does not follow its episodes")
+    weight_rows, dsum = data_summary(frames, masks, weights, motionless(data["state"], frames))
     main_rows, seed_rows, tests = stats(records)
     figure(args.out / "ab.png", main_rows)
     curves = rollouts(args, steps, list(args.variants))
@@ -479,6 +495,7 @@ def main(argv=None):
     critic_metrics = json.loads((held_out / "metrics.json").read_text())
     det = critic_metrics.get("detection", {})
     wall = time.perf_counter() - t_start
+    still = dsum["motionless_takeover_frames"]
     body = [
         "## Design (fixed before any A/B result)", "",
         f"- Critic set: `vf sim --task {TASK} --episodes {args.critic_episodes} --seed "
@@ -489,7 +506,9 @@ def main(argv=None):
         f"- Post-training set: `vf sim --episodes {args.post_episodes} --seed "
         f"{args.data_seed + 1} --mix takeover=2,expert=1` (takeover rollouts 2 : 1 expert "
         "demonstrations); the critic's predictions on it are **held out** (it never trained on "
-        "any of its episodes).",
+        "any of its episodes). Operator pauses: the sim's operator never idles; its only "
+        "motionless frames are the 0.5 s settle after it closes a gripper, part of a grasp the "
+        f"base policy's own grasps have too, so none are removed ({still} such frames here).",
         f"- Policy: lerobot ACT (state + cube pose), dim_model {args.dim_model}, chunk 20, "
         f"temporal ensembling 0.01, {args.policy_steps} steps of batch {args.batch_size}, "
         "per-sample weighted loss / mean weight; seeds " + ", ".join(map(str, args.seeds)) + ".",
