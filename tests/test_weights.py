@@ -286,6 +286,43 @@ def _frames_of(root: Path) -> pa.Table:
     )
 
 
+def test_progress_file_is_what_lerobots_rabc_reads(v30, tmp_path):
+    torch = pytest.importorskip("torch")
+    from lerobot.utils.rabc import RABCWeights
+    from typer.testing import CliRunner
+
+    from vfjax.cli import app
+    from vfjax.formats.predictions import read_progress_provenance
+
+    root, run, _ = v30
+    out = tmp_path / "valueformer_progress.parquet"
+    res = CliRunner().invoke(app, ["progress", str(run), "--dataset", str(root), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert f"--use_rabc=true --rabc_progress_path={out}" in res.stdout
+    table = pq.read_table(out).to_pydict()
+    assert table["index"] == _frames_of(root).column("index").to_pylist()  # every frame
+    e, k = np.asarray(table["episode_index"]), np.asarray(table["frame_index"])
+    last = np.asarray(
+        [(LENGTHS[i] - 1) // STRIDE * STRIDE for i in e]
+    )  # each episode's last answer
+    np.testing.assert_allclose(
+        table["progress_sparse"], _critic(e, k // STRIDE * STRIDE)[0], rtol=1e-6
+    )
+    np.testing.assert_allclose(
+        table["progress_dense"], _critic(e, np.minimum(k, last))[0], rtol=1e-6
+    )
+    assert read_progress_provenance(out)["columns"]["progress_sparse"].startswith("the last answer")
+    # LeRobot's own reader: V_mc rises 0.01 a frame, so a chunk of 5 frames ahead gains 0.05,
+    # above RA-BC's kappa 0.01: weight 1 at every frame well inside an episode, either head.
+    inside = [i for i, (ep, fr) in enumerate(zip(e, k, strict=True)) if ep == 2 and fr < 25]
+    for head in ("sparse", "dense"):
+        rabc = RABCWeights(out, chunk_size=5, head_mode=head, device=torch.device("cpu"))
+        assert rabc.get_stats()["num_frames"] == len(table["index"])
+        w, stats = rabc.compute_batch_weights({"index": torch.tensor(inside)})
+        assert stats["num_full_weight"] == len(inside) and w.shape == (len(inside),)
+        np.testing.assert_allclose(w.sum().item(), len(inside), rtol=1e-5)
+
+
 def test_cli_sidecar_joins_the_dataset_one_to_one(v30, vf_exe, tmp_path):
     root, run, tiny = v30
     out = tmp_path / "w.parquet"

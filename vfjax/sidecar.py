@@ -69,6 +69,7 @@ class Joined:
     v_bin: np.ndarray
     covered: np.ndarray  # per frame: its episode has predictions
     missing: list[int]  # episode_index values without predictions
+    v_mc_dense: np.ndarray | None = None  # V_mc interpolated between answers (offline only)
 
 
 def join(frames: dict[str, Any], preds: dict[str, np.ndarray], dataset: int, where: str) -> Joined:
@@ -128,7 +129,31 @@ def join(frames: dict[str, Any], preds: dict[str, np.ndarray], dataset: int, whe
     v_mc = np.where(covered, p["v_mc"][src], np.nan)
     v_bin = np.where(covered, p["v_bin"][src], np.nan)
     missing = sorted(set(ep[~covered].tolist()))
-    return Joined(frames, v_mc, v_bin, covered, missing)
+    # Offline, V_mc may also be read between two answers: linear between the samples before and
+    # after the frame in its episode, held before the first and after the last.
+    nxt = np.clip(k + 1, 0, m - 1)
+    between = before & (k + 1 < m) & (p["episode_index"][nxt] == ep)
+    kk = np.clip(k, 0, m - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):  # u is used only where `between`
+        u = (np.arange(n) - pos[kk]) / (pos[nxt] - pos[kk])
+        dense = np.where(between, p["v_mc"][kk] + u * (p["v_mc"][nxt] - p["v_mc"][kk]), v_mc)
+    return Joined(frames, v_mc, v_bin, covered, missing, dense)
+
+
+def build_progress(joined: Joined) -> dict[str, np.ndarray]:
+    """The critic's progress at every frame in the columns LeRobot's RA-BC reads
+    (`lerobot.utils.rabc.RABCWeights`; `vfjax.formats.predictions.PROGRESS_SCHEMA`):
+    `progress_sparse`, the causal hold (what the live critic said at the frame), and
+    `progress_dense`, linear between its answers; NaN on frames of episodes without predictions
+    (RA-BC gives those its fallback weight)."""
+    f = joined.frames
+    return {
+        "index": f["index"],
+        "episode_index": f["episode_index"],
+        "frame_index": f["frame_index"],
+        "progress_sparse": joined.v_mc,
+        "progress_dense": joined.v_mc_dense,
+    }
 
 
 @dataclass

@@ -39,6 +39,7 @@ COMMANDS: tuple[tuple[str, object, tuple[str, ...], str], ...] = (
     ("sweep", train.sweep, ("jax",), TRAIN),
     ("eval", evaluate.eval_, ("jax",), USE),
     ("weights", weights_cli.weights, ("jax",), USE),  # its figure is matplotlib's
+    ("progress", weights_cli.progress, ("jax",), USE),
     ("export", serve.export, ("jax",), USE),
     ("serve", serve.serve, ("torch",), USE),
     ("replay", serve.replay, ("torch",), USE),

@@ -16,14 +16,54 @@ import typer
 from vfjax.cli.errors import fail as _fail
 
 
+def _join(run: Path, dataset: Path, dataset_index: int | None):
+    """(predictions file, run directory or None, frame table, dataset index, Joined): a run's
+    (or a predictions file's) answers held onto every frame of DATASET."""
+    from vfjax import sidecar as S
+    from vfjax.formats import predictions as P
+    from vfjax.formats.errors import VfError
+    from vfjax.formats.lerobot import read_frame_table
+    from vfjax.weights import WeightsError
+
+    if run.is_file():
+        predictions, run_dir = run, None
+    else:
+        predictions, run_dir = run / "eval" / P.PREDICTIONS_FILE, run
+    try:
+        preds = P.read_predictions(predictions)
+        frames = read_frame_table(dataset)
+        ids = sorted(set(preds["dataset"].tolist()))
+        if dataset_index is None:
+            dataset_index = S.resolve_dataset(preds, dataset, run_dir)
+        elif dataset_index not in ids:
+            raise WeightsError(
+                f"{predictions}: no rows of --dataset-index {dataset_index} "
+                f"(it holds {', '.join(map(str, ids))})"
+            )
+        joined = S.join(frames, preds, dataset_index, str(predictions))
+    except VfError as e:
+        _fail(str(e))
+    return predictions, run_dir, frames, dataset_index, joined
+
+
+RunArg = Annotated[
+    Path,
+    typer.Argument(
+        help="Run directory evaluated by `vf eval` (reads RUN/eval/predictions.parquet), "
+        "or a predictions parquet itself."
+    ),
+]
+DatasetIndex = Annotated[
+    int | None,
+    typer.Option(
+        help="Which of the store's datasets DATASET is (its source order); default: the only "
+        "one in the predictions, or the one the run's store header names."
+    ),
+]
+
+
 def weights(
-    run: Annotated[
-        Path,
-        typer.Argument(
-            help="Run directory evaluated by `vf eval` (reads RUN/eval/predictions.parquet), "
-            "or a predictions parquet itself."
-        ),
-    ],
+    run: RunArg,
     dataset: Annotated[
         Path, typer.Option(help="The LeRobot dataset (v2.0, v2.1, v3.0) to weight, every frame.")
     ],
@@ -34,13 +74,7 @@ def weights(
         Path,
         typer.Option(help="Sidecar parquet to write; its summary goes to FILE.summary.json."),
     ],
-    dataset_index: Annotated[
-        int | None,
-        typer.Option(
-            help="Which of the store's datasets DATASET is (its source order); default: the only "
-            "one in the predictions, or the one the run's store header names."
-        ),
-    ] = None,
+    dataset_index: DatasetIndex = None,
     takeover_weight: Annotated[
         float, typer.Option(help="Weight of human-takeover frames, every scheme.")
     ] = 9.0,
@@ -92,7 +126,6 @@ def weights(
     from vfjax import sidecar as S
     from vfjax.formats import predictions as P
     from vfjax.formats.errors import VfError
-    from vfjax.formats.lerobot import read_frame_table
     from vfjax.weights import WeightParams, WeightsError, format_summary, plot_schemes
 
     try:
@@ -105,22 +138,8 @@ def weights(
     for path in (out, summary_file):
         if path.exists() and not force:
             _fail(f"{path} exists; pass --force to overwrite it")
-    if run.is_file():
-        predictions, run_dir = run, None
-    else:
-        predictions, run_dir = run / "eval" / "predictions.parquet", run
+    predictions, run_dir, frames, dataset_index, joined = _join(run, dataset, dataset_index)
     try:
-        preds = P.read_predictions(predictions)
-        frames = read_frame_table(dataset)
-        ids = sorted(set(preds["dataset"].tolist()))
-        if dataset_index is None:
-            dataset_index = S.resolve_dataset(preds, dataset, run_dir)
-        elif dataset_index not in ids:
-            raise WeightsError(
-                f"{predictions}: no rows of --dataset-index {dataset_index} "
-                f"(it holds {', '.join(map(str, ids))})"
-            )
-        joined = S.join(frames, preds, dataset_index, str(predictions))
         sidecar = S.build_sidecar(joined, params, fill=fill)
     except VfError as e:
         _fail(str(e))
@@ -158,3 +177,64 @@ def weights(
     typer.echo(f"wrote {out} ({len(sidecar.columns['index'])} frames) and {summary_file}")
     if png is not None:
         typer.echo(f"wrote {png}")
+
+
+def progress(
+    run: RunArg,
+    dataset: Annotated[
+        Path, typer.Option(help="The LeRobot dataset (v2.0, v2.1, v3.0): every frame gets one.")
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Progress parquet to write (lerobot-train reads it with "
+            "--rabc_progress_path; the usual place: DATASET/valueformer_progress.parquet)."
+        ),
+    ],
+    dataset_index: DatasetIndex = None,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing file.")] = False,
+) -> None:
+    """Write the critic's V_mc at every frame as the progress file LeRobot's RA-BC reads
+    (lerobot-train --use_rabc=true), the model's provenance in its metadata.
+
+    Columns index, episode_index, frame_index, progress_sparse (the causal hold: what the live
+    critic said at the frame) and progress_dense (linear between its answers); docs/weights.md
+    sets it beside the paper's four schemes. Example:
+
+        vf progress runs/main --dataset DATASET --out DATASET/valueformer_progress.parquet
+    """
+    from vfjax import sidecar as S
+    from vfjax.formats import predictions as P
+
+    if out.suffix != ".parquet":
+        _fail(f"--out {out}: the progress file is a parquet file; name it FILE.parquet")
+    if out.exists() and not force:
+        _fail(f"{out} exists; pass --force to overwrite it")
+    predictions, run_dir, frames, dataset_index, joined = _join(run, dataset, dataset_index)
+    provenance = {
+        "format": "vfjax-progress",
+        "format_version": 1,
+        "what": "ValueFormer V_mc (0 to 1, stage-aware progress) at every frame",
+        "columns": {
+            "progress_sparse": "the last answer at or before the frame (causal, as live)",
+            "progress_dense": "linear between the answers before and after the frame",
+        },
+        "predictions": str(predictions),
+        "dataset": str(dataset),
+        "dataset_index": int(dataset_index),
+        "fps": frames.get("fps"),
+        "episodes_without_predictions": joined.missing,
+    }
+    from vfjax.rundir import CONFIG_FILE, load_run
+
+    if run_dir is not None and (run_dir / CONFIG_FILE).is_file():  # a run, not bare predictions
+        info = load_run(run_dir, need_checkpoint=False)
+        provenance |= {"run": info.run_dir.name, "config": info.cfg.name, "task": info.task}
+        provenance["encoder"] = info.encoder
+    P.write_progress(S.build_progress(joined), provenance, out)
+    covered = int(joined.covered.sum())
+    typer.echo(
+        f"wrote {out}: {len(frames['index'])} frames, {covered} with the critic's progress"
+        + (f", {len(joined.missing)} episode(s) without (NaN)" if joined.missing else "")
+    )
+    typer.echo(f"  lerobot-train ... --use_rabc=true --rabc_progress_path={out}")

@@ -98,6 +98,44 @@ SIDECAR_SCHEMA = pa.schema(
 )
 
 
+# ------------------------------------------------------- the RA-BC progress file (LeRobot)
+
+# lerobot-train weights samples by a progress file (`--use_rabc=true --rabc_progress_path=F`,
+# read by lerobot.utils.rabc.RABCWeights, the shape of SARM's sarm_progress.parquet); the
+# critic's V_mc at every frame, with the model's provenance in the parquet metadata.
+PROGRESS_FILE = "valueformer_progress.parquet"
+PROGRESS_METADATA_KEY = b"vfjax.progress"
+PROGRESS_SCHEMA = pa.schema(
+    [
+        ("index", pa.int64()),
+        ("episode_index", pa.int64()),
+        ("frame_index", pa.int64()),
+        ("progress_sparse", pa.float32()),
+        ("progress_dense", pa.float32()),
+    ]
+)
+
+
+def write_progress(columns: dict[str, Any], provenance: dict[str, Any], out: str | Path) -> Path:
+    """Write the progress file atomically, `provenance` as JSON in its parquet metadata."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(provenance, indent=2, default=_json_default)
+    table = pa.table(
+        {f.name: pa.array(columns[f.name], f.type) for f in PROGRESS_SCHEMA},
+        schema=PROGRESS_SCHEMA.with_metadata({PROGRESS_METADATA_KEY: text.encode()}),
+    )
+    return atomic.write_parquet(out, table)
+
+
+def read_progress_provenance(path: str | Path) -> dict[str, Any]:
+    """The provenance a progress file carries in its parquet metadata."""
+    meta = pq.read_schema(path).metadata or {}
+    if PROGRESS_METADATA_KEY not in meta:
+        raise PredictionsError(f"{path}: not a vfjax progress file (no {PROGRESS_METADATA_KEY!r})")
+    return json.loads(meta[PROGRESS_METADATA_KEY])
+
+
 def summary_path(out: str | Path) -> Path:
     """Where a sidecar's summary JSON lies beside it: FILE.summary.json for FILE.parquet."""
     out = Path(out)
