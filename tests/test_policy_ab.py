@@ -113,4 +113,5 @@ def test_a_miniature_ab_pairs_every_variant_on_the_same_trials(tmp_path):
     torch.manual_seed(3)
     reduced, _ = policy.forward(batch)
     torch.manual_seed(3)
-    assert float(P.per_sample_loss(policy, batch).mean()) == pytest.approx(float(reduced), 1e-5)
+    ours = float(P.per_sample_loss(policy, batch).mean().detach())
+    assert ours == pytest.approx(float(reduced.detach()), 1e-5)
