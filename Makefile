@@ -20,7 +20,7 @@ export MPLBACKEND := Agg
 # Headless MuJoCo rendering on the CPU (Mesa's EGL); mujoco reads it at its first import.
 export MUJOCO_GL ?= egl
 
-.PHONY: setup setup-jax setup-client test test-fast lint format demo bench clean
+.PHONY: setup setup-jax setup-client test test-fast test-long lint format demo bench clean
 
 setup: $(STAMP)
 
@@ -50,10 +50,14 @@ setup-client:
 	$(UV) sync --frozen
 
 test: setup
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -m "not long"
 
 test-fast: setup
-	$(BIN)/pytest -q -m "not slow"
+	$(BIN)/pytest -q -m "not slow and not long"
+
+# The long forms CI does not run (tests marked `long`: a whole experiment's miniature).
+test-long: setup
+	$(BIN)/pytest -q -m long
 
 lint: setup
 	$(BIN)/ruff check vfjax features experiments tests

@@ -55,6 +55,7 @@ def test_initial_conditions_do_not_depend_on_the_trial_count():
 
 
 @pytest.mark.slow
+@pytest.mark.long  # about 10 CPU-minutes (ten `vf` processes): `make test-long`
 @pytest.mark.torch
 def test_a_miniature_ab_pairs_every_variant_on_the_same_trials(tmp_path):
     from experiments import exp_policy_ab as X
