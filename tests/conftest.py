@@ -6,9 +6,14 @@ the JAX code is an error rather than a silent shape bug; the variable is read wh
 imported, so it is set before any test module imports it.
 """
 
+import contextlib
 import os
 import shutil
+import signal
+import socket
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -38,3 +43,32 @@ def vf_exe() -> str:
             pytest.fail("the `vf` console script is not installed (run `make setup`)")
         return found
     return str(exe)
+
+
+@contextlib.contextmanager
+def vf_serve_process(vf_exe: str, export, *args: str, timeout_s: float = 180):
+    """`vf serve EXPORT` on a free loopback port as its own process, until it answers its health
+    check; yields `(uri, log)`, `log` a list that holds the server's output once it stopped
+    (SIGINT, as a user's Ctrl-C; SIGKILL if it does not stop within 30 s)."""
+    from vfjax.client import health
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [vf_exe, "serve", str(export), "--host", "127.0.0.1", "--port", str(port), *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    uri, log = f"ws://127.0.0.1:{port}", []
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert health(uri), proc.stdout.read() if proc.poll() is not None else "no health"
+        yield uri, log
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            out, _ = proc.communicate()
+        log.append(out)

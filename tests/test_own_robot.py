@@ -9,14 +9,10 @@ pin each error a user meets on that path as one line naming the file or flag, ex
 
 import csv
 import json
-import os
-import signal
-import socket
-import subprocess
-import time
 
 import pyarrow.parquet as pq
 import pytest
+from conftest import vf_serve_process
 from typer.testing import CliRunner
 
 from vfjax.cli import app
@@ -162,15 +158,8 @@ def _annotate(ann, episodes):
     )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_the_whole_job_on_a_robot_of_its_own(shared_dir, tmp_path, vf_exe):
-    from vfjax.client import health
     from vfjax.formats.lerobot import read_lerobot_episodes
 
     data = shared_dir / G1
@@ -234,27 +223,10 @@ def test_the_whole_job_on_a_robot_of_its_own(shared_dir, tmp_path, vf_exe):
     ok(res)
     assert "warning" not in res.stderr  # paper-live needs no episode length
 
-    port = _free_port()
-    proc = subprocess.Popen(
-        [vf_exe, "serve", str(export), "--host", "127.0.0.1", "--port", str(port)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    uri = f"ws://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 180
-        while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.3)
-        assert health(uri), proc.stdout.read() if proc.poll() is not None else "no health"
+    with vf_serve_process(vf_exe, export) as (uri, log):
         replay = tmp_path / "replay"
         ok(run("replay", data, "--episode", "3", "--out", replay, "--server", uri,
                "--speed", "0"))  # fmt: skip
         answers = pq.read_table(replay / "answers.parquet")
         assert answers.num_rows >= 20 and {"v_mc", "p_fail"} <= set(answers.column_names)
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, _ = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            out, _ = proc.communicate()
-    assert "Traceback" not in out
+    assert "Traceback" not in log[0]

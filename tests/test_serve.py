@@ -17,6 +17,7 @@ pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
+from conftest import vf_serve_process  # noqa: E402
 from test_extract_cli import VIEWS_TOML  # noqa: E402
 
 from vfjax.cli import app  # noqa: E402
@@ -223,36 +224,14 @@ def test_serve_refuses_a_missing_export_and_an_encoder_it_cannot_rebuild(chain, 
 
 @pytest.mark.slow
 def test_vf_serve_as_a_process_answers_a_client(chain, vf_exe):
-    import os
-    import signal
-    import socket
-    import subprocess
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    cmd = [vf_exe, "serve", str(chain["tmp"] / "export"), "--host", "127.0.0.1", "--port",
-           str(port), "--p-fail-threshold", "0.25"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    uri = f"ws://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 120
-        while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert health(uri), proc.stdout.read() if proc.poll() is not None else "no health"
+    export = chain["tmp"] / "export"
+    with vf_serve_process(vf_exe, export, "--p-fail-threshold", "0.25") as (uri, log):
         with CriticClient(uri) as c:
             assert c.metadata["threshold"] == 0.25
             assert c.metadata["threshold_source"] == "--p-fail-threshold"
             answer = c.infer(*_tick(0))
             assert answer["window"] == 1 and answer["alert"] == (answer["p_fail"] >= 0.25)
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, _ = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            out, _ = proc.communicate()
-    assert f"serving {chain['tmp'] / 'export'} on ws://127.0.0.1:{port}" in out
+    assert f"serving {export} on {uri}" in log[0]
 
 
 def test_serve_listens_on_loopback_unless_told_and_then_wants_a_key(tmp_path, monkeypatch):

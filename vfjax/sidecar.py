@@ -13,7 +13,7 @@ numpy and pyarrow.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +69,20 @@ class Joined:
     v_bin: np.ndarray
     covered: np.ndarray  # per frame: its episode has predictions
     missing: list[int]  # episode_index values without predictions
-    v_mc_dense: np.ndarray | None = None  # V_mc interpolated between answers (offline only)
+    # The answers themselves: their frame rows (sorted), V_mc and episode_index.
+    samples: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(repr=False, default=None)
+
+    def v_mc_dense(self) -> np.ndarray:
+        """Offline, V_mc read between two answers: linear between the answers before and after
+        the frame in its episode, held before the first and after the last (NaN uncovered)."""
+        pos, v, sample_ep = self.samples
+        n, m, ep = len(self.v_mc), len(pos), self.frames["episode_index"]
+        k = np.searchsorted(pos, np.arange(n), side="right") - 1
+        kk, nxt = np.clip(k, 0, m - 1), np.clip(k + 1, 0, m - 1)
+        between = (k >= 0) & (sample_ep[kk] == ep) & (k + 1 < m) & (sample_ep[nxt] == ep)
+        with np.errstate(invalid="ignore", divide="ignore"):  # u is used only where `between`
+            u = (np.arange(n) - pos[kk]) / (pos[nxt] - pos[kk])
+            return np.where(between, v[kk] + u * (v[nxt] - v[kk]), self.v_mc)
 
 
 def join(frames: dict[str, Any], preds: dict[str, np.ndarray], dataset: int, where: str) -> Joined:
@@ -129,15 +142,7 @@ def join(frames: dict[str, Any], preds: dict[str, np.ndarray], dataset: int, whe
     v_mc = np.where(covered, p["v_mc"][src], np.nan)
     v_bin = np.where(covered, p["v_bin"][src], np.nan)
     missing = sorted(set(ep[~covered].tolist()))
-    # Offline, V_mc may also be read between two answers: linear between the samples before and
-    # after the frame in its episode, held before the first and after the last.
-    nxt = np.clip(k + 1, 0, m - 1)
-    between = before & (k + 1 < m) & (p["episode_index"][nxt] == ep)
-    kk = np.clip(k, 0, m - 1)
-    with np.errstate(invalid="ignore", divide="ignore"):  # u is used only where `between`
-        u = (np.arange(n) - pos[kk]) / (pos[nxt] - pos[kk])
-        dense = np.where(between, p["v_mc"][kk] + u * (p["v_mc"][nxt] - p["v_mc"][kk]), v_mc)
-    return Joined(frames, v_mc, v_bin, covered, missing, dense)
+    return Joined(frames, v_mc, v_bin, covered, missing, (pos, p["v_mc"], p["episode_index"]))
 
 
 def build_progress(joined: Joined) -> dict[str, np.ndarray]:
@@ -152,7 +157,7 @@ def build_progress(joined: Joined) -> dict[str, np.ndarray]:
         "episode_index": f["episode_index"],
         "frame_index": f["frame_index"],
         "progress_sparse": joined.v_mc,
-        "progress_dense": joined.v_mc_dense,
+        "progress_dense": joined.v_mc_dense(),
     }
 
 

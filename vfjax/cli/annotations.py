@@ -140,6 +140,10 @@ def _directory(dataset: Path, annotations: Path | None) -> Path:
     return annotations if annotations is not None else dataset / "annotations"
 
 
+DatasetArg = Annotated[
+    Path,
+    typer.Argument(help="A local LeRobot dataset (v2.0, v2.1 or v3.0).", show_default=False),
+]
 AnnotationsDir = Annotated[
     Path | None,
     typer.Option(
@@ -150,10 +154,7 @@ AnnotationsDir = Annotated[
 
 @annotations_app.command("init")
 def annotations_init(
-    dataset: Annotated[
-        Path,
-        typer.Argument(help="A local LeRobot dataset (v2.0, v2.1 or v3.0).", show_default=False),
-    ],
+    dataset: DatasetArg,
     annotations: AnnotationsDir = None,
 ) -> None:
     """Start the annotation tables: intervals.csv with a row per episode (its duration, outcome
@@ -194,10 +195,7 @@ def annotations_init(
 
 @annotations_app.command("check")
 def annotations_check(
-    dataset: Annotated[
-        Path,
-        typer.Argument(help="A local LeRobot dataset (v2.0, v2.1 or v3.0).", show_default=False),
-    ],
+    dataset: DatasetArg,
     annotations: AnnotationsDir = None,
     task: TaskName = None,
     task_file: TaskFile = None,

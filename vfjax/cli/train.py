@@ -33,10 +33,11 @@ def _store_inputs(store, config, set_, task_file, annotations):
     by `vfjax.data.describe`.
     """
     from vfjax.config import get_config, override
+    from vfjax.formats.stages import load_task
     from vfjax.formats.store import open_store
 
     base = get_config(config)  # a typo, or a missing task file, answers before the store opens
-    given = task_stages(None, task_file, default=None) if task_file is not None else None
+    given = load_task(task_file) if task_file is not None else None
     fs = open_store(store)
     widths = [
         f"model.n_views={fs.n_views}",

@@ -118,22 +118,31 @@ PROGRESS_SCHEMA = pa.schema(
 
 def write_progress(columns: dict[str, Any], provenance: dict[str, Any], out: str | Path) -> Path:
     """Write the progress file atomically, `provenance` as JSON in its parquet metadata."""
+    text = json.dumps(provenance, indent=2, default=_json_default)
+    return _write_table(PROGRESS_SCHEMA, columns, PROGRESS_METADATA_KEY, text, out)
+
+
+def _write_table(schema: pa.Schema, columns, key: bytes, text: str, out: str | Path) -> Path:
+    """`columns` as `schema`'s parquet file, `text` in its metadata under `key`, atomically."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(provenance, indent=2, default=_json_default)
     table = pa.table(
-        {f.name: pa.array(columns[f.name], f.type) for f in PROGRESS_SCHEMA},
-        schema=PROGRESS_SCHEMA.with_metadata({PROGRESS_METADATA_KEY: text.encode()}),
+        {f.name: pa.array(columns[f.name], f.type) for f in schema},
+        schema=schema.with_metadata({key: text.encode()}),
     )
     return atomic.write_parquet(out, table)
 
 
 def read_progress_provenance(path: str | Path) -> dict[str, Any]:
     """The provenance a progress file carries in its parquet metadata."""
+    return _read_metadata(path, PROGRESS_METADATA_KEY, "progress file")
+
+
+def _read_metadata(path: str | Path, key: bytes, what: str) -> dict[str, Any]:
     meta = pq.read_schema(path).metadata or {}
-    if PROGRESS_METADATA_KEY not in meta:
-        raise PredictionsError(f"{path}: not a vfjax progress file (no {PROGRESS_METADATA_KEY!r})")
-    return json.loads(meta[PROGRESS_METADATA_KEY])
+    if key not in meta:
+        raise PredictionsError(f"{path}: not a vfjax {what} (no {key!r})")
+    return json.loads(meta[key])
 
 
 def summary_path(out: str | Path) -> Path:
@@ -151,14 +160,8 @@ def _json_default(x):
 def write_sidecar(columns: dict[str, Any], summary: dict[str, Any], out: str | Path) -> Path:
     """Write FILE.parquet (the summary also in its metadata) and FILE.summary.json, each
     atomically; returns the summary's path."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(summary, indent=2, default=_json_default) + "\n"
-    table = pa.table(
-        {f.name: pa.array(columns[f.name], f.type) for f in SIDECAR_SCHEMA},
-        schema=SIDECAR_SCHEMA.with_metadata({METADATA_KEY: text.encode()}),
-    )
-    atomic.write_parquet(out, table)
+    _write_table(SIDECAR_SCHEMA, columns, METADATA_KEY, text, out)
     js = summary_path(out)
     atomic.write_text(js, text)
     return js
@@ -166,7 +169,4 @@ def write_sidecar(columns: dict[str, Any], summary: dict[str, Any], out: str | P
 
 def read_sidecar_summary(path: str | Path) -> dict[str, Any]:
     """The summary a sidecar carries in its parquet metadata."""
-    meta = pq.read_schema(path).metadata or {}
-    if METADATA_KEY not in meta:
-        raise PredictionsError(f"{path}: not a vfjax weights sidecar (no {METADATA_KEY!r})")
-    return json.loads(meta[METADATA_KEY])
+    return _read_metadata(path, METADATA_KEY, "weights sidecar")
