@@ -30,8 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-
-from features.sim.closed_loop import ENV_STATE
+from lerobot.utils.constants import OBS_ENV_STATE as ENV_STATE
 
 REPO_ID = "vfjax/policy-ab"
 
@@ -261,22 +260,29 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> dict:
     """Exact (binomial) McNemar test of paired successes a, b (bool, same trials): b01 trials
     where only b succeeds, b10 where only a does; two-sided p."""
-    from scipy.stats import binomtest
-
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     if a.shape != b.shape:
         raise ValueError("paired outcomes must have the same shape")
     only_b, only_a = int((~a & b).sum()), int((a & ~b).sum())
     n = only_a + only_b
-    p = 1.0 if n == 0 else float(binomtest(only_b, n, 0.5).pvalue)
+    # Two-sided exact binomial at 1/2 (symmetric): twice the smaller tail, at most 1.
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n
+    p = 1.0 if n == 0 else min(1.0, 2.0 * tail)
     return {"only_variant": only_b, "only_control": only_a, "p": p}
 
 
 def fisher(k1: int, n1: int, k2: int, n2: int) -> float:
-    """Two-sided Fisher's exact p of k1/n1 against k2/n2 (the paper's test)."""
-    from scipy.stats import fisher_exact
+    """Two-sided Fisher's exact p of k1/n1 against k2/n2 (the paper's test): the hypergeometric
+    probability of every table with the same margins no likelier than the observed one (the
+    rule scipy.stats.fisher_exact uses; written out because the torch install has no scipy)."""
+    total, n, k = n1 + n2, n1, k1 + k2
 
-    return float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]]).pvalue)
+    def pmf(x: int) -> float:
+        return math.comb(k, x) * math.comb(total - k, n - x) / math.comb(total, n)
+
+    observed = pmf(k1)
+    support = range(max(0, n - (total - k)), min(k, n) + 1)
+    return min(1.0, sum(q for x in support if (q := pmf(x)) <= observed * (1 + 1e-7)))
 
 
 def size_dict(size: PolicySize) -> dict:
