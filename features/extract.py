@@ -32,7 +32,9 @@ from vfjax.formats.lerobot import (
     FrameTables,
     LocalDataset,
     fingerprint,
+    frame_outcome,
     open_dataset,
+    resolve_dataset,
     sample_indices,
 )
 from vfjax.formats.store import (
@@ -55,13 +57,14 @@ class DatasetSpec:
 
     @classmethod
     def parse(cls, text: str) -> DatasetSpec:
-        """`PATH` or `PATH=SOURCE`, SOURCE one of expert, rollout, hil (default expert)."""
+        """`PATH` or `PATH=SOURCE`, SOURCE one of expert, rollout, hil (default expert); PATH
+        a directory or a repo id in LeRobot's local cache (`resolve_dataset`)."""
         path, sep, tag = text.rpartition("=")
         if sep and tag in SOURCE_TAGS:
-            return cls(Path(path), tag)
+            return cls(resolve_dataset(path), tag)
         if sep and "/" not in tag:
             raise ValueError(f"{text!r}: source tag {tag!r} is not one of {', '.join(SOURCE_TAGS)}")
-        return cls(Path(text))
+        return cls(resolve_dataset(text))
 
 
 @dataclass(frozen=True)
@@ -288,9 +291,7 @@ def _rows(
 def _record(
     ds: LocalDataset, spec: DatasetSpec, p: PlannedEpisode, cols: dict[str, np.ndarray]
 ) -> dict:
-    outcome = p.ref.outcome
-    if outcome is None and "success" in cols:
-        outcome = "success" if cols["success"].any() else "failure"
+    outcome = p.ref.outcome or frame_outcome(cols.get("success"), cols.get("reward"))
     return {
         "dataset": p.dataset,
         "episode_index": p.ref.episode_index,

@@ -51,6 +51,8 @@ def write_v30(
     vcodec: str = "h264",
     with_takeover: bool = True,
     split_files: bool = False,
+    takeover_key: str = "intervention",
+    extra: dict | None = None,  # feature name -> (dtype, fn(e, k) -> value): per-frame columns
 ) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -68,7 +70,9 @@ def write_v30(
         },
     }
     if with_takeover:
-        features["intervention"] = {"dtype": "bool", "shape": (1,), "names": None}
+        features[takeover_key] = {"dtype": "bool", "shape": (1,), "names": None}
+    for name, (dtype, _) in (extra or {}).items():
+        features[name] = {"dtype": dtype, "shape": (1,), "names": None}
     ds = LeRobotDataset.create(
         f"local/{root.name}",
         fps=fps,
@@ -90,7 +94,9 @@ def write_v30(
                 **{f"observation.images.{c}": frame(e, k, h, w) for c in cameras},
             }
             if with_takeover:
-                item["intervention"] = np.array([takeover(e, k)])
+                item[takeover_key] = np.array([takeover(e, k)])
+            for name, (dtype, fn) in (extra or {}).items():
+                item[name] = np.array([fn(e, k)], dtype=dtype)
             ds.add_frame(item)
         ds.save_episode(parallel_encoding=False)
     ds.finalize()

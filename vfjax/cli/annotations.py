@@ -166,15 +166,12 @@ def annotations_init(
 
         vf annotations init DATASET && vf annotations check DATASET --task-file task.toml
     """
-    import dataclasses
-
     from vfjax.formats.annotations import write_template
-    from vfjax.formats.lerobot import open_dataset, read_lerobot_episodes
+    from vfjax.formats.lerobot import open_dataset, read_lerobot_episodes, resolve_dataset
 
-    episodes = read_lerobot_episodes(dataset)  # names a missing or broken dataset first
+    dataset = resolve_dataset(dataset)  # a repo id: LeRobot's local cache
+    episodes = read_lerobot_episodes(dataset)  # with the outcomes the dataset records
     ds = open_dataset(dataset)
-    recorded = {e.episode_index: e.outcome for e in ds.episodes}
-    episodes = {k: dataclasses.replace(v, outcome=recorded.get(k)) for k, v in episodes.items()}
     directory = _directory(dataset, annotations)
     written = write_template(directory, episodes)
     unknown = sum(v.outcome is None for v in episodes.values())
@@ -217,13 +214,14 @@ def annotations_check(
     from collections import Counter
 
     from vfjax.formats.annotations import read_annotations
-    from vfjax.formats.lerobot import read_lerobot_episodes
+    from vfjax.formats.lerobot import read_lerobot_episodes, resolve_dataset
     from vfjax.formats.store import SOURCE_TAGS
 
     check(
         source is None or source in SOURCE_TAGS,
         f"--source must be one of {', '.join(SOURCE_TAGS)}, not {source!r}",
     )
+    dataset = resolve_dataset(dataset)  # a repo id: LeRobot's local cache
     episodes = read_lerobot_episodes(dataset)  # a missing dataset is named before its tables
     directory = _directory(dataset, annotations)
     check(

@@ -141,9 +141,10 @@ def views_init(
     """
     from features.views import views_for_cameras
     from vfjax.formats import atomic
-    from vfjax.formats.lerobot import DatasetError, open_dataset
+    from vfjax.formats.lerobot import DatasetError, open_dataset, resolve_dataset
 
     check(force or not out.exists(), f"{out} exists; pass --force to overwrite it")
+    dataset = resolve_dataset(dataset)  # a repo id: LeRobot's local cache
     ds = open_dataset(dataset)
     if not ds.video_keys:
         raise DatasetError(ds.root, "no video cameras in meta/info.json (only video is read)")
@@ -201,9 +202,16 @@ def views_draw(
 
     from features.video import VideoMismatch, decode_episode
     from features.views import draw_views, load_views
-    from vfjax.formats.lerobot import TOLERANCE_S, DatasetError, FrameTables, open_dataset
+    from vfjax.formats.lerobot import (
+        TOLERANCE_S,
+        DatasetError,
+        FrameTables,
+        open_dataset,
+        resolve_dataset,
+    )
 
     view_set = load_views(views)
+    dataset = resolve_dataset(dataset)  # a repo id: LeRobot's local cache
     ds = open_dataset(dataset)
     ds.check_cameras(view_set.cameras)
     refs = {e.episode_index: e for e in ds.episodes}

@@ -22,7 +22,7 @@ def _join(run: Path, dataset: Path, dataset_index: int | None):
     from vfjax import sidecar as S
     from vfjax.formats import predictions as P
     from vfjax.formats.errors import VfError
-    from vfjax.formats.lerobot import read_frame_table
+    from vfjax.formats.lerobot import read_frame_table, resolve_dataset
     from vfjax.weights import WeightsError
 
     if run.is_file():
@@ -31,6 +31,7 @@ def _join(run: Path, dataset: Path, dataset_index: int | None):
         predictions, run_dir = run / "eval" / P.PREDICTIONS_FILE, run
     try:
         preds = P.read_predictions(predictions)
+        dataset = resolve_dataset(dataset)  # a repo id: LeRobot's local cache
         frames = read_frame_table(dataset)
         ids = sorted(set(preds["dataset"].tolist()))
         if dataset_index is None:
@@ -147,8 +148,10 @@ def weights(
     sidecar.summary["dataset"] = str(dataset)
     sidecar.summary["dataset_index"] = int(dataset_index)
     if frames["takeover_key"] is None:
+        from vfjax.formats.lerobot import TAKEOVER_KEYS
+
         typer.secho(
-            f"warning: dataset {dataset} has no takeover flag (intervention / is_intervention): "
+            f"warning: dataset {dataset} has no takeover flag ({' / '.join(TAKEOVER_KEYS)}): "
             "every episode is takeover-free and every weight is 1",
             fg=typer.colors.YELLOW,
             err=True,

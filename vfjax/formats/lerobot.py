@@ -24,8 +24,13 @@ v3.0 episodes read here are those `LeRobotDatasetMetadata` reads.
 
 One metadata reading (`read_info`, `episode_records`) serves three views: `open_dataset` (the
 extraction's: episodes with their data and video files), `read_lerobot_episodes` (the annotation
-tables': episode durations) and `read_frame_table` (the policy weights': every frame's keys and
-takeover flag). Nothing here writes to a dataset or asks a hub.
+tables': episode durations and recorded outcomes) and `read_frame_table` (the policy weights':
+every frame's keys and takeover flag). Nothing here writes to a dataset or asks a hub: a dataset
+named by a repo id is read from LeRobot's local cache (`resolve_dataset`).
+
+LeRobot's HIL conventions are read as its tools record them: the takeover flag under any of
+`TAKEOVER_KEYS`, an episode's outcome from `next.success` (or a sparse `next.reward`) where the
+episode metadata records none (`frame_outcome`).
 
 Problems confined to one episode raise `EpisodeError` (the extraction may skip the episode);
 anything else about a dataset raises `DatasetError`. Both name the dataset, and where it applies
@@ -39,6 +44,7 @@ import hashlib
 import json
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,8 +69,14 @@ V21 = "v2.1"  # lerobot.datasets.v30.convert_dataset_v21_to_v30.V21
 V2_VERSIONS = ("v2.0", V21)
 V3_VERSION = CODEBASE_VERSION
 STATE_KEY = "observation.state"
-TAKEOVER_KEYS = ("intervention", "is_intervention")  # the takeover flag, where a dataset has one
-SUCCESS_KEY = "next.success"  # per-frame success flag of gym-style rollouts
+# The takeover flag, where a dataset has one, under the names LeRobot's HIL tools record it:
+# `intervention` (gym-hil's and this project's simulator), `is_intervention` (the teleoperators'
+# event, `lerobot.teleoperators.utils.TeleopEvents.IS_INTERVENTION`) and
+# `complementary_info.is_intervention` (that event as `ReplayBuffer.to_lerobot_dataset` writes
+# a transition's complementary_info). The first one a dataset has is used.
+TAKEOVER_KEYS = ("intervention", "is_intervention", "complementary_info.is_intervention")
+SUCCESS_KEY = "next.success"  # per-frame success flag of gym-style rollouts (lerobot-eval's)
+REWARD_KEY = "next.reward"  # lerobot.utils.constants.REWARD
 FRAME_KEYS = ("index", "episode_index", "frame_index")  # how a frame table is keyed
 # How far a video frame's time may be from the parquet's timestamp: lerobot's own default
 # (`LeRobotDataset(tolerance_s=1e-4)`), so what lerobot reads, this reads.
@@ -148,8 +160,40 @@ class LocalDataset:
                 )
 
 
-def _resolve(root: str | Path) -> Path:
-    return Path(root).expanduser().resolve()
+# A dataset named by its Hub repo id (`org/name`) is looked for where lerobot keeps it:
+# `lerobot.utils.constants.HF_LEROBOT_HOME`, which is $HF_LEROBOT_HOME, else $HF_HOME/lerobot,
+# else $XDG_CACHE_HOME/huggingface/lerobot, else ~/.cache/huggingface/lerobot (huggingface_hub's
+# HF_HOME rule). Written out here because the formats layer imports neither lerobot nor the hub;
+# tests/test_lerobot_format.py checks it against lerobot's constant.
+_REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*")
+
+
+def lerobot_home() -> Path:
+    """LeRobot's local dataset folder, as `lerobot.utils.constants.HF_LEROBOT_HOME` computes it."""
+    cache = os.getenv("XDG_CACHE_HOME", os.path.join("~", ".cache"))
+    hf_home = os.path.expanduser(os.getenv("HF_HOME", os.path.join(cache, "huggingface")))
+    return Path(os.getenv("HF_LEROBOT_HOME", Path(hf_home) / "lerobot")).expanduser()
+
+
+def resolve_dataset(root: str | Path) -> Path:
+    """A dataset argument as a directory: a path that exists, else a repo id (`org/name`) found
+    in LeRobot's local cache (`lerobot_home() / repo_id`, where `LeRobotDataset(repo_id)` keeps
+    it). Nothing is downloaded: a repo id absent from the cache is a DatasetError saying so."""
+    path = Path(root).expanduser()
+    if path.exists() or not _REPO_ID.fullmatch(str(root)):
+        return path.resolve()
+    cached = lerobot_home() / str(root)
+    if cached.is_dir():
+        return cached.resolve()
+    raise DatasetError(
+        Path(str(root)),
+        f"no such directory, and no dataset {root} in LeRobot's local cache ({cached}; "
+        "HF_LEROBOT_HOME moves it); vfjax reads local datasets only and never downloads one: "
+        "fetch it first where the Hub is reachable (LeRobotDataset or huggingface_hub)",
+    )
+
+
+_resolve = resolve_dataset
 
 
 def read_info(root: Path) -> dict[str, Any]:
@@ -337,23 +381,107 @@ def _v3_ref(root: Path, info: dict, video_keys: list[str], record: dict) -> Epis
 
 
 def read_lerobot_episodes(dataset_root: str | Path) -> dict[int, EpisodeInfo]:
-    """Episode durations (`length / fps`) of a local dataset, by episode index, in order.
+    """Episode durations (`length / fps`) of a local dataset, by episode index, in order, with
+    the outcome the dataset records (`recorded_outcomes`) or None.
 
-    LeRobot records no outcome or source, so those are None (the feature store's episode table
-    sets them). Only info.json and the episode metadata are read.
+    LeRobot records no source, so that is None (the feature store's episode table sets it). Only
+    info.json and the episode metadata are read, and the frame tables' success and reward columns
+    where the metadata records no outcome.
     """
     root = _resolve(dataset_root)
     info = read_info(root)
     fps = info["fps"]
     records = sorted(episode_records(root, info), key=lambda r: r["episode_index"])
-    return {r["episode_index"]: EpisodeInfo(r["episode_index"], r["length"] / fps) for r in records}
+    outcomes = recorded_outcomes(root, info, records)
+    return {
+        r["episode_index"]: EpisodeInfo(
+            r["episode_index"], r["length"] / fps, outcome=outcomes[r["episode_index"]]
+        )
+        for r in records
+    }
+
+
+def frame_outcome(success: np.ndarray | None, reward: np.ndarray | None) -> str | None:
+    """An episode's outcome read from its frames, for a dataset whose metadata records none.
+
+    `next.success` (gym's and lerobot-eval's per-frame flag, set once the task is done): a
+    success when any frame has it, else a failure. Without it, a sparse `next.reward` (every
+    value 0 or 1: HIL-SERL's `gym_manipulator` records 1 on the frame that succeeds): a success
+    when any frame's reward is 1, else a failure. A dense reward (any other value) says nothing
+    about the outcome: None.
+    """
+    if success is not None and len(success):
+        return "success" if np.any(success) else "failure"
+    if reward is not None and len(reward) and np.all((reward == 0) | (reward == 1)):
+        return "success" if np.any(reward == 1) else "failure"
+    return None
+
+
+def recorded_outcomes(
+    dataset_root: str | Path, info: dict | None = None, records: list[dict] | None = None
+) -> dict[int, str | None]:
+    """Each episode's outcome as the dataset records it: the episode metadata's `outcome` or
+    `success` where it has one, else `frame_outcome` of its `next.success` / `next.reward`
+    frames (read only where some episode needs them and the dataset has those features)."""
+    root = _resolve(dataset_root)
+    info = read_info(root) if info is None else info
+    records = episode_records(root, info) if records is None else records
+    out = {r["episode_index"]: _outcome(r) for r in records}
+    keys = [k for k in (SUCCESS_KEY, REWARD_KEY) if k in info.get("features", {})]
+    if not keys or all(v is not None for v in out.values()):
+        return out
+    cols = _columns(root, ["episode_index", *keys])
+    episode = cols["episode_index"]
+    order = np.argsort(episode, kind="stable")
+    bounds = np.searchsorted(episode[order], list(out))
+    ends = np.searchsorted(episode[order], list(out), side="right")
+    for (e, known), a, b in zip(out.items(), bounds, ends, strict=True):
+        if known is None:
+            rows = order[a:b]
+            out[e] = frame_outcome(
+                cols[SUCCESS_KEY][rows] > 0.5 if SUCCESS_KEY in cols else None,
+                cols[REWARD_KEY][rows] if REWARD_KEY in cols else None,
+            )
+    return out
+
+
+def _columns(root: Path, names: list[str]) -> dict[str, np.ndarray]:
+    """Scalar (or one-element list) columns of every frame table, as float64 / int64 arrays."""
+    files = sorted(
+        root / p for p in glob.glob(f"{DATA_DIR}/**/*.parquet", root_dir=root, recursive=True)
+    )
+    if not files:
+        raise DatasetError(root, f"no frame tables ({DATA_DIR}/**/*.parquet)")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in names}
+    for path in files:
+        rel = path.relative_to(root)
+        try:
+            missing = [c for c in names if c not in pq.read_schema(path).names]
+            if missing:
+                raise DatasetError(root, f"{rel} lacks column(s) {', '.join(missing)}")
+            table = pq.read_table(path, columns=names)
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(root, f"cannot read {rel} ({e})") from e
+        for k in names:
+            parts[k].append(_scalar(table[k]))
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _scalar(column: pa.ChunkedArray) -> np.ndarray:
+    """A scalar or one-element-list column as a flat array (its first element per row)."""
+    array = column.combine_chunks()
+    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
+        array = array.flatten()
+    values = np.asarray(array.to_numpy(zero_copy_only=False))
+    values = values.astype(np.int64 if values.dtype.kind in "iu" else np.float64)
+    return values.reshape(len(column), -1)[:, 0] if len(column) else values
 
 
 def read_frame_table(dataset_root: str | Path) -> dict[str, Any]:
     """A dataset's frame table: every frame of every `data/**/*.parquet` file.
 
     Returns `index`, `episode_index`, `frame_index` (int64), `timestamp` (float64), `takeover`
-    (bool; all False where the dataset has no `intervention` / `is_intervention` feature), sorted
+    (bool; all False where the dataset has none of the `TAKEOVER_KEYS` features), sorted
     by (episode_index, frame_index), plus `fps` (float) and `takeover_key` (None without a flag).
     Every file must have those columns; the table must hold frames, no index twice, and each
     episode's frame_index must be 0, 1, ..., n-1. The files are found as lerobot's loader finds
@@ -362,29 +490,11 @@ def read_frame_table(dataset_root: str | Path) -> dict[str, Any]:
     root = _resolve(dataset_root)
     info = read_info(root)
     features = info.get("features", {})
-    files = sorted(
-        root / p for p in glob.glob(f"{DATA_DIR}/**/*.parquet", root_dir=root, recursive=True)
-    )
-    if not files:
-        raise DatasetError(root, f"no frame tables ({DATA_DIR}/**/*.parquet)")
     key = next((k for k in TAKEOVER_KEYS if k in features), None)
-    needed = [*FRAME_KEYS, "timestamp"] + ([key] if key is not None else [])
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*FRAME_KEYS, "timestamp", "takeover")}
-    for path in files:
-        rel = path.relative_to(root)
-        try:
-            missing = [c for c in needed if c not in pq.read_schema(path).names]
-            if missing:
-                raise DatasetError(root, f"{rel} lacks column(s) {', '.join(missing)}")
-            table = pq.read_table(path, columns=needed)
-        except (pa.ArrowException, OSError) as e:
-            raise DatasetError(root, f"cannot read {rel} ({e})") from e
-        for k in FRAME_KEYS:
-            parts[k].append(table[k].to_numpy().astype(np.int64))
-        parts["timestamp"].append(table["timestamp"].to_numpy().astype(np.float64))
-        takeover = _flag(table[key]) if key is not None else np.zeros(len(table), bool)
-        parts["takeover"].append(takeover)
-    out = {k: np.concatenate(v) for k, v in parts.items()}
+    cols = _columns(root, [*FRAME_KEYS, "timestamp"] + ([key] if key is not None else []))
+    out = {k: cols[k].astype(np.int64) for k in FRAME_KEYS}
+    out["timestamp"] = cols["timestamp"].astype(np.float64)
+    out["takeover"] = cols[key] > 0.5 if key is not None else np.zeros(len(out["index"]), bool)
     if not len(out["index"]):
         raise DatasetError(root, "the frame tables hold no frames")
     order = np.lexsort((out["frame_index"], out["episode_index"]))
@@ -429,13 +539,13 @@ class FrameTables:
         self.dataset = dataset
         self._path: Path | None = None
         self._table: pa.Table | None = None
-        names = [STATE_KEY, SUCCESS_KEY, *TAKEOVER_KEYS]
+        names = [STATE_KEY, SUCCESS_KEY, REWARD_KEY, *TAKEOVER_KEYS]
         self.columns = ["timestamp", "frame_index", "index", "episode_index"] + [
             k for k in names if k in dataset.features
         ]
 
     def read(self, episode: EpisodeRef) -> dict[str, np.ndarray]:
-        """timestamp, frame_index, index, state, and takeover / success where present."""
+        """timestamp, frame_index, index, state, and takeover / success / reward where present."""
         root, index = self.dataset.root, episode.episode_index
         if not episode.data_path.is_file():
             raise EpisodeError(
@@ -463,6 +573,8 @@ class FrameTables:
             cols["takeover"] = _flag(table[key])
         if SUCCESS_KEY in table.column_names:
             cols["success"] = _flag(table[SUCCESS_KEY])
+        if REWARD_KEY in table.column_names:
+            cols["reward"] = _scalar(table[REWARD_KEY]).astype(np.float64)
         _check_frames(self.dataset, episode, cols)
         return cols
 
@@ -479,11 +591,7 @@ def _matrix(column: pa.ChunkedArray, width: int) -> np.ndarray:
 
 def _flag(column: pa.ChunkedArray) -> np.ndarray:
     """A bool, int or float flag column (scalar or a one-element list per frame) as bool [n]."""
-    array = column.combine_chunks()
-    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
-        array = array.flatten()
-    values = np.asarray(array.to_numpy(zero_copy_only=False), dtype=np.float64)
-    return values.reshape(len(column), -1)[:, 0] > 0.5
+    return _scalar(column).astype(np.float64) > 0.5
 
 
 def _check_frames(dataset: LocalDataset, episode: EpisodeRef, cols: dict[str, np.ndarray]) -> None:
