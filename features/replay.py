@@ -5,7 +5,8 @@ nearest t0, t0 + stride_s, ...), so tick k of the replay is store row k of the e
 out at the recorded rate (`speed` 1; 0 sends each as soon as the previous is answered). The
 answers go to `answers.parquet`, keyed like LeRobot's frame tables (`index`, `episode_index`,
 `frame_index`) so they join the dataset, and `monitor.png` draws the paper's monitor: a camera
-frame, `V_mc` in green, `p_fail` in orange and the alert threshold in red.
+frame, `V_mc` in green, `p_fail` in orange and the alert threshold in red; `--rrd FILE` adds the
+episode as a rerun recording (`features.rerun_rec`: every camera at every tick, the answers).
 """
 
 from __future__ import annotations
@@ -73,11 +74,18 @@ def replay(
     speed: float = 1.0,
     send_duration: bool = True,
     force: bool = False,
+    rrd: str | Path | None = None,
 ) -> ReplayResult:
+    """Stream the episode through the server at `uri`; write answers.parquet and monitor.png
+    to `out`, and with `rrd` the episode as a rerun recording (`features.rerun_rec`)."""
     out = Path(out)
     targets = [out / "answers.parquet", out / "monitor.png"]
     if any(p.exists() for p in targets) and not force:
         raise ValueError(f"{out} already holds a replay; pass --force to overwrite it")
+    if rrd is not None:
+        from features.rerun_rec import check_target
+
+        rrd = check_target(rrd, force=force)
     client = CriticClient(uri)
     try:
         meta = client.metadata
@@ -134,7 +142,33 @@ def replay(
         f"  round trip: mean {lat.mean():.1f} ms, p90 {np.percentile(lat, 90):.1f} ms",
         f"  wrote {targets[0]} and {targets[1]}",
     ]
+    if rrd is not None:
+        takeover = cols["takeover"][keep] if "takeover" in cols else None
+        record(rrd, answers, frames, meta, Path(dataset), episode, takeover)
+        lines.append(f"  wrote {rrd} (open it with `rerun {rrd}`)")
     return ReplayResult(answers, meta, out, lines)
+
+
+def record(rrd, answers, frames, meta, dataset: Path, episode: int, takeover=None) -> Path:
+    """The replay as a rerun recording: every camera at every tick, the answers, the server's
+    alert and threshold, the dataset's takeover flag where it has one."""
+    from features.rerun_rec import EpisodeTrack, write_recording
+
+    track = EpisodeTrack(
+        frame_index=answers["frame_index"], timestamp=answers["timestamp"],
+        v_mc=answers["v_mc"], p_fail=answers["p_fail"], threshold=float(meta["threshold"]),
+        alert=answers["alert"].astype(bool), takeover=takeover,
+    )  # fmt: skip
+    info = (
+        f"**vf replay** of episode {episode} of `{dataset}`, {len(answers['v_mc'])} ticks every "
+        f"{float(meta['stride_s']):g} s through the live critic.\n\n"
+        f"- encoder: {meta['encoder']}\n"
+        f"- alert: {meta.get('alert_rule', 'p_fail >= threshold')}, threshold "
+        f"{float(meta['threshold']):g} ({meta.get('threshold_source', 'the server')})"
+    )
+    return write_recording(
+        rrd, track, name=f"{dataset.name}/episode_{episode}", info=info, frames=frames
+    )
 
 
 def _write_parquet(path: Path, answers: dict[str, np.ndarray]) -> None:
