@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from vfjax import metrics as M
 from vfjax.predict import SIGNATURE_RULES, SIGNATURES, EpisodeInfo, Predictions
@@ -498,13 +500,26 @@ def evaluate(
 
         return f
 
+    def counted(f, bar):
+        def g(sample):
+            bar.update()
+            return f(sample)
+
+        return g
+
     ci = Intervals()
     if n_boot > 0 and len(eps) > 1:
-        intervals = {}
-        for name in (f.name for f in fields(Intervals)):
-            est, draws = M.bootstrap_draws(eps, stat(name), n_boot=n_boot, seed=seed)
+        intervals, names = {}, [f.name for f in fields(Intervals)]
+        # the one long step of an evaluation: a bar on a terminal, nothing elsewhere
+        bar = tqdm(
+            total=len(names) * (n_boot + 1), desc="bootstrap", unit="draw", disable=None,
+            leave=False, file=sys.stderr, dynamic_ncols=True,
+        )  # fmt: skip
+        for name in names:
+            est, draws = M.bootstrap_draws(eps, counted(stat(name), bar), n_boot=n_boot, seed=seed)
             lo, hi = np.quantile(draws, [0.025, 0.975]) if len(draws) else (math.nan, math.nan)
             intervals[name] = Interval.of(estimate=est, low=lo, high=hi, valid_draws=len(draws))
+        bar.close()
         ci = Intervals(**intervals)
 
     members = []

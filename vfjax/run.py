@@ -6,6 +6,8 @@ every epoch it keeps each member's best parameters (by validation MSE of `V_mc`)
 stopping as bookkeeping (a stopped member keeps its best; the loop ends when all have stopped or
 `max_epochs` is reached), and checkpoints with Orbax. The run directory's files are
 `vfjax.rundir`'s. Evaluation and export restore only the `best` item; `--resume` restores all three.
+Each epoch's history rows also go to TensorBoard (and W&B when asked) through `vfjax.curves`,
+from the place they are appended; a progress bar over the epochs shows on a terminal only.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import csv
 import functools
 import io
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from tqdm import tqdm
 
 from vfjax.config import Config
+from vfjax.curves import DEFAULT_LOGS, Curves, Logs
 from vfjax.data import Split, TrainData
 from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
@@ -48,7 +53,10 @@ class RunResult:
 
 def _history_csv(history: list[dict[str, Any]]) -> str:
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=HISTORY_COLUMNS, lineterminator="\n")
+    # a row also keeps the time it was written (`wall_time`), which is no column
+    writer = csv.DictWriter(
+        buf, fieldnames=HISTORY_COLUMNS, lineterminator="\n", extrasaction="ignore"
+    )
     writer.writeheader()
     writer.writerows(history)
     return buf.getvalue()
@@ -143,9 +151,13 @@ def fit(
     force: bool = False,
     assets: dict[str, Any] | None = None,
     max_epochs: int | None = None,
+    logs: Logs = DEFAULT_LOGS,
     log=print,
 ) -> RunResult:
-    """Train the stacked `members` (leading axis M) on `data` and checkpoint into `out`."""
+    """Train the stacked `members` (leading axis M) on `data` and checkpoint into `out`.
+
+    `logs`: where the curves go besides history.csv (TensorBoard by default; `vfjax.curves`).
+    """
     out = Path(out).absolute()
     resuming = prepare_run_dir(out, resume=resume, force=force)
     trainer = make_train(cfg, data)
@@ -197,55 +209,81 @@ def fit(
         }
 
     windows_per_epoch = trainer.steps_per_epoch * cfg.train.batch_size * n_members
-    first = True
-    while meta["epoch"] < max_epochs and not all(s >= patience for s in meta["since_best"]):
-        t0 = time.perf_counter()
-        state, metrics = epoch_fn(state, members, data)
-        metrics = jax.device_get(metrics)  # the only host fetch of the epoch
-        rate = windows_per_epoch / (time.perf_counter() - t0)
-        meta["epoch"] += 1
-        epoch = meta["epoch"]
-        mse = np.asarray(metrics["val_mse"])
-        improved = np.zeros(n_members, bool)
-        for m in range(n_members):
-            if meta["since_best"][m] >= patience:
-                continue  # stopped: bookkeeping only, its best is kept
-            if mse[m] < meta["best_val_mse"][m]:
-                improved[m] = True
-                meta["best_val_mse"][m] = float(mse[m])
-                meta["best_epoch"][m] = epoch
-                meta["since_best"][m] = 0
-            else:
-                meta["since_best"][m] += 1
-            row = {k: float(np.asarray(metrics[k])[m]) for k in HISTORY_COLUMNS[2:-1]}
-            meta["history"].append({"epoch": epoch, "member": m, **row, "windows_per_s": rate})
-        best = keep_best(best, state.params, jnp.asarray(improved))
-        manager.save(
-            epoch,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
-                best=ocp.args.StandardSave(best),
-                meta=ocp.args.JsonSave(meta),
-            ),
-        )
-        manager.wait_until_finished()
-        atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
-        i = int(np.argmin(meta["best_val_mse"]))
-        log(
-            f"epoch {epoch:3d}/{max_epochs}  loss {float(np.mean(metrics['loss'])):.4f}  "
-            f"val_mse {float(np.min(mse)):.5f}  best {meta['best_val_mse'][i]:.5f} "
-            f"@{meta['best_epoch'][i]}  {rate:,.0f} windows/s"
-            + ("  (this epoch includes compiling)" if first else "")
-        )
-        first = False
-    manager.close()
+    stopped = lambda: all(s >= patience for s in meta["since_best"])  # noqa: E731
+    if meta["epoch"] >= max_epochs or stopped():  # nothing left to train (a finished run)
+        manager.close()
+        return _result(out, meta, traces[0])
+    curves = Curves(out, logs, cfg.to_json(), member_records(members), meta["history"])
+    bar = tqdm(
+        total=max_epochs, initial=meta["epoch"], desc=logs.name or out.name, unit="epoch",
+        disable=None, leave=None, file=sys.stderr, dynamic_ncols=True,
+    )  # fmt: skip
+    first, failed = True, True
+    try:
+        while meta["epoch"] < max_epochs and not stopped():
+            t0 = time.perf_counter()
+            state, metrics = epoch_fn(state, members, data)
+            metrics = jax.device_get(metrics)  # the only host fetch of the epoch
+            rate = windows_per_epoch / (time.perf_counter() - t0)
+            meta["epoch"] += 1
+            epoch = meta["epoch"]
+            mse = np.asarray(metrics["val_mse"])
+            improved = np.zeros(n_members, bool)
+            rows, now = [], time.time()  # the time is for TensorBoard's time axes, no column
+            for m in range(n_members):
+                if meta["since_best"][m] >= patience:
+                    continue  # stopped: bookkeeping only, its best is kept
+                if mse[m] < meta["best_val_mse"][m]:
+                    improved[m] = True
+                    meta["best_val_mse"][m] = float(mse[m])
+                    meta["best_epoch"][m] = epoch
+                    meta["since_best"][m] = 0
+                else:
+                    meta["since_best"][m] += 1
+                row = {k: float(np.asarray(metrics[k])[m]) for k in HISTORY_COLUMNS[2:-1]}
+                rows.append(
+                    {"epoch": epoch, "member": m, **row, "windows_per_s": rate, "wall_time": now}
+                )
+            meta["history"] += rows
+            best = keep_best(best, state.params, jnp.asarray(improved))
+            manager.save(
+                epoch,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state),
+                    best=ocp.args.StandardSave(best),
+                    meta=ocp.args.JsonSave(meta),
+                ),
+            )
+            manager.wait_until_finished()
+            atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
+            curves.log(rows)  # the rows just written to history.csv, nothing recomputed
+            i = int(np.argmin(meta["best_val_mse"]))
+            with tqdm.external_write_mode():  # the line goes above the bar, not through it
+                log(
+                    f"epoch {epoch:3d}/{max_epochs}  loss {float(np.mean(metrics['loss'])):.4f}  "
+                    f"val_mse {float(np.min(mse)):.5f}  best {meta['best_val_mse'][i]:.5f} "
+                    f"@{meta['best_epoch'][i]}  {rate:,.0f} windows/s"
+                    + ("  (this epoch includes compiling)" if first else "")
+                )
+            bar.set_postfix(best_val_mse=f"{meta['best_val_mse'][i]:.5f}", refresh=False)
+            bar.update()
+            first = False
+        failed = False
+    finally:
+        bar.close()
+        curves.close(failed)
+        manager.close()
+    return _result(out, meta, traces[0])
+
+
+def _result(out: Path, meta: dict[str, Any], n_traces: int) -> RunResult:
     return RunResult(
         run_dir=out,
         best_epoch=list(meta["best_epoch"]),
         best_val_mse=list(meta["best_val_mse"]),
         epochs_run=meta["epoch"],
         history=meta["history"],
-        n_traces=traces[0],
+        n_traces=n_traces,
     )
 
 

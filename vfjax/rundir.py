@@ -7,6 +7,8 @@ weights: its files and their one reader (docs/training.md).
                         directories, the split, each member's hyperparameters
     history.csv         one line per member and epoch (`HISTORY_COLUMNS`)
     checkpoints/N/      Orbax: `state` (to resume), `best` (inference parameters), `meta`
+    tensorboard/member-K/   history.csv's numbers as TensorBoard event files (`vfjax.curves`)
+    wandb/              W&B's runs, one per member, with `vf train --wandb`
 
 No jax here (only the standard library and the jax-free config and formats), so that reading a
 run's records costs nothing; the checkpoint itself is restored by `vfjax.run.load_best_params`.
@@ -27,6 +29,8 @@ CONFIG_FILE = "config.json"
 ASSETS_FILE = "assets.json"
 HISTORY_FILE = "history.csv"
 CHECKPOINTS_DIR = "checkpoints"
+TENSORBOARD_DIR = "tensorboard"
+WANDB_DIR = "wandb"  # wandb's own name for the folder it makes in the directory it is given
 HISTORY_COLUMNS = (
     "epoch", "member", "loss", "loss_mc", "loss_bin",
     "val_mse", "val_mae", "val_loss_mc", "val_loss_bin", "windows_per_s",

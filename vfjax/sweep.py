@@ -5,21 +5,26 @@ overrides: model size, `seq_len`, batch) and lists members that differ only in `
 `vfjax.train.FIELDS`: seed, learning rate, ..., and the label settings by their `LabelParams`
 names; a shape by name or index). Each group trains with `vfjax.run.fit`, in chunks of at most
 `chunk` members (to fit memory), with the member axis sharded over the available devices. Named
-sweeps live in `vfjax/sweeps.py`.
+sweeps live in `vfjax/sweeps.py`. Each chunk's run directory has its members' TensorBoard runs
+(`vfjax.curves`), so `tensorboard --logdir OUT` lists every member of the sweep.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
+from tqdm import tqdm
 
 from vfjax.config import SHAPE_NAMES, Config, override
+from vfjax.curves import DEFAULT_LOGS, Logs
 from vfjax.data import build_train_data
 from vfjax.run import fit
 from vfjax.sweeps import Sweep
@@ -53,25 +58,39 @@ def run_sweep(
     force: bool = False,
     val_episodes=(),
     assets: dict[str, Any] | None = None,
+    logs: Logs = DEFAULT_LOGS,
     log: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
-    """Train every member of every group; returns (and writes) one results row per member."""
+    """Train every member of every group; returns (and writes) one results row per member.
+
+    `logs`: where the curves go besides each run's history.csv (`vfjax.curves`; a W&B run per
+    member, grouped by the sweep's name).
+    """
     out = Path(out)
     rows: list[dict[str, Any]] = []
     n_devices = jax.device_count()
-    for group in sweep.groups:
+    plan = [(g, _chunks(len(g.members), chunk, n_devices)) for g in sweep.groups]
+    bar = tqdm(
+        total=sum(len(c) for _, c in plan), desc=f"sweep {sweep.name}", unit="run",
+        disable=None, file=sys.stderr, dynamic_ncols=True,
+    )  # fmt: skip
+    for group, chunks in plan:
         cfg = override(base_cfg, list(group.overrides))
         data, split = build_train_data(
             corpus, annotations, cfg, n_stages, val_episodes=val_episodes
         )
         hps = [member_hparams(cfg, m) for m in group.members]
-        for c, idx in enumerate(_chunks(len(hps), chunk, n_devices)):
+        for c, idx in enumerate(chunks):
             run_dir = out / group.name / f"chunk-{c}"
-            log(f"[{sweep.name}] group {group.name}: members {idx.start}..{idx.stop - 1}")
+            with tqdm.external_write_mode():
+                log(f"[{sweep.name}] group {group.name}: members {idx.start}..{idx.stop - 1}")
+            named = dataclasses.replace(logs, name=f"{group.name}/chunk-{c}", group=sweep.name)
             result = fit(
                 cfg, data, split, stack_members([hps[i] for i in idx]), run_dir,
-                resume=resume and run_dir.exists(), force=force, assets=assets, log=log,
+                resume=resume and run_dir.exists(), force=force, assets=assets, logs=named,
+                log=log,
             )  # fmt: skip
+            bar.update()
             for j, i in enumerate(idx):
                 last = {h["epoch"]: h for h in result.history if h["member"] == j}
                 best = last.get(result.best_epoch[j], {})
@@ -87,6 +106,7 @@ def run_sweep(
                     "best_val_mse": result.best_val_mse[j],
                     **{k: best.get(k) for k in ("val_mae", "val_loss_mc", "val_loss_bin")},
                 })  # fmt: skip
+    bar.close()
     _write_results(out, sweep, rows)
     return rows
 

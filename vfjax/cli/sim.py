@@ -78,6 +78,7 @@ def sim(
     check(vcodec in ("libsvtav1", "h264"), f"--vcodec must be libsvtav1 or h264, not {vcodec!r}")
 
     import datasets
+    from tqdm import tqdm
 
     from features.sim import generate
 
@@ -87,9 +88,15 @@ def sim(
     generate.prepare_out(out, force)
 
     t0 = time.perf_counter()
+    # A line per episode always; the bar below them only on a terminal.
+    bar = tqdm(
+        total=episodes, desc=f"sim {task}", unit="episode", disable=None, file=sys.stderr,
+        dynamic_ncols=True,
+    )  # fmt: skip
 
     def progress(done: int, total: int, line: str) -> None:
-        typer.echo(f"[{done:>{len(str(total))}}/{total}] {line}", err=True)
+        bar.write(f"[{done:>{len(str(total))}}/{total}] {line}", file=sys.stderr)
+        bar.update()
 
     rep = generate.generate(
         task=task,
@@ -103,6 +110,7 @@ def sim(
         vcodec=vcodec,
         progress=progress,
     )
+    bar.close()
     typer.echo(generate.report_line(rep))
     typer.echo(f"wrote {out} in {time.perf_counter() - t0:.0f} s", err=True)
     sys.stdout.flush()

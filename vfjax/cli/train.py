@@ -22,6 +22,47 @@ ValEpisodes = Annotated[
     list[int] | None,
     typer.Option(help="Store episode to validate on, repeatable (default: a seeded split)."),
 ]
+TensorBoard = Annotated[
+    bool,
+    typer.Option(
+        help="Write each member's curves as TensorBoard event files (RUN/tensorboard/member-K/; "
+        "open with `tensorboard --logdir RUN`)."
+    ),
+]
+Wandb = Annotated[
+    bool,
+    typer.Option(
+        help="Also log each member to Weights & Biases: offline into RUN/wandb/ unless "
+        "WANDB_MODE says otherwise (`wandb sync` uploads it later)."
+    ),
+]
+
+
+def _logs(tensorboard: bool, wandb: bool):
+    """The run's curves (vfjax.curves.Logs); --wandb answers at once if wandb is missing."""
+    from vfjax.curves import Logs
+
+    if wandb:
+        import importlib.util
+
+        check(
+            importlib.util.find_spec("wandb") is not None,
+            "--wandb needs the wandb package: pip install 'vfjax[jax,wandb]'",
+        )
+    return Logs(tensorboard=tensorboard, wandb=wandb)
+
+
+def _where_logs(out: Path, logs, runs: str) -> None:
+    """Where the curves went; `runs`: the run directories below `out` ("" for a single run)."""
+    from vfjax.curves import wandb_mode
+    from vfjax.rundir import WANDB_DIR
+
+    if logs.tensorboard:
+        typer.echo(f"curves: tensorboard --logdir {out}")
+    if logs.wandb:
+        mode, where = wandb_mode(), out / runs / WANDB_DIR
+        later = mode in ("offline", "dryrun")
+        typer.echo(f"W&B ({mode}): {where}" + (f"; upload: wandb sync {where}/offline-*" * later))
 
 
 def _store_inputs(store, config, set_, task_file, annotations):
@@ -74,6 +115,8 @@ def train(
     force: Annotated[
         bool, typer.Option(help="Delete an existing run in --out and start over.")
     ] = False,
+    tensorboard: TensorBoard = True,
+    wandb: Wandb = False,
 ) -> None:
     """Train ValueFormer on a feature store: both heads, early stopping, the best checkpoint kept.
 
@@ -82,6 +125,7 @@ def train(
 
         vf train STORE --out runs/main --config paper-live --task-file task.toml
     """
+    logs = _logs(tensorboard, wandb)
     fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
     from vfjax.data import build_train_data, describe, load_corpus
     from vfjax.run import fit
@@ -105,11 +149,13 @@ def train(
         resume=resume,
         force=force,
         assets=run_assets(fs, stages, store, annotations),
+        logs=logs,
     )
     typer.echo(
         f"best val MSE {result.best_val_mse[0]:.5f} at epoch {result.best_epoch[0]} of "
         f"{result.epochs_run}; run in {result.run_dir}"
     )
+    _where_logs(result.run_dir, logs, "")
 
 
 def _named_sweep(name: str, sweep_file: Path | None):
@@ -157,6 +203,8 @@ def sweep(
     val_episode: ValEpisodes = None,
     resume: Annotated[bool, typer.Option(help="Continue an interrupted sweep.")] = False,
     force: Annotated[bool, typer.Option(help="Delete an existing sweep in --out first.")] = False,
+    tensorboard: TensorBoard = True,
+    wandb: Wandb = False,
 ) -> None:
     """Train a named grid of members, one vmapped program per static shape.
 
@@ -165,6 +213,7 @@ def sweep(
         vf sweep STORE --sweep seeds --out runs/seeds --config paper-live --task-file task.toml
     """
     spec = _named_sweep(sweep_name, sweep_file)  # before the JAX core loads
+    logs = _logs(tensorboard, wandb)
     check(
         not (out.exists() and any(out.iterdir())) or resume or force,
         f"{out} exists; pass --resume to continue it or --force to start over",
@@ -186,5 +235,7 @@ def sweep(
         force=force,
         val_episodes=val_episode or (),
         assets=run_assets(fs, stages, store, annotations),
+        logs=logs,
     )
     typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")
+    _where_logs(out, logs, "*/chunk-*")
