@@ -47,6 +47,26 @@ def test_roc_curve_and_sustained_alerts_equal_their_definitions_at_any_size():
     assert M.sustained_alerts([], 2).tolist() == []
 
 
+def test_ranking_metrics_equal_scikit_learns():
+    """The hand-written AUROC, AP and ROC curve (numpy in the core, no scikit-learn dependency:
+    docs/design.md) against scikit-learn's own, with many ties, at several sizes and balances."""
+    skm = pytest.importorskip("sklearn.metrics")
+    rng = np.random.default_rng(16)
+    for n, p, levels in ((5, 0.4, 3), (200, 0.1, 10), (3000, 0.5, 1000)):
+        score = rng.integers(0, levels, n) / levels
+        pos = rng.random(n) < p
+        pos[:2] = [True, False]  # both classes present
+        assert M.auroc(score, pos) == pytest.approx(skm.roc_auc_score(pos, score), abs=1e-12)
+        assert M.average_precision(score, pos) == pytest.approx(
+            skm.average_precision_score(pos, score), abs=1e-12
+        )
+        fpr, tpr, thr = M.roc_curve(score, pos)
+        sk_fpr, sk_tpr, sk_thr = skm.roc_curve(pos, score, drop_intermediate=False)
+        np.testing.assert_allclose(fpr, sk_fpr, atol=1e-12)
+        np.testing.assert_allclose(tpr, sk_tpr, atol=1e-12)
+        np.testing.assert_array_equal(thr[1:], sk_thr[1:])  # sklearn's first is max + 1 or inf
+
+
 def test_threshold_at_a_matched_false_positive_rate():
     neg = np.arange(100) / 100
     t = M.threshold_at_fpr(np.r_[neg, 2.0], np.r_[np.zeros(100, bool), True], 0.05)

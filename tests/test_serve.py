@@ -171,8 +171,12 @@ def test_bad_input_gets_an_error_and_every_session_goes_on(chain):
     assert "reset must be true or false" in a.send_bytes(pack({"reset": "no"}))["error"]
     answers_a.append(a.infer(*_tick(j)))
     # The errors left A's window as it was: a fresh session sent only the good ticks agrees.
-    with CriticClient(chain["uri"]) as c:
-        clean = [c.infer(*_tick(k)) for k in range(len(answers_a))]
+    with CriticClient(chain["uri"]) as c:  # openpi's call shape: one observation dict
+        assert c.get_server_metadata() is c.metadata
+        clean = [
+            c.infer(dict(zip(("images", "state", "timestamp"), _tick(k), strict=True)))
+            for k in range(len(answers_a))
+        ]
     for x, y in zip(answers_a, clean, strict=True):
         assert x["v_mc"] == pytest.approx(y["v_mc"], abs=1e-6)
         assert x["p_fail"] == pytest.approx(y["p_fail"], abs=1e-6)
@@ -274,3 +278,32 @@ def test_a_server_with_a_key_refuses_clients_without_it_and_limits_rates(chain, 
             assert c.infer(*_tick(2))["type"] == "value"
     finally:
         server.stop()
+
+
+def test_a_tick_held_in_the_encoder_stalls_neither_the_health_check_nor_a_new_session(
+    chain, monkeypatch
+):
+    """Encoding runs off the event loop: while one session's tick is held inside the critic
+    (a gate it waits at), /healthz answers and a new session gets its metadata; once the gate
+    opens, the held tick is answered."""
+    import threading
+
+    critic = chain["server"].critic
+    gate, entered, real = threading.Event(), threading.Event(), critic.handle
+
+    def held(session, data):
+        entered.set()
+        gate.wait(30)
+        return real(session, data)
+
+    monkeypatch.setattr(critic, "handle", held)
+    with CriticClient(chain["uri"]) as a:
+        images, state, t = _tick(0)
+        a._ws.send(pack({"images": images, "state": state, "timestamp": t}))
+        assert entered.wait(30)  # the tick is inside the critic, held
+        assert health(chain["uri"])
+        with CriticClient(chain["uri"]) as b:
+            assert b.get_server_metadata()["cameras"] == [CAMERA]
+        assert not gate.is_set()  # all of the above happened while the tick was held
+        gate.set()
+        assert unpack(a._ws.recv(timeout=30))["type"] == "value"

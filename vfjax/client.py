@@ -22,8 +22,13 @@ answers 200 while the server runs. A server started with an API key wants the he
 `Authorization: Api-Key KEY` on the websocket (`api_key=` or $VF_API_KEY); /healthz stays open.
 
     with CriticClient("ws://robot-gpu:8765") as critic:
-        print(critic.metadata["cameras"])
+        print(critic.get_server_metadata()["cameras"])
         answer = critic.infer(images, state, timestamp)
+        answer = critic.infer({"images": images, "state": state, "timestamp": timestamp})
+
+The calls are those of openpi's `WebsocketClientPolicy`: `get_server_metadata()`, `infer(obs)`
+with the request as one observation dict, `reset()`; `infer(images, state, timestamp)` is the
+same call with the parts named.
 """
 
 from __future__ import annotations
@@ -94,16 +99,38 @@ class CriticClient:
         self._ws.send(data)
         return unpack(self._ws.recv(timeout=self._timeout))
 
+    def get_server_metadata(self) -> dict[str, Any]:
+        """The metadata the server sent on connect (openpi's client call of the same name)."""
+        return self.metadata
+
     def infer(
         self,
         images: dict[str, np.ndarray],
-        state: np.ndarray,
-        timestamp: float,
+        state: np.ndarray | None = None,
+        timestamp: float | None = None,
         *,
         reset: bool = False,
         episode_duration_s: float | None = None,
     ) -> dict[str, Any]:
-        """One tick: the critic's answer for this observation; raises CriticError on an error."""
+        """One tick: the critic's answer for this observation; raises CriticError on an error.
+
+        `infer(obs)`, openpi's shape: one dict with the request's keys (`images`, `state`,
+        `timestamp`, optional `reset`, `episode_duration_s`)."""
+        if state is None and timestamp is None and "state" in images:
+            obs = images
+            extra = set(obs) - {"images", "state", "timestamp", "reset", "episode_duration_s"}
+            if extra or "timestamp" not in obs:
+                raise CriticError(
+                    "infer(obs): obs needs images, state and timestamp (and may have reset, "
+                    f"episode_duration_s); got {', '.join(sorted(obs))}"
+                )
+            return self.infer(
+                obs["images"], obs["state"], obs["timestamp"],
+                reset=bool(obs.get("reset", reset)),
+                episode_duration_s=obs.get("episode_duration_s", episode_duration_s),
+            )  # fmt: skip
+        if state is None or timestamp is None:
+            raise CriticError("infer needs images, state and timestamp (or one observation dict)")
         message: dict[str, Any] = {
             "images": images,
             "state": np.asarray(state, np.float32),
