@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -327,3 +328,200 @@ def test_a_tick_that_fails_in_the_head_leaves_the_session_as_it_was(run_dir, tmp
     assert again["type"] == "value" and again["tick"] == 2
     assert again["v_mc"] == pytest.approx(want[2]["v_mc"], abs=1e-6)
     assert again["p_fail"] == pytest.approx(want[2]["p_fail"], abs=1e-6)
+
+
+# ------------------------------------------------------------------ the export on the Hub
+
+
+def _export(run_dir, out, *args):
+    res = runner.invoke(app, ["export", str(run_dir), "--out", str(out), *args])
+    assert res.exit_code == 0, res.output
+    return json.loads((out / "config.json").read_text())
+
+
+def test_an_export_is_a_hub_model_repository_without_the_encoder(run_dir, tmp_path):
+    from huggingface_hub import ModelCard, metadata_load
+
+    from vfjax.formats.export import EXPORT_FILES, TYPE
+
+    out = tmp_path / "critic"
+    config = _export(run_dir, out, "--dataset", "my-lab/aloha-demo")
+    # Exactly the repository's files: the frozen encoder's weights are never copied, the one
+    # tensor file holds the head's keys only, and config.json records the encoder by name.
+    assert sorted(p.name for p in out.iterdir()) == sorted(EXPORT_FILES)
+    tensors, _ = read_safetensors(out / "model.safetensors")
+    assert set(tensors) == set(torch_shapes(CFG.model))
+    assert config["type"] == TYPE == "valueformer"
+    assert config["encoder"]["name"] == "dinov3-custom" and config["encoder"]["weights"] is None
+    assert (out / "training_config.json").read_text() == (run_dir / "config.json").read_text()
+    # Hugging Face's own parsers read the card's metadata.
+    card = ModelCard.load(out / "README.md")
+    meta = metadata_load(out / "README.md")
+    assert meta == card.data.to_dict()
+    assert card.data.library_name == "vfjax" and card.data.pipeline_tag == "robotics"
+    assert {"vfjax", "valueformer", "robotics"} <= set(card.data.tags)
+    assert card.data.datasets == ["my-lab/aloha-demo"]
+    assert meta["encoder"]["random_init"] is True and meta["encoder"]["resolution"] == 32
+    assert card.data.base_model is None and card.data.eval_results is None
+    assert "No evaluation was run" in card.text and "training_config.json" in card.text
+    for name in EXPORT_FILES[1:]:  # nothing of this machine in what is shared
+        text = (out / name).read_text()
+        assert str(tmp_path) not in text and str(run_dir) not in text, name
+    res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "x"),
+                              "--dataset", "not a repo"])  # fmt: skip
+    assert res.exit_code == 2 and "not a Hub dataset id" in res.output
+
+
+def test_the_encoder_is_the_cards_base_model_when_its_weights_are_metas():
+    from vfjax.export import encoder_hub_id
+
+    hub = "facebook/dinov3-vitl16-pretrain-lvd1689m"
+    assert encoder_hub_id({"weights": "dinov3-vitl16-pretrain-lvd1689m"}) == hub
+    assert encoder_hub_id({"weights": "dinov3_vitl16_pretrain_lvd1689m-8aa4cbdd.pth"}) == hub
+    assert encoder_hub_id({"weights": "my-finetune.pth"}) is None
+    assert encoder_hub_id({"weights": None, "random_init": True}) is None
+
+
+def test_the_card_carries_vf_evals_metrics_as_model_index_results(run_dir, tmp_path):
+    from dataclasses import fields
+
+    from huggingface_hub import ModelCard, metadata_load
+
+    from vfjax.evaluate import DetectionMetrics, MemberMetrics, ValueMetrics
+    from vfjax.export import _DETECTION_FIGURES, _VALUE_FIGURES
+
+    # The figures the card takes are named as vf eval's metrics.json names them.
+    assert set(_VALUE_FIGURES) <= {f.name for f in fields(ValueMetrics)}
+    assert set(_DETECTION_FIGURES) <= {f.name for f in fields(DetectionMetrics)}
+    assert set(_VALUE_FIGURES) | {"auroc", "average_precision"} <= {
+        f.name for f in fields(MemberMetrics)
+    }
+    member = lambda m, mse: {"member": m, "mse": mse, "mae": 0.2, "delta_v": 0.4,  # noqa: E731
+                             "mean_v_success": 0.7, "mean_v_fail": 0.3, "rollout_mae": None,
+                             "auroc": 0.8 + m / 100, "average_precision": 0.6}  # fmt: skip
+    metrics = {
+        "split_source": "the run's own validation episodes, never trained on",
+        "store": "none", "episodes": {"evaluated": 12},
+        "value": {"mse": 0.031, "mae": 0.12, "delta_v": 0.45},
+        "detection": {"auroc": 0.91, "average_precision": 0.77, "tpr_at_threshold": 0.6,
+                      "fpr_target": 0.05},
+        "members": [member(0, 0.03), member(1, 0.04)],
+        "alert": {"threshold": 0.37, "rule": "matched-fpr", "fpr": 0.05,
+                  "conformal_threshold": 0.6, "sustain_samples": 2},
+    }  # fmt: skip
+    (run_dir / "eval").mkdir(exist_ok=True)
+    (run_dir / "eval" / "metrics.json").write_text(json.dumps(metrics))
+    try:
+        _export(run_dir, tmp_path / "ens", "--ensemble", "--dataset", "my-lab/aloha-demo")
+        _export(run_dir, tmp_path / "m1", "--member", "1")
+    finally:
+        (run_dir / "eval" / "metrics.json").unlink()
+    card = ModelCard.load(tmp_path / "ens" / "README.md")
+    got = {r.metric_type: r.metric_value for r in card.data.eval_results}
+    assert got == {"mse": 0.031, "mae": 0.12, "delta_v": 0.45, "roc_auc": 0.91,
+                   "average_precision": 0.77, "tpr_at_fpr": 0.6}  # fmt: skip
+    assert {r.dataset_type for r in card.data.eval_results} == {"my-lab/aloha-demo"}
+    index = metadata_load(tmp_path / "ens" / "README.md")["model-index"]
+    assert index[0]["name"] == "vfjax-run" and len(index[0]["results"][0]["metrics"]) == 6
+    assert "| p_fail AUROC (per frame) | 0.91 |" in card.text and "12 episodes" in card.text
+    # One member of two: that member's own row of the run's metrics.
+    card = ModelCard.load(tmp_path / "m1" / "README.md")
+    got = {r.metric_type: r.metric_value for r in card.data.eval_results}
+    assert got == {"mse": 0.04, "mae": 0.2, "delta_v": 0.4, "roc_auc": 0.81,
+                   "average_precision": 0.6}  # fmt: skip
+    assert {r.dataset_type for r in card.data.eval_results} == {"local"}  # no dataset id known
+
+
+def _hub_cache(root, repo_id, export, commit="0123456789abcdef0123456789abcdef01234567"):
+    """The layout huggingface_hub's downloads leave: blobs by sha256, a snapshot of relative
+    symlinks to them per commit, refs/main naming the commit."""
+    import hashlib
+
+    repo = root / f"models--{repo_id.replace('/', '--')}"
+    snapshot = repo / "snapshots" / commit
+    (repo / "blobs").mkdir(parents=True)
+    snapshot.mkdir(parents=True)
+    for path in export.iterdir():
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        (repo / "blobs" / digest).write_bytes(path.read_bytes())
+        (snapshot / path.name).symlink_to(f"../../blobs/{digest}")
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    return snapshot
+
+
+def test_vf_serve_takes_a_repo_id_from_the_hub_cache_and_never_downloads(
+    run_dir, tmp_path, monkeypatch
+):
+    from huggingface_hub import try_to_load_from_cache
+
+    from vfjax.cli.hub import HubError, resolve_export
+    from vfjax.formats.export import load_export_config
+
+    _export(run_dir, tmp_path / "critic")
+    cache = tmp_path / "hub"
+    snapshot = _hub_cache(cache, "my-lab/critic", tmp_path / "critic")
+    for name in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "HF_DATASETS_OFFLINE"):
+        monkeypatch.setenv(name, "1")  # as vf serve sets them; restored afterwards
+    monkeypatch.setenv("HF_HUB_CACHE", str(cache))
+    commit = snapshot.name
+    for ref in ("my-lab/critic", "my-lab/critic@main", f"my-lab/critic@{commit}"):
+        assert resolve_export(ref) == snapshot, ref
+    cached = try_to_load_from_cache("my-lab/critic", "config.json", cache_dir=cache)
+    assert Path(cached) == snapshot / "config.json"
+    assert load_export_config(snapshot)["members"] == [0]
+    want, _ = read_safetensors(tmp_path / "critic" / "model.safetensors")
+    got, _ = read_safetensors(snapshot / "model.safetensors")
+    assert all(np.array_equal(got[k], want[k]) for k in want)
+    assert resolve_export(str(tmp_path / "critic")) == tmp_path / "critic"  # a directory wins
+    with pytest.raises(HubError, match="at revision v2 is not in the Hugging Face cache"):
+        resolve_export("my-lab/critic@v2")
+    # Absent: one line naming the repo and the cache, before any torch is loaded.
+    res = runner.invoke(app, ["serve", "my-lab/other"])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "my-lab/other is not in the Hugging Face cache" in res.output
+    assert f"the Hugging Face cache {cache} (vf serve never downloads" in res.output
+
+
+def test_vf_push_refuses_an_incomplete_export_and_says_when_the_hub_is_unreachable(
+    run_dir, tmp_path, monkeypatch
+):
+    import os
+    import shutil
+    import socket
+
+    out = tmp_path / "critic"
+    _export(run_dir, out)
+    partial = tmp_path / "partial"
+    shutil.copytree(out, partial)
+    (partial / "README.md").unlink()
+    res = runner.invoke(app, ["push", str(partial), "my-lab/critic"])
+    assert res.exit_code == 2 and "incomplete export, no README.md" in res.output
+    res = runner.invoke(app, ["push", str(out), "not-a-repo-id"])
+    assert res.exit_code == 2 and "not a Hub repo id" in res.output
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
+    res = runner.invoke(app, ["push", str(out), "my-lab/critic"])
+    assert res.exit_code == 2 and "HF_HUB_OFFLINE is set" in res.output
+    monkeypatch.delenv("HF_HUB_OFFLINE")
+    monkeypatch.setenv("TRANSFORMERS_OFFLINE", "1")  # huggingface_hub's other switch, CI's too
+    res = runner.invoke(app, ["push", str(out), "my-lab/critic"])
+    assert res.exit_code == 2 and "TRANSFORMERS_OFFLINE is set" in res.output
+    # A Hub that does not answer: a port nothing listens on. In a fresh process, as a user
+    # runs it, so that huggingface_hub reads the endpoint from the environment.
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
+    }
+    env |= {"HF_ENDPOINT": f"http://127.0.0.1:{port}", "HF_TOKEN": "hf_not_a_real_token"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "vfjax.cli", "push", str(out), "my-lab/critic"],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"error: cannot reach the Hub at http://127.0.0.1:{port} (ConnectionError): check the "
+        "network, or $HF_ENDPOINT; nothing was uploaded"
+    ], proc.stderr

@@ -123,17 +123,23 @@ LAYERS = {
         [*_layer("vfjax.formats"), "vfjax.client"], (), False,
     ),
     "the vf shell at start-up (vf --help)": (_layer("vfjax.cli"), (), True),
-    "the JAX core": (
-        _layer("vfjax", but=("vfjax.formats", "vfjax.client", "vfjax.cli")), ("jax",), False,
+    "the JAX core": (  # wandb only inside vfjax.curves, for --wandb
+        _layer("vfjax", but=("vfjax.formats", "vfjax.client", "vfjax.cli")), ("jax", "wandb"),
+        False,
     ),
     "features (the PyTorch side)": (_layer("features", but=("features.sim",)), ("torch",), False),
     "features.sim (the simulator)": (_layer("features.sim"), ("sim",), False),
-    "the app (every vf command)": (_layer("vfjax.cli"), ("jax", "torch", "sim"), False),
+    "the app (every vf command)": (_layer("vfjax.cli"), ("jax", "torch", "sim", "wandb"), False),
 }  # fmt: skip
 
 
+# Import names a distribution puts on the path through a .pth file, which
+# packages_distributions() cannot see: rerun-sdk installs rerun_sdk/rerun and adds rerun_sdk/.
+PTH_IMPORTS = {"rerun": ["rerun-sdk"]}
+
+
 def test_every_layer_imports_only_what_its_install_declares():
-    dists = importlib.metadata.packages_distributions()
+    dists = {**importlib.metadata.packages_distributions(), **PTH_IMPORTS}
     problems = []
     for layer, (seeds, extras, top_level_only) in LAYERS.items():
         assert seeds, f"{layer}: no modules"
@@ -158,7 +164,7 @@ def test_the_walk_sees_function_level_imports_and_the_extras_exist():
     _, everything = _closure(["vfjax.cli.extract"], top_level_only=False)
     _, at_start = _closure(["vfjax.cli.extract"], top_level_only=True)
     assert "torch" in everything and "torch" not in at_start
-    assert set(PYPROJECT["project"]["optional-dependencies"]) == {"jax", "torch", "sim"}
+    assert set(PYPROJECT["project"]["optional-dependencies"]) == {"jax", "torch", "sim", "wandb"}
     assert not declared() & {"jax", "flax", "optax", "orbax-checkpoint", "torch", "lerobot"}
 
 

@@ -15,12 +15,22 @@ configuration (architecture, time-feature choice, nominal horizon), the views, t
 record from the feature store, the stride, the state width, the alert threshold (copied from
 `RUN/eval/metrics.json` when evaluation wrote one, else 0.5 with `"threshold_source":
 "default"`), and the exported members' hyperparameters.
+
+Beside them an export holds what a Hugging Face model repository does: the model card
+`README.md` (`model_card`: the Hub's metadata, the encoder it needs, the training data and, when
+`vf eval` ran, its metrics as model-index results) and the run's configuration as
+`training_config.json`. The frozen encoder is never copied: config.json and the card name it and
+its weights' sha256 only. The card is written with `huggingface_hub`'s own `ModelCardData`, so
+that the Hub's parser reads back what was written (imported inside the function: importing
+this module costs neither jax nor huggingface_hub).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+import os
+import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,10 +38,14 @@ import numpy as np
 
 from vfjax.formats import atomic
 from vfjax.formats.export import (
+    CARD_FILE,
     CONFIG_FILE,
     DEFAULT_THRESHOLD,
+    EXPORT_FILES,
     FORMAT,
     FORMAT_VERSION,
+    TRAINING_CONFIG_FILE,
+    TYPE,
     WEIGHTS_FILE,
     ExportError,
     write_safetensors,
@@ -210,13 +224,17 @@ def export_run(
     member: int = 0,
     ensemble: bool = False,
     force: bool = False,
+    datasets: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Write `out/model.safetensors` and `out/config.json` from the run's best checkpoint.
+    """Write the export (`EXPORT_FILES`) in `out` from the run's best checkpoint.
 
+    `datasets`: the Hub ids of the training data, for the card (default: those of the store's
+    LeRobot datasets that sit in lerobot's Hub layout, `$HF_LEROBOT_HOME/ORG/NAME`).
     Returns the exported config.json as a dict.
     """
     from vfjax.formats.store import encoder_provenance
     from vfjax.run import load_best_params
+    from vfjax.rundir import CONFIG_FILE as RUN_CONFIG_FILE
     from vfjax.rundir import load_run
 
     run = load_run(run_dir)
@@ -231,7 +249,7 @@ def export_run(
     meta = run.store_meta()
     _check_widths(cfg.model, meta, run_dir)
     if out.exists() and any(out.iterdir()):
-        ours = {WEIGHTS_FILE, CONFIG_FILE, WEIGHTS_FILE + ".tmp", CONFIG_FILE + ".tmp"}
+        ours = {*EXPORT_FILES, *(name + ".tmp" for name in EXPORT_FILES)}
         others = sorted(p.name for p in out.iterdir() if p.name not in ours)
         if others:
             raise ExportError(
@@ -252,7 +270,9 @@ def export_run(
         raise ExportError(f"{len(tensors)} tensors for {len(chosen)} member(s), expected {n_keys}")
     views = meta["views"]
     cameras = list(dict.fromkeys(v["camera"] for v in views))
+    hub_datasets = _hub_datasets(meta, datasets)
     config = {
+        "type": TYPE,
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "model": dict(vars(cfg.model)),
@@ -277,7 +297,13 @@ def export_run(
         "n_tensors": len(tensors),
         "run": {"name": run_dir.name, "config_name": cfg.name, "task": assets.get("task")},
     }
-    # The weights first, then config.json, each atomically; readers require config.json
+    card = model_card(
+        config,
+        eval_figures(run_dir, chosen, n_members, run.store_url),
+        hub_datasets,
+        meta.get("sources", []),
+    )
+    # The weights first, config.json last, each atomically; readers require config.json
     # (`load_export_config`), and the old config is removed before the new weights land, so a
     # cut between the two leaves no config beside mismatched weights: the export is then
     # missing, never half of one (rerunning `vf export --force` writes it whole).
@@ -286,8 +312,219 @@ def export_run(
     write_safetensors(
         out / WEIGHTS_FILE, tensors, {"format": FORMAT, "members": json.dumps(chosen)}
     )
+    atomic.write_text(out / TRAINING_CONFIG_FILE, (run_dir / RUN_CONFIG_FILE).read_text())
+    atomic.write_text(out / CARD_FILE, card)
     atomic.write_json(out / CONFIG_FILE, config)
     return config
+
+
+# ------------------------------------------------------------------------------ the model card
+
+# A Hub repo id: ORG/NAME of letters, digits, `-`, `_` and `.` (huggingface_hub's rule, which
+# the card's `datasets` must follow for the Hub to link them).
+REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]*[A-Za-z0-9]$")
+# Meta's DINOv3 backbones as named on the Hub (facebook/dinov3-vitl16-pretrain-lvd1689m) and in
+# its torch.hub files (dinov3_vitl16_pretrain_lvd1689m-8aa4cbdd.pth).
+_DINOV3_NAME = re.compile(r"dinov3[-_](vit[a-z0-9+]+)[-_]pretrain[-_](lvd1689m|sat493m)", re.I)
+
+
+def encoder_hub_id(encoder: Mapping[str, Any]) -> str | None:
+    """The Hub id of the encoder's weights when their file or folder name is one of Meta's
+    DINOv3 backbones (the card's `base_model`), else None (random-initialised, or renamed)."""
+    if encoder.get("random_init") or not encoder.get("weights"):
+        return None
+    m = _DINOV3_NAME.search(str(encoder["weights"]))
+    return f"facebook/dinov3-{m[1].lower()}-pretrain-{m[2].lower()}" if m else None
+
+
+def _hub_datasets(meta: Mapping[str, Any], given: Sequence[str] | None) -> list[str]:
+    if given:
+        bad = [d for d in given if not REPO_ID.match(d)]
+        if bad:
+            raise ExportError(f"--dataset {bad[0]!r}: not a Hub dataset id (ORG/NAME)")
+        return list(dict.fromkeys(given))
+    # lerobot keeps a Hub dataset ORG/NAME under $HF_LEROBOT_HOME/ORG/NAME (its default root).
+    hf_home = Path(os.environ.get("HF_HOME") or Path.home() / ".cache" / "huggingface")
+    home = Path(os.environ.get("HF_LEROBOT_HOME") or hf_home / "lerobot").absolute()
+    found = []
+    for source in meta.get("sources", []):
+        root = Path(str(source.get("root", ""))).absolute()
+        if root.is_relative_to(home) and REPO_ID.match(rel := root.relative_to(home).as_posix()):
+            found.append(rel)
+    return list(dict.fromkeys(found))
+
+
+CARD_TAGS = ("vfjax", "valueformer", "value-function", "failure-detection", "robotics",
+             "lerobot", "dinov3", "safetensors")  # fmt: skip
+# The store's encoder record as the card's `encoder` metadata (no path: the weights' file name).
+CARD_ENCODER_KEYS = ("name", "size", "weights", "weights_sha256", "random_init", "seed",
+                     "resolution", "compute_dtype")  # fmt: skip
+# metrics.json figure -> (model-index metric type, the card's name for it); detection figures
+# are of p_fail per frame, on the split `vf eval` names.
+_VALUE_FIGURES = {
+    "mse": ("mse", "V_mc MSE"),
+    "mae": ("mae", "V_mc MAE"),
+    "delta_v": ("delta_v", "delta V (mean V_mc of successes - of failures)"),
+}
+_DETECTION_FIGURES = {
+    "auroc": ("roc_auc", "p_fail AUROC (per frame)"),
+    "average_precision": ("average_precision", "p_fail average precision (per frame)"),
+    "tpr_at_threshold": ("tpr_at_fpr", "true-positive rate at the alert threshold"),
+}
+
+
+def eval_figures(
+    run_dir: Path, chosen: list[int], n_members: int, store_url: str | None = None
+) -> dict[str, Any] | None:
+    """What `vf eval` measured of the exported member(s), or None when it never ran.
+
+    An ensemble, or the one member of a one-member run: the run's figures
+    (`RUN/eval/metrics.json`). One member of several: its own report (`eval/member-M/`, where
+    members differ in more than their seed) or its row of the run's `members`.
+    """
+    from vfjax.eval_run import same_store
+
+    path = run_dir / "eval" / "metrics.json"
+    if not path.is_file():
+        return None
+    m = chosen[0]
+    own = run_dir / "eval" / f"member-{m}" / "metrics.json"
+    if len(chosen) == 1 and n_members > 1 and own.is_file():
+        path = own
+    try:
+        metrics = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ExportError(f"{path}: not JSON ({e})") from None
+    sections = {"value": metrics.get("value") or {}, "detection": metrics.get("detection") or {}}
+    if len(chosen) == 1 and n_members > 1 and path != own:
+        row = next((r for r in metrics.get("members", []) if r.get("member") == m), {})
+        sections = {"value": row, "detection": row}
+    figures = [
+        (kind, name, float(sections[section][key]))
+        for section, table in (("value", _VALUE_FIGURES), ("detection", _DETECTION_FIGURES))
+        for key, (kind, name) in table.items()
+        if isinstance(sections[section].get(key), int | float)
+    ]
+    return {
+        "file": path.relative_to(run_dir).as_posix(),
+        "figures": figures,
+        "split": metrics.get("split_source") or metrics.get("split"),
+        "episodes": (metrics.get("episodes") or {}).get("evaluated"),
+        "fpr_target": (metrics.get("detection") or {}).get("fpr_target"),
+        # Measured on the store the run was trained on (its validation episodes), or another.
+        "own_store": "store" not in metrics or same_store(metrics["store"], store_url),
+    }
+
+
+def model_card(
+    config: Mapping[str, Any],
+    evaluation: Mapping[str, Any] | None,
+    datasets: Sequence[str],
+    sources: Sequence[Mapping[str, Any]] = (),
+) -> str:
+    """The export's README.md: Hub metadata (YAML front matter) and a page for people."""
+    from huggingface_hub import EvalResult, ModelCardData
+
+    run, encoder, model = config["run"], config["encoder"], config["model"]
+    name = f"vfjax-{run['name']}"
+    base = encoder_hub_id(encoder)
+    results = []
+    if evaluation and evaluation["figures"]:
+        # The dataset the figures were measured on: the training data's own validation
+        # episodes (the first dataset's id stands for the store), or a store of its own.
+        on = datasets[0] if datasets and evaluation["own_store"] else "local"
+        for kind, label, value in evaluation["figures"]:
+            results.append(EvalResult(
+                task_type="robotics", task_name="value estimation and failure detection",
+                dataset_type=on, dataset_name=str(evaluation["split"] or "evaluation episodes"),
+                dataset_split="validation", metric_type=kind, metric_name=label,
+                metric_value=round(value, 6),
+            ))  # fmt: skip
+    data = ModelCardData(
+        library_name="vfjax",
+        pipeline_tag="robotics",
+        tags=list(CARD_TAGS),
+        base_model=base,
+        datasets=list(datasets) or None,
+        model_name=name if results else None,
+        eval_results=results or None,
+        # What serving needs of the frozen encoder, which is never part of the export.
+        encoder={k: encoder.get(k) for k in CARD_ENCODER_KEYS},
+    )
+    cameras = ", ".join(f"`{c}`" for c in config["cameras"])
+    views = ", ".join(v["name"] for v in config["views"])
+    if datasets:
+        trained_on = ", ".join(f"[{d}](https://huggingface.co/datasets/{d})" for d in datasets)
+    elif sources:
+        trained_on = "local LeRobot datasets: " + "; ".join(
+            f"`{Path(str(s.get('root', '?'))).name}` ({s.get('codebase_version')}, "
+            f"{s.get('source')}, {s.get('n_episodes')} episodes)"
+            for s in sources
+        )
+    else:
+        trained_on = "a feature store that names no dataset"
+    alert = config["alert"]
+    lines = [
+        f"# {name}",
+        "",
+        "A ValueFormer critic trained with vfjax: a causal transformer over a frozen DINOv3 "
+        "encoder's CLS features of the robot's camera views and its state, giving per tick the "
+        "smooth value `V_mc` and the failure probability `p_fail = 1 - V_bin`.",
+        "",
+        "## What it needs",
+        "",
+        f"- **Encoder (not included):** {config['encoder_provenance']}. "
+        + (
+            "`vf serve` rebuilds it from its seed (a test or demo critic)."
+            if encoder.get("random_init")
+            else "Its weights are named here by file name and sha256 only"
+            + (f" (`base_model`: {base})" if base else "")
+            + "; `vf serve --encoder-weights` checks the weights it is given against the sha256."
+        ),
+        f"- **Inputs:** cameras {cameras} (views {views}); state `{config['state_key']}` of "
+        f"{config['state_dim']} values; one tick every {config['stride_s']:g} s, a window of "
+        f"{model['seq_len']} ticks; time features `{config['time_features']}`.",
+        f"- **Alert:** p_fail >= {alert['threshold']:g} ({alert['threshold_source']}), "
+        f"{alert['sustain_samples']} tick(s) in a row.",
+        "",
+        "## Training",
+        "",
+        f"- Data: {trained_on}.",
+        f"- Configuration `{run['config_name']}`, task `{run['task']}`; member(s) "
+        f"{config['members']}{' (an ensemble)' if config['ensemble'] else ''}. The whole "
+        f"configuration is `{TRAINING_CONFIG_FILE}`.",
+        "",
+        "## Evaluation",
+        "",
+    ]
+    if results:
+        lines += [
+            f"From `vf eval` ({evaluation['file']}): {evaluation['split']}"
+            + (f", {evaluation['episodes']} episodes" if evaluation["episodes"] else "")
+            + ".",
+            "",
+            "| metric | value |",
+            "| --- | --- |",
+            *(f"| {r.metric_name} | {r.metric_value:.4g} |" for r in results),
+        ]
+    elif evaluation:
+        lines.append(f"`{evaluation['file']}` holds no metrics to report.")
+    else:
+        lines.append(
+            "No evaluation was run for this export: `vf eval RUN`, then `vf export` again, "
+            "records its metrics here."
+        )
+    lines += [
+        "",
+        "## Use",
+        "",
+        "```",
+        "hf download REPO_ID                  # into the Hugging Face cache, where the Hub is reachable",
+        "vf serve REPO_ID --encoder-weights DINOV3_WEIGHTS   # from the cache, offline",
+        "```",
+        "",
+    ]
+    return f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines)
 
 
 def _portable_encoder(encoder: dict[str, Any]) -> dict[str, Any]:

@@ -14,7 +14,8 @@ import inspect
 import typer
 from typer.core import TyperGroup
 
-from vfjax.cli import annotations, config, demo, evaluate, extract, labels, serve, sim, train
+from vfjax.cli import annotations, config, demo, evaluate, extract, hub, labels, serve, sim, train
+from vfjax.cli import filter as filter_cli
 from vfjax.cli import weights as weights_cli
 from vfjax.cli.errors import handle
 
@@ -40,7 +41,9 @@ COMMANDS: tuple[tuple[str, object, tuple[str, ...], str], ...] = (
     ("eval", evaluate.eval_, ("jax",), USE),
     ("weights", weights_cli.weights, ("jax",), USE),  # its figure is matplotlib's
     ("progress", weights_cli.progress, ("jax",), USE),
+    ("filter", filter_cli.filter_, ("jax", "torch"), USE),  # lerobot's dataset tools write it
     ("export", serve.export, ("jax",), USE),
+    ("push", hub.push, ("jax",), USE),  # huggingface_hub is declared with the jax extra
     ("serve", serve.serve, ("torch",), USE),
     ("replay", serve.replay, ("torch",), USE),
     ("sim", sim.sim, ("sim",), WHOLE),
@@ -82,7 +85,7 @@ app = typer.Typer(
     cls=_Vf,
     help="vfjax: ValueFormer, a causal transformer value function for robot rollouts.\n\n"
     "The steps of the job on your own LeRobot dataset, in order: views init, task init, "
-    "annotations init and check, extract, train (or sweep), eval, weights, export, serve, "
+    "annotations init and check, extract, train (or sweep), eval, weights, export, push, serve, "
     "replay. Every command has --help with an example.",
     no_args_is_help=True,
     add_completion=False,

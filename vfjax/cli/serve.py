@@ -1,7 +1,8 @@
 """`vf export`, `vf serve` and `vf replay`: the critic beside the robot (typer signatures only here).
 
-`vf export` is JAX-side and numpy-only (it runs on an install without torch); `vf serve` and
-`vf replay` import torch, transformers and lerobot inside the command. docs/serving.md.
+`vf export` is JAX-side (it runs on an install without torch); `vf serve` and `vf replay` import
+torch, transformers and lerobot inside the command. `vf push` and the Hub cache that `vf serve`
+reads are `vfjax.cli.hub`. docs/serving.md.
 """
 
 from __future__ import annotations
@@ -45,16 +46,26 @@ def export(
         typer.Option(help="Export every member; the server averages their probabilities."),
     ] = False,
     force: Annotated[bool, typer.Option(help="Overwrite an existing export in --out.")] = False,
+    dataset: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="The Hub id (ORG/NAME) of a training dataset, for the model card; repeat for "
+            "each (default: the store's datasets kept in lerobot's Hub layout)."
+        ),
+    ] = None,
 ) -> None:
-    """Write the run's best checkpoint for the PyTorch twin: model.safetensors + config.json.
+    """Write the run's best checkpoint as a Hub model repository: weights, config and card.
 
+    The files: model.safetensors (the PyTorch twin's), config.json (what `vf serve` reads),
+    README.md (the model card, with `vf eval`'s metrics when RUN/eval/metrics.json exists) and
+    training_config.json. The frozen encoder is named and checked by sha256, never copied.
     Example:
 
         vf export runs/main --out critic/
     """
     from vfjax.export import export_run
 
-    config = export_run(run, out, member=member, ensemble=ensemble, force=force)
+    config = export_run(run, out, member=member, ensemble=ensemble, force=force, datasets=dataset)
     if config["time_features"] == "paper":
         typer.secho(
             "warning: this critic uses the paper's time features (the fraction of the episode "
@@ -74,7 +85,13 @@ def export(
 
 
 def serve(
-    export_dir: Annotated[Path, typer.Argument(help="A directory written by `vf export`.")],
+    export_dir: Annotated[
+        str,
+        typer.Argument(
+            help="A directory written by `vf export`, or a Hub model repo (ORG/NAME[@REVISION]) "
+            "already in the local Hugging Face cache (never downloaded)."
+        ),
+    ],
     encoder_size: Annotated[
         str | None,
         typer.Option(help=f"DINOv3 size: {SIZE_NAMES} (default: the one the store records)."),
@@ -145,8 +162,9 @@ def serve(
 ) -> None:
     """Serve the critic over a websocket: per-session windows, V_mc, p_fail and the alert.
 
-    --encoder-weights may be left out only for an export whose store was made with a
-    random-initialised encoder. Example:
+    EXPORT is a directory, or a repo pushed with `vf push` and fetched with `hf download
+    ORG/NAME` into the Hugging Face cache ($HF_HUB_CACHE). --encoder-weights may be left out
+    only for an export whose store was made with a random-initialised encoder. Example:
 
         vf serve critic/ --encoder-weights DINOV3_DIR --port 8765
     """
@@ -178,6 +196,9 @@ def serve(
     if allow_remote and not max_rate_hz:
         max_rate_hz = REMOTE_RATE_HZ
     offline()
+    from vfjax.cli.hub import resolve_export
+
+    export_dir = resolve_export(export_dir)
     import asyncio
     import logging
 
@@ -247,19 +268,29 @@ def replay(
             "evaluation uses; a live robot cannot)."
         ),
     ] = True,
-    force: Annotated[bool, typer.Option(help="Overwrite existing files in --out.")] = False,
+    force: Annotated[
+        bool, typer.Option(help="Overwrite existing files in --out (and the --rrd file).")
+    ] = False,
+    rrd: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write the episode as a rerun recording (.rrd): the cameras, V_mc, p_fail, "
+            "its threshold and the alerts on the episode's timeline; open it with `rerun FILE`."
+        ),
+    ] = None,
 ) -> None:
     """Stream a recorded episode through a running critic server as a policy client would.
 
-    Example (as fast as the server answers):
+    Example (as fast as the server answers, with a rerun recording):
 
-        vf replay DATASET --episode 3 --out replay/ --server ws://localhost:8765 --speed 0
+        vf replay DATASET --episode 3 --out replay/ --speed 0 --rrd replay/episode_3.rrd
     """
     check(speed >= 0, f"--speed must be >= 0, got {speed}")
     offline()
     from features.replay import replay as run_replay
 
     result = run_replay(
-        dataset, episode, server, out, speed=speed, send_duration=send_duration, force=force
-    )
+        dataset, episode, server, out, speed=speed, send_duration=send_duration, force=force,
+        rrd=rrd,
+    )  # fmt: skip
     typer.echo("\n".join(result.lines))

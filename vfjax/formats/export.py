@@ -1,4 +1,6 @@
-"""The exported critic's files: `model.safetensors` and `config.json` (docs/serving.md).
+"""The exported critic's files, a Hugging Face model repository as it is (docs/serving.md):
+`model.safetensors` and `config.json` (what serving reads), the model card `README.md` and the
+run's `training_config.json`.
 
 numpy only: the JAX core writes exports (`vfjax.export`), the PyTorch side reads them
 (`features.model_torch`, `features.serve`). The safetensors file is written by hand: an 8-byte
@@ -21,8 +23,14 @@ from vfjax.formats.errors import VfError
 
 FORMAT = "vfjax-critic-export"
 FORMAT_VERSION = 1
+TYPE = "valueformer"  # config.json's `type`: which model the weights are (the format: how stored)
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
+CARD_FILE = "README.md"  # the model card: the Hub's metadata (YAML front matter) and the text
+TRAINING_CONFIG_FILE = "training_config.json"  # the run's config.json, as trained
+# Every file of an export, in the order `vfjax.export` writes them (config.json last) and the
+# files `vf push` uploads; nothing else belongs in an export directory.
+EXPORT_FILES = (WEIGHTS_FILE, TRAINING_CONFIG_FILE, CARD_FILE, CONFIG_FILE)
 DEFAULT_THRESHOLD = 0.5
 
 # numpy dtype -> safetensors dtype tag (the format's own names).
@@ -125,6 +133,21 @@ def load_export_config(directory: str | Path) -> dict[str, Any]:
             f"{path}: format {config.get('format')!r} version {config.get('format_version')!r}, "
             f"this vfjax reads {FORMAT!r} version {FORMAT_VERSION}"
         )
+    if config.get("type", TYPE) != TYPE:
+        raise ExportError(f"{path}: type {config.get('type')!r}, this vfjax serves {TYPE!r}")
     if not (Path(directory) / WEIGHTS_FILE).is_file():
         raise ExportError(f"{directory}: no {WEIGHTS_FILE}")
+    return config
+
+
+def check_complete_export(directory: str | Path) -> dict[str, Any]:
+    """An export's config.json, once every file of `EXPORT_FILES` is there (what a Hub model
+    repository must hold; serving needs only the weights and config.json)."""
+    config = load_export_config(directory)
+    missing = [name for name in EXPORT_FILES if not (Path(directory) / name).is_file()]
+    if missing:
+        raise ExportError(
+            f"{directory}: an incomplete export, no {', '.join(missing)}; rerun `vf export` "
+            "(with --force) to write every file"
+        )
     return config
