@@ -1,7 +1,8 @@
 """The extraction driver: LeRobot episodes -> sampled frames -> views -> DINOv3 CLS -> store.
 
 `extract` plans the whole job first (every dataset's metadata and parquet, the stride points of
-every episode, the cameras' video files), so that bad input is reported before any encoding.
+every episode, the header of every camera's video file), so that bad input is reported before
+anything is encoded or written; `vf extract` plans before it even loads the encoder.
 Then, episode by episode in plan order, a background thread decodes the next episode's videos
 while the device encodes the current one in batches, and `StoreWriter` appends its rows and
 marks it done. A rerun with the same arguments resumes after the last finished episode.
@@ -21,7 +22,7 @@ import torch
 
 from features.dinov3 import ViewEncoder
 from features.store_writer import AlreadyComplete, ArrayDef, StoreWriter
-from features.video import VideoMismatch, decode_episode
+from features.video import VideoMismatch, decode_episode, video_duration
 from features.views import ViewSet
 from vfjax.formats.lerobot import (
     STATE_KEY,
@@ -31,6 +32,7 @@ from vfjax.formats.lerobot import (
     EpisodeRef,
     FrameTables,
     LocalDataset,
+    VideoSegment,
     fingerprint,
     frame_outcome,
     open_dataset,
@@ -45,7 +47,6 @@ from vfjax.formats.store import (
     ROW_ARRAYS,
     ROW_CHUNK_ROWS,
     SOURCE_TAGS,
-    StoreError,
     encoder_provenance,
 )
 
@@ -74,7 +75,7 @@ class Options:
     features_dtype: str = "float16"  # storage dtype of the features array
     skip_bad_episodes: bool = False  # skip (and report) episodes with bad videos or frames
     force: bool = False  # overwrite a complete store or restart an unfinished one
-    progress: bool = True  # a progress bar on stderr
+    progress: bool = True  # a progress bar on stderr, when stderr is a terminal
     prefetch: int | None = None  # episodes decoded ahead of the encoder; None: 1 on CUDA, 0 on CPU
     tolerance_s: float = TOLERANCE_S
 
@@ -134,22 +135,36 @@ def plan(
                 "one store holds one robot",
             )
     planned = []
+    durations: dict[Path, float] = {}  # a v3.0 video file holds many episodes: opened once
     for d, ds in enumerate(datasets):
         tables = FrameTables(ds)
         for ref in ds.episodes:
             samples, problem = None, None
             try:
-                samples = _stride_points(ds, tables, ref, views, options)
+                samples = _stride_points(ds, tables, ref, views, options, durations)
             except EpisodeError as e:
                 if not options.skip_bad_episodes:
                     raise
                 problem = e
             planned.append(PlannedEpisode(len(planned), d, ref, samples, problem))
+    if planned and all(p.problem for p in planned):
+        e = planned[0].problem
+        raise DatasetError(
+            e.root,
+            f"{e.problem}; no episode of the run is without a problem, so nothing is extracted",
+            e.episode,
+            e.camera,
+        )
     return datasets, planned
 
 
 def _stride_points(
-    ds: LocalDataset, tables: FrameTables, ref: EpisodeRef, views: ViewSet, options: Options
+    ds: LocalDataset,
+    tables: FrameTables,
+    ref: EpisodeRef,
+    views: ViewSet,
+    options: Options,
+    durations: dict[Path, float],
 ) -> np.ndarray:
     cols = tables.read(ref)
     try:
@@ -172,7 +187,32 @@ def _stride_points(
                 ref.episode_index,
                 camera,
             )
+        if segment.path not in durations:
+            try:
+                durations[segment.path] = video_duration(segment.path)
+            except VideoMismatch as e:
+                raise EpisodeError(ds.root, str(e), ref.episode_index, camera) from None
+        _check_segment(ds, ref, camera, segment, durations[segment.path])
     return samples
+
+
+def _check_segment(
+    ds: LocalDataset, ref: EpisodeRef, camera: str, segment: VideoSegment, duration: float
+) -> None:
+    """A v3.0 episode's place in its video file (from_timestamp, to_timestamp) must lie inside
+    the file; lerobot seeks there, so a segment past the end reads another episode or nothing."""
+    if segment.end_s is None:
+        return
+    frame = 1 / ds.fps
+    if not 0 <= segment.start_s < segment.end_s or segment.end_s > duration + frame:
+        raise EpisodeError(
+            ds.root,
+            f"the episode table puts this episode at {segment.start_s:.3f} s to "
+            f"{segment.end_s:.3f} s (videos/{camera}/from_timestamp, to_timestamp) of "
+            f"{segment.path.relative_to(ds.root)}, which is {duration:.3f} s long",
+            ref.episode_index,
+            camera,
+        )
 
 
 def _header(
@@ -356,10 +396,18 @@ def _decoded(
 
 
 def extract(
-    url: str, specs: list[DatasetSpec], views: ViewSet, encoder: ViewEncoder, options: Options
+    url: str,
+    specs: list[DatasetSpec],
+    views: ViewSet,
+    encoder: ViewEncoder,
+    options: Options,
+    planned: tuple[list[LocalDataset], list[PlannedEpisode]] | None = None,
 ) -> Report:
-    """Write (or finish) the feature store at url; see the module docstring."""
-    datasets, planned = plan(specs, views, options)
+    """Write (or finish) the feature store at url; see the module docstring.
+
+    `planned`: what `plan(specs, views, options)` returned, where the caller planned first.
+    """
+    datasets, planned = plan(specs, views, options) if planned is None else planned
     header = _header(datasets, specs, views, encoder, options)
     arrays = _arrays(datasets, encoder, options)
     capacity = sum(len(p.samples) for p in planned if p.samples is not None)
@@ -383,7 +431,7 @@ def extract(
         total=writer.next_row + sum(len(p.samples) for p in todo if p.samples is not None),
         initial=writer.next_row,
         unit="sample",
-        disable=not options.progress,
+        disable=None if options.progress else True,  # None: only on a terminal, as tqdm does
         file=sys.stderr,
         dynamic_ncols=True,
     )
@@ -414,7 +462,14 @@ def extract(
         episodes.close()
         bar.close()
     if writer.next_row == 0:
-        raise StoreError(f"{url}: every episode was skipped; nothing to write")
+        first = next(m for m in writer.markers.values() if m["status"] == "skipped")
+        raise DatasetError(
+            Path(first["root"]),
+            f"{first['reason']}; every episode of the run was skipped, so nothing is written "
+            f"to {url}",
+            first["episode_index"],
+            first["camera"],
+        )
     meta = writer.finalize()
     report = Report(url, meta, resumed=resumed)
     report.lines = [f"wrote {url}", *_summary(meta)]

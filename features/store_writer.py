@@ -7,6 +7,14 @@ records why it was skipped). A killed run leaves rows past the last marker that 
 overwrites. When every episode has a marker, the arrays are shrunk to the rows used, `meta.json`
 is written (one atomic key write: the store is complete from that moment), and the journal is
 deleted. A reader only ever trusts meta.json, so a store is never taken as whole before it is.
+
+Replacing a complete store (`force`) never loses it to a run that does not finish. In a local
+directory the new store is written beside the old one, in `<out>.vf-replacing/`, and the two
+change places only once the new one is complete (the old one is renamed to `<out>.vf-replaced/`,
+the new one into its place, and the old one deleted); a run stopped before that leaves the old
+store as it was, and the next forced run with the same settings resumes the replacement. A
+store at a URL (gs://, s3://) has no rename: there `force` deletes the old store (its meta.json
+first) when the new run starts writing, which is after the whole plan has been checked.
 """
 
 from __future__ import annotations
@@ -14,13 +22,16 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import tensorstore as ts
 
+from vfjax.formats.atomic import fsync_dir
 from vfjax.formats.store import (
     EPISODE_COLUMNS,
     EPISODE_MARKERS,
@@ -82,6 +93,17 @@ def _marker_key(ordinal: int) -> str:
     return f"{EPISODE_MARKERS}{ordinal:08d}.json"
 
 
+# Beside a local store that a forced run replaces: the new store while it is written, and the
+# old one for the moment between the two renames.
+REPLACING, REPLACED = ".vf-replacing", ".vf-replaced"
+
+
+def _local_dir(url: str) -> Path | None:
+    """The directory of a store on the local file system, or None for a URL."""
+    spec = kvstore_spec(url).to_json()
+    return Path(spec["path"]) if spec["driver"] == "file" else None
+
+
 class StoreWriter:
     """Open (or resume) a store at `url` for a plan; see the module docstring for the protocol."""
 
@@ -91,6 +113,7 @@ class StoreWriter:
         # A round trip through JSON makes the plan compare equal to what a later run reads back.
         plan = json.loads(json.dumps(plan))
         self.url, self.plan, self.arrays = url, plan, arrays
+        self._replaces: Path | None = None  # the complete local store this run replaces
         self.kv = ts.KvStore.open(kvstore_spec(url)).result()
         meta, old_plan = read_json(self.kv, META_KEY), read_json(self.kv, PLAN_KEY)
         if meta is not None and not force:
@@ -109,6 +132,17 @@ class StoreWriter:
             )
         if meta is None and old_plan is None and self.kv.list().result():
             raise StoreError(f"{url} is not empty and is not a feature store; choose another --out")
+        where = url
+        if force and meta is not None and _local_dir(url) is not None:
+            # Write beside the old store; finalize() puts the new one in its place.
+            self._replaces = _local_dir(url)
+            where = str(self._replaces) + REPLACING
+            self.kv = ts.KvStore.open(kvstore_spec(where)).result()
+            meta, old_plan = read_json(self.kv, META_KEY), read_json(self.kv, PLAN_KEY)
+            if meta is None and old_plan is None and self.kv.list().result():
+                raise StoreError(f"{where} is in the way of replacing {url}; remove it")
+            # an unfinished replacement with these settings is resumed, any other restarted
+            force = meta is not None or old_plan != plan
         if force and (meta is not None or old_plan is not None):
             self._wipe()
             old_plan = None
@@ -116,14 +150,14 @@ class StoreWriter:
             self.kv.write(PLAN_KEY, json.dumps(plan, indent=1)).result()
             self._stores = {
                 name: ts.open(
-                    d.spec(url, name, capacity), create=True, delete_existing=True
+                    d.spec(where, name, capacity), create=True, delete_existing=True
                 ).result()
                 for name, d in arrays.items()
             }
             self.markers: dict[int, dict] = {}
         else:
             self._stores = {
-                name: ts.open(array_spec(url, name), open=True).result() for name in arrays
+                name: ts.open(array_spec(where, name), open=True).result() for name in arrays
             }
             self.markers = self._read_markers()
 
@@ -223,4 +257,16 @@ class StoreWriter:
             for folder in (EPISODE_MARKERS, JOURNAL_PREFIX):
                 with contextlib.suppress(OSError):
                     os.rmdir(os.path.join(spec["path"], folder))
+        if self._replaces is not None:
+            self._swap(Path(spec["path"]), self._replaces)
         return meta
+
+    @staticmethod
+    def _swap(new: Path, old: Path) -> None:
+        """Put the complete store `new` where `old` is, then delete `old`."""
+        aside = old.with_name(old.name + REPLACED)
+        shutil.rmtree(aside, ignore_errors=True)
+        os.rename(old, aside)
+        os.rename(new, old)
+        fsync_dir(old.parent)
+        shutil.rmtree(aside)

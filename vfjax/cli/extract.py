@@ -97,7 +97,7 @@ def extract(
     )
     offline()
     from features.dinov3 import SIZES, ViewEncoder, check_resolution, load_model, pick_device
-    from features.extract import DatasetSpec, Options
+    from features.extract import DatasetSpec, Options, plan
     from features.extract import extract as run_extract
     from features.views import load_views
 
@@ -106,6 +106,10 @@ def extract(
         f"--encoder-size must be one of {', '.join(SIZES)}, got {encoder_size!r}",
     )
     check_resolution(resolution)
+    check(
+        encoder_weights is None or encoder_weights.expanduser().exists(),
+        f"encoder weights {encoder_weights}: no such file or folder",
+    )
     specs = [DatasetSpec.parse(d) for d in datasets]
     options = Options(
         stride_s=stride_s,
@@ -115,11 +119,14 @@ def extract(
         force=force,
     )
     view_set = load_views(views)
+    # Every dataset and episode is checked before the encoder's weights are read (seconds to
+    # minutes for ViT-L), so bad input is refused at once and nothing is written.
+    planned = plan(specs, view_set, options)
     model, info = load_model(encoder_weights, size=encoder_size, random_init=random_init, seed=seed)
     encoder = ViewEncoder(
         model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32
     )
-    report = run_extract(out, specs, view_set, encoder, options)
+    report = run_extract(out, specs, view_set, encoder, options, planned)
     typer.echo("\n".join(report.lines))
 
 

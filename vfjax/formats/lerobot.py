@@ -119,6 +119,9 @@ class EpisodeRef:
     outcome: str | None  # from the episode metadata, where it records one
     data_path: Path
     videos: dict[str, VideoSegment] = field(repr=False)
+    # v3.0: the episode's global frame indices [from, to) (`dataset_from_index`,
+    # `dataset_to_index`), which lerobot reads its frames by; None for v2.x
+    frames: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -244,6 +247,15 @@ def episode_records(root: Path, info: dict[str, Any]) -> list[dict[str, Any]]:
             raise DatasetError(
                 root, "listed twice in the episode metadata", record["episode_index"]
             )
+        if version == V3_VERSION and record["episode_index"] != len(records):
+            # lerobot indexes its v3.0 episode table by episode (`meta.episodes[ep_idx]`)
+            raise DatasetError(
+                root,
+                f"{where} is episode {record['episode_index']}, but lerobot reads row "
+                f"{len(records)} of the episode table as episode {len(records)} (the table is "
+                "out of order or has a gap)",
+                record["episode_index"],
+            )
         seen.add(record["episode_index"])
         records.append(record)
     if version in V2_VERSIONS:
@@ -306,6 +318,15 @@ def open_dataset(root: str | Path) -> LocalDataset:
         raise DatasetError(root, f"{INFO_PATH} has no features (each an object with a dtype)")
     if STATE_KEY not in features:
         raise DatasetError(root, f"no {STATE_KEY} feature (the value model needs the robot state)")
+    shape = features[STATE_KEY].get("shape")
+    if not (
+        isinstance(shape, list | tuple)
+        and shape
+        and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape)
+    ):
+        raise DatasetError(
+            root, f"{INFO_PATH}: {STATE_KEY} has no shape (a list of positive sizes; got {shape!r})"
+        )
     version = info["codebase_version"]
     if version == V3_VERSION and not (root / DEFAULT_TASKS_PATH).is_file():
         raise DatasetError(root, f"not a complete v3.0 dataset: {DEFAULT_TASKS_PATH} is missing")
@@ -377,6 +398,10 @@ def _v3_ref(root: Path, info: dict, video_keys: list[str], record: dict) -> Epis
         outcome=_outcome(record),
         data_path=root / data_path,
         videos=videos,
+        frames=(int(record["dataset_from_index"]), int(record["dataset_to_index"]))
+        if record.get("dataset_from_index") is not None
+        and record.get("dataset_to_index") is not None
+        else None,
     )
 
 
@@ -470,7 +495,7 @@ def _columns(root: Path, names: list[str]) -> dict[str, np.ndarray]:
 def _scalar(column: pa.ChunkedArray) -> np.ndarray:
     """A scalar or one-element-list column as a flat array (its first element per row)."""
     array = column.combine_chunks()
-    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
+    if _is_list(array.type):
         array = array.flatten()
     values = np.asarray(array.to_numpy(zero_copy_only=False))
     values = values.astype(np.int64 if values.dtype.kind in "iu" else np.float64)
@@ -533,7 +558,14 @@ def fingerprint(root: Path) -> str:
 
 
 class FrameTables:
-    """The per-frame parquet columns of a dataset's episodes, reading each data file once."""
+    """The per-frame parquet columns of a dataset's episodes, reading each data file once.
+
+    What is read is checked, so that no bad frame reaches a store silently: the columns are
+    there with numbers of the right kind (the state as wide as info.json says), no value is
+    missing, frames are in order with increasing finite timestamps, a v3.0 episode's frames are
+    the `index` range its episode table gives, and the state is finite (NaN or infinite states
+    refuse the episode). Each problem is an EpisodeError that names the data file.
+    """
 
     def __init__(self, dataset: LocalDataset):
         self.dataset = dataset
@@ -547,26 +579,34 @@ class FrameTables:
     def read(self, episode: EpisodeRef) -> dict[str, np.ndarray]:
         """timestamp, frame_index, index, state, and takeover / success / reward where present."""
         root, index = self.dataset.root, episode.episode_index
+        rel = episode.data_path.relative_to(root).as_posix()
         if not episode.data_path.is_file():
-            raise EpisodeError(
-                root, f"data file {episode.data_path.relative_to(root)} is missing", index
-            )
+            raise EpisodeError(root, f"data file {rel} is missing", index)
         if self._path != episode.data_path:
-            try:
-                self._table = pq.read_table(episode.data_path, columns=self.columns)
-            except (pa.ArrowException, OSError) as e:
-                raise EpisodeError(
-                    root, f"cannot read {episode.data_path.relative_to(root)} ({e})", index
-                ) from e
+            self._table = self._load(episode, rel)
             self._path = episode.data_path
         table = self._table
         if self.dataset.version == V3_VERSION:  # one file holds many episodes
             table = table.filter(pc.equal(table["episode_index"], index))
+        width = self.dataset.state_dim
+        for name in table.column_names:
+            row = _first_null(table[name])
+            if row is not None:
+                raise EpisodeError(
+                    root, f"{name} is missing (null) at row {row} of the episode in {rel}", index
+                )
+            if name == STATE_KEY and (row := _wrong_length(table[name], width)) is not None:
+                raise EpisodeError(
+                    root,
+                    f"{STATE_KEY} has {row[1]} values at row {row[0]} of the episode in {rel}, "
+                    f"{INFO_PATH} says {width}",
+                    index,
+                )
         cols = {
-            "timestamp": table["timestamp"].to_numpy().astype(np.float64),
-            "frame_index": table["frame_index"].to_numpy(),
-            "index": table["index"].to_numpy(),
-            "state": _matrix(table[STATE_KEY], self.dataset.state_dim),
+            "timestamp": _scalar(table["timestamp"]).astype(np.float64),
+            "frame_index": _scalar(table["frame_index"]),
+            "index": _scalar(table["index"]),
+            "state": _matrix(table[STATE_KEY], width),
         }
         key = self.dataset.takeover_key
         if key is not None:
@@ -575,14 +615,91 @@ class FrameTables:
             cols["success"] = _flag(table[SUCCESS_KEY])
         if REWARD_KEY in table.column_names:
             cols["reward"] = _scalar(table[REWARD_KEY]).astype(np.float64)
-        _check_frames(self.dataset, episode, cols)
+        _check_frames(self.dataset, episode, cols, rel)
         return cols
+
+    def _load(self, episode: EpisodeRef, rel: str) -> pa.Table:
+        """The data file's columns, after its schema is checked against what is read."""
+        root, index = self.dataset.root, episode.episode_index
+        try:
+            schema = pq.read_schema(episode.data_path)
+            missing = [c for c in self.columns if c not in schema.names]
+            if missing:
+                declared = all(c in self.dataset.features for c in missing)
+                raise EpisodeError(
+                    root,
+                    f"{rel} lacks column(s) {', '.join(missing)}"
+                    + (f", which {INFO_PATH} declares" if declared else ""),
+                    index,
+                )
+            for name in self.columns:
+                problem = _type_problem(name, schema.field(name).type, self.dataset.state_dim)
+                if problem:
+                    raise EpisodeError(root, f"{name} in {rel} {problem}", index)
+            return pq.read_table(episode.data_path, columns=self.columns)
+        except (pa.ArrowException, OSError) as e:
+            raise EpisodeError(root, f"cannot read {rel} ({e})", index) from e
+
+
+# What each per-frame column read must hold: the frame keys integers and timestamps numbers, one
+# per frame; rewards numbers and flags bools or numbers, each a scalar or a one-element list;
+# the state a list of numbers as long as info.json's shape (or one number when that is 1).
+_INTEGERS, _NUMBERS, _FLAGS = "integers", "numbers", "flags (bools or numbers)"
+_KINDS = {
+    "timestamp": _NUMBERS,
+    "frame_index": _INTEGERS,
+    "index": _INTEGERS,
+    "episode_index": _INTEGERS,
+    STATE_KEY: _NUMBERS,
+    REWARD_KEY: _NUMBERS,
+    SUCCESS_KEY: _FLAGS,
+    **dict.fromkeys(TAKEOVER_KEYS, _FLAGS),
+}
+
+
+def _is_list(t: pa.DataType) -> bool:
+    return pa.types.is_fixed_size_list(t) or pa.types.is_list(t) or pa.types.is_large_list(t)
+
+
+def _type_problem(name: str, t: pa.DataType, width: int) -> str | None:
+    """Why a column of type t cannot be read as `name`, or None."""
+    if name == STATE_KEY and not _is_list(t) and width != 1:
+        return f"is one {t} per frame, not a list of {width} numbers as {INFO_PATH} says"
+    if name == STATE_KEY and pa.types.is_fixed_size_list(t) and t.list_size != width:
+        return f"has {t.list_size} values per frame, {INFO_PATH} says {width}"
+    kind = _KINDS[name]
+    if name in ("timestamp", *FRAME_KEYS) and _is_list(t):
+        return f"holds {t}, not one number per frame"
+    value = t.value_type if _is_list(t) else t
+    if pa.types.is_integer(value):
+        return None
+    if kind != _INTEGERS and pa.types.is_floating(value):
+        return None
+    if kind == _FLAGS and pa.types.is_boolean(value):
+        return None
+    return f"holds {t}, not {kind}"
+
+
+def _first_null(column: pa.ChunkedArray) -> int | None:
+    """The first row whose value is null, or None."""
+    if column.null_count == 0:
+        return None
+    return int(np.argmax(column.is_null().to_numpy(zero_copy_only=False)))
+
+
+def _wrong_length(column: pa.ChunkedArray, width: int) -> tuple[int, int] | None:
+    """(row, length) of the first list of a list column whose length is not width, or None."""
+    if not _is_list(column.type) or pa.types.is_fixed_size_list(column.type):
+        return None
+    lengths = pc.list_value_length(column.combine_chunks()).to_numpy(zero_copy_only=False)
+    wrong = np.flatnonzero(lengths != width)
+    return (int(wrong[0]), int(lengths[wrong[0]])) if wrong.size else None
 
 
 def _matrix(column: pa.ChunkedArray, width: int) -> np.ndarray:
     """A fixed-size-list (or scalar) column as a float [n, width] array."""
     array = column.combine_chunks()
-    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
+    if _is_list(array.type):
         array = array.flatten()
     return np.asarray(array.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(
         len(column), width
@@ -594,19 +711,48 @@ def _flag(column: pa.ChunkedArray) -> np.ndarray:
     return _scalar(column).astype(np.float64) > 0.5
 
 
-def _check_frames(dataset: LocalDataset, episode: EpisodeRef, cols: dict[str, np.ndarray]) -> None:
+def _check_frames(
+    dataset: LocalDataset, episode: EpisodeRef, cols: dict[str, np.ndarray], rel: str
+) -> None:
     root, index = dataset.root, episode.episode_index
     n = len(cols["timestamp"])
     if n == 0:
-        raise EpisodeError(root, "the parquet has no frames for this episode", index)
+        raise EpisodeError(root, f"{rel} has no frames for this episode", index)
     if n != episode.length:
         raise EpisodeError(
-            root, f"the parquet has {n} frames, the episode metadata says {episode.length}", index
+            root,
+            f"{rel} has {n} frames of this episode, the episode metadata says {episode.length}",
+            index,
         )
     if not np.array_equal(cols["frame_index"], np.arange(n)):
-        raise EpisodeError(root, "frame_index is not 0, 1, ..., n-1 in parquet order", index)
-    if np.any(np.diff(cols["timestamp"]) <= 0):
-        raise EpisodeError(root, "timestamps do not increase", index)
+        raise EpisodeError(
+            root, f"frame_index is not 0, 1, ..., n-1 in the row order of {rel}", index
+        )
+    if episode.frames is not None and not np.array_equal(cols["index"], np.arange(*episode.frames)):
+        first, last = int(cols["index"][0]), int(cols["index"][-1])
+        raise EpisodeError(
+            root,
+            f"{rel} holds this episode's frames at index {first} to {last}, but the episode "
+            f"table says dataset_from_index {episode.frames[0]}, dataset_to_index "
+            f"{episode.frames[1]}",
+            index,
+        )
+    ts = cols["timestamp"]
+    if not np.all(np.isfinite(ts)):
+        k = int(np.argmin(np.isfinite(ts)))
+        raise EpisodeError(root, f"timestamp is NaN or infinite at frame {k} in {rel}", index)
+    if np.any(np.diff(ts) <= 0):
+        k = int(np.argmax(np.diff(ts) <= 0)) + 1
+        raise EpisodeError(root, f"timestamps do not increase at frame {k} in {rel}", index)
+    finite = np.isfinite(cols["state"]).all(axis=1)
+    if not finite.all():
+        k = int(np.argmin(finite))
+        raise EpisodeError(
+            root,
+            f"{STATE_KEY} is NaN or infinite at frame {k} in {rel} "
+            f"({int((~finite).sum())} of {n} frames)",
+            index,
+        )
 
 
 def sample_indices(timestamps: np.ndarray, stride_s: float, fps: float) -> np.ndarray:
