@@ -525,3 +525,21 @@ def test_vf_push_refuses_an_incomplete_export_and_says_when_the_hub_is_unreachab
         f"error: cannot reach the Hub at http://127.0.0.1:{port} (ConnectionError): check the "
         "network, or $HF_ENDPOINT; nothing was uploaded"
     ], proc.stderr
+
+
+def test_the_cards_datasets_are_the_stores_datasets_in_lerobots_cache(tmp_path, monkeypatch):
+    from vfjax.export import _hub_datasets
+
+    home = tmp_path / "lerobot-home"
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(home))
+    meta = {
+        "sources": [
+            {"root": str(home / "my-lab" / "aloha_hil")},  # LeRobotDataset("my-lab/aloha_hil")
+            {"root": str(tmp_path / "local" / "ds")},  # a local dataset: no Hub id
+            {"root": str(home / "my-lab" / "aloha_hil")},  # named once
+        ]
+    }
+    assert _hub_datasets(meta, None) == ["my-lab/aloha_hil"]
+    assert _hub_datasets(meta, ["org/given"]) == ["org/given"]  # --dataset wins
+    with pytest.raises(ExportError, match="not a Hub dataset id"):
+        _hub_datasets(meta, ["no-slash"])

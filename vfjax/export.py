@@ -28,7 +28,6 @@ this module costs neither jax nor huggingface_hub).
 from __future__ import annotations
 
 import json
-import os
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -344,8 +343,9 @@ def _hub_datasets(meta: Mapping[str, Any], given: Sequence[str] | None) -> list[
             raise ExportError(f"--dataset {bad[0]!r}: not a Hub dataset id (ORG/NAME)")
         return list(dict.fromkeys(given))
     # lerobot keeps a Hub dataset ORG/NAME under $HF_LEROBOT_HOME/ORG/NAME (its default root).
-    hf_home = Path(os.environ.get("HF_HOME") or Path.home() / ".cache" / "huggingface")
-    home = Path(os.environ.get("HF_LEROBOT_HOME") or hf_home / "lerobot").absolute()
+    from vfjax.formats.lerobot import lerobot_home
+
+    home = lerobot_home().absolute()
     found = []
     for source in meta.get("sources", []):
         root = Path(str(source.get("root", ""))).absolute()
