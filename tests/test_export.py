@@ -499,6 +499,8 @@ def test_vf_push_refuses_an_incomplete_export_and_says_when_the_hub_is_unreachab
     assert res.exit_code == 2 and "incomplete export, no README.md" in res.output
     res = runner.invoke(app, ["push", str(out), "not-a-repo-id"])
     assert res.exit_code == 2 and "not a Hub repo id" in res.output
+    res = runner.invoke(app, ["push", str(out), "my-lab/critic--v2"])  # the Hub's own rule
+    assert res.exit_code == 2 and "not a Hub repo id" in res.output
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
     res = runner.invoke(app, ["push", str(out), "my-lab/critic"])
@@ -512,9 +514,10 @@ def test_vf_push_refuses_an_incomplete_export_and_says_when_the_hub_is_unreachab
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = {
-        k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
-    }
+    # Neither offline switch, and no proxy between the client and the closed local port.
+    drop = {"hf_hub_offline", "transformers_offline", "http_proxy", "https_proxy", "all_proxy"}
+    env = {k: v for k, v in os.environ.items() if k.lower() not in drop}
+    env["NO_PROXY"] = env["no_proxy"] = "127.0.0.1,localhost"
     env |= {"HF_ENDPOINT": f"http://127.0.0.1:{port}", "HF_TOKEN": "hf_not_a_real_token"}
     proc = subprocess.run(
         [sys.executable, "-m", "vfjax.cli", "push", str(out), "my-lab/critic"],

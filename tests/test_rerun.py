@@ -60,7 +60,7 @@ def assert_track(rec, frame_index, timestamp, **series):
         assert list(got) == list(frame_index), entity
         np.testing.assert_allclose(list(got.values()), want, err_msg=entity)
         by_time = scalars(rec, entity, R.TIME_TIMELINE)
-        assert [abs(a - b) < 1000 for a, b in zip(by_time, ns, strict=True)], entity
+        assert all(abs(a - b) < 1000 for a, b in zip(by_time, ns, strict=True)), entity
         np.testing.assert_allclose(list(by_time.values()), want, err_msg=entity)
 
 

@@ -119,14 +119,14 @@ class CriticClient:
         if state is None and timestamp is None and "state" in images:
             obs = images
             extra = set(obs) - {"images", "state", "timestamp", "reset", "episode_duration_s"}
-            if extra or "timestamp" not in obs:
+            if extra or not {"images", "timestamp"} <= set(obs):
                 raise CriticError(
                     "infer(obs): obs needs images, state and timestamp (and may have reset, "
                     f"episode_duration_s); got {', '.join(sorted(obs))}"
                 )
             return self.infer(
                 obs["images"], obs["state"], obs["timestamp"],
-                reset=bool(obs.get("reset", reset)),
+                reset=obs.get("reset", reset),
                 episode_duration_s=obs.get("episode_duration_s", episode_duration_s),
             )  # fmt: skip
         if state is None or timestamp is None:
@@ -136,6 +136,8 @@ class CriticClient:
             "state": np.asarray(state, np.float32),
             "timestamp": float(timestamp),
         }
+        if not isinstance(reset, bool | np.bool_):  # the server's rule, before a round trip
+            raise CriticError(f"not sent: reset must be true or false, got {reset!r}")
         if reset:
             message["reset"] = True
         if episode_duration_s is not None:

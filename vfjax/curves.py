@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vfjax.formats.errors import VfError
 from vfjax.rundir import HISTORY_COLUMNS, TENSORBOARD_DIR
 
 # history.csv's column -> scalar tag (TensorBoard groups tags by what precedes the slash).
@@ -145,7 +146,15 @@ class Curves:
                 events.text("member", _markdown(m, record))
                 self._events.append(events)
         if logs.wandb:
-            self._wandb = _wandb_runs(run_dir, logs, json.loads(cfg_json), members)
+            try:
+                self._wandb = _wandb_runs(run_dir, logs, json.loads(cfg_json), members)
+            except Exception as e:  # wandb's own errors (no API key online, say): one line
+                self.close(failed=True)
+                import wandb
+
+                if isinstance(e, wandb.errors.Error):
+                    raise VfError(f"--wandb: W&B refused to start ({e})") from None
+                raise
         self.log(history)
 
     def log(self, rows: Iterable[dict[str, Any]]) -> None:

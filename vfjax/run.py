@@ -213,7 +213,11 @@ def fit(
     if meta["epoch"] >= max_epochs or stopped():  # nothing left to train (a finished run)
         manager.close()
         return _result(out, meta, traces[0])
-    curves = Curves(out, logs, cfg.to_json(), member_records(members), meta["history"])
+    try:
+        curves = Curves(out, logs, cfg.to_json(), member_records(members), meta["history"])
+    except BaseException:
+        manager.close()
+        raise
     bar = tqdm(
         total=max_epochs, initial=meta["epoch"], desc=logs.name or out.name, unit="epoch",
         disable=None, leave=None, file=sys.stderr, dynamic_ncols=True,

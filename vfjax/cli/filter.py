@@ -120,6 +120,8 @@ def _alert_rule(predictions: Path, threshold: float | None, sustain: int | None)
 
     path = predictions.parent / METRICS_FILE
     alert: dict = {}
+    if threshold is not None and sustain is not None:
+        return threshold, "--threshold", sustain  # nothing to read from vf eval
     if path.is_file():
         try:
             alert = json.loads(path.read_text(encoding="utf-8"))["alert"]
@@ -142,7 +144,10 @@ def _alert_rule(predictions: Path, threshold: float | None, sustain: int | None)
         threshold, source = float(alert["threshold"]), str(path)
     if sustain is None:
         default = inspect.signature(eval_).parameters["sustain"].default
-        sustain = int(alert.get("sustain_samples", default))
+        value = alert.get("sustain_samples", default)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise VfError(f"{path}: sustain_samples is {value!r}, not a count; pass --sustain")
+        sustain = value
     return threshold, source, sustain
 
 
@@ -230,8 +235,11 @@ def filter_(
         vf filter runs/main --dataset DATASET --out DATASET_filtered
     """
     from features.filter import check_out, check_source
+    from vfjax.cli.encoder import offline
     from vfjax.formats.errors import VfError
     from vfjax.formats.lerobot import resolve_dataset
+
+    offline()  # lerobot's loader, short of a file, would reach for the Hub and write the source
 
     if drop not in DROP_RULES:
         near = difflib.get_close_matches(drop, DROP_RULES, n=1)

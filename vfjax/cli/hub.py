@@ -87,7 +87,13 @@ def push(
     m = REPO_REF.match(repo_id)
     check(m is not None and m["rev"] is None, f"{repo_id!r} is not a Hub repo id (ORG/NAME)")
     from huggingface_hub import HfApi, constants
-    from huggingface_hub.errors import HfHubHTTPError, OfflineModeIsEnabled
+    from huggingface_hub.errors import HfHubHTTPError, HFValidationError, OfflineModeIsEnabled
+    from huggingface_hub.utils import validate_repo_id
+
+    try:  # the Hub's own rule on top of the shape (no "--" or "..", at most 96 characters)
+        validate_repo_id(repo_id)
+    except HFValidationError as e:
+        raise HubError(f"{repo_id!r} is not a Hub repo id: {e}") from None
 
     endpoint = (os.environ.get("HF_ENDPOINT") or constants.ENDPOINT).rstrip("/")
     # huggingface_hub's own rule: either variable switches the Hub off.

@@ -167,7 +167,7 @@ class LocalDataset:
 # `lerobot.utils.constants.HF_LEROBOT_HOME`, which is $HF_LEROBOT_HOME, else $HF_HOME/lerobot,
 # else $XDG_CACHE_HOME/huggingface/lerobot, else ~/.cache/huggingface/lerobot (huggingface_hub's
 # HF_HOME rule). Written out here because the formats layer imports neither lerobot nor the hub;
-# tests/test_lerobot_format.py checks it against lerobot's constant.
+# tests/test_lerobot_hil.py checks it against lerobot's constant.
 _REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*")
 
 
