@@ -55,7 +55,8 @@ test: setup
 test-fast: setup
 	$(BIN)/pytest -q -m "not slow and not long"
 
-# The long forms CI does not run (tests marked `long`: a whole experiment's miniature).
+# The long forms CI does not run (tests marked `long`: a whole experiment's miniature, the
+# ten-minute server stress, the many-trial kills).
 test-long: setup
 	$(BIN)/pytest -q -m long
 

@@ -319,7 +319,8 @@ class Critic:
             try:
                 message = unpack(data)
             except Exception as e:  # msgpack and the array hook raise many kinds
-                raise BadRequest(f"malformed message: not msgpack-numpy ({e})") from None
+                detail = str(e) or type(e).__name__  # msgpack's StackError says nothing
+                raise BadRequest(f"malformed message: not msgpack-numpy ({detail})") from None
             t_unpack = time.perf_counter()
             return self._request(session, message, t0, t_unpack)
         except BadRequest as e:
