@@ -46,6 +46,7 @@ import threading
 import time
 import traceback
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -177,25 +178,37 @@ def frames(seed: int, n: int = 4) -> list[dict[str, np.ndarray]]:
 
 
 def load_sessions(
-    uri: str, k: int, rate_hz: float, duration_s: float, episode_ticks: int, start_at: float
+    uri: str,
+    k: int,
+    rate_hz: float,
+    duration_s: float,
+    episode_ticks: int,
+    start: Callable[[], float] | None = None,
 ) -> dict[str, Any]:
-    """K well-formed sessions on threads of this process from wall-clock time `start_at`
-    (time.time()), each ticking at rate_hz; counts and round trips in ms."""
+    """K well-formed sessions on threads of this process, each ticking at rate_hz from the
+    wall-clock time (time.time()) that `start()` returns once every session is connected (by
+    default half a second later); counts and round trips in ms."""
     period = 1.0 / rate_hz
     lock = threading.Lock()
     out: dict[str, Any] = {
         "served": 0, "late": 0, "refused": 0, "problems": [], "rtt_ms": [], "tick_ms": []
     }  # fmt: skip
 
+    clients: list[CriticClient | None] = []
+    for i in range(k):
+        try:
+            clients.append(CriticClient(uri, timeout_s=REPLY_TIMEOUT_S))
+        except Exception as e:
+            clients.append(None)
+            out["refused"] += int(duration_s * rate_hz)
+            out["problems"].append(f"session {i}: could not connect: {e}")
+    start_at = start() if start is not None else time.time() + 0.5
+
     def one(i: int) -> None:
         images = frames(i)
         state = np.zeros(STATE_DIM, np.float32)
-        try:
-            client = CriticClient(uri, timeout_s=REPLY_TIMEOUT_S)
-        except Exception as e:
-            with lock:
-                out["refused"] += int(duration_s * rate_hz)
-                out["problems"].append(f"session {i}: could not connect: {e}")
+        client = clients[i]
+        if client is None:
             return
         with client:
             first = start_at + i * period / k
@@ -243,9 +256,16 @@ def load_sessions(
     return out
 
 
-def _load_main(queue, *args) -> None:
+def _load_main(queue, ready, go, start_at, *args) -> None:
+    """The load process: connects, says it is ready, and starts when told (at start_at)."""
+
+    def start() -> float:
+        ready.set()
+        go.wait()
+        return start_at.value
+
     try:
-        queue.put(load_sessions(*args))
+        queue.put(load_sessions(*args, start=start))
     except BaseException:
         queue.put({"error": traceback.format_exc()})
 
@@ -556,16 +576,16 @@ def _drop_mid_frame(ws, cut: int) -> None:
         ws.close()
 
 
-def _fuzz_main(queue, uri: str, limit: int, until: float, seed: int, i: int) -> None:
-    """One fuzzing process: rounds of 5 connections (seeds seed, seed + 1, ...) until `until`
-    (time.time()), or the first failed check."""
+def _fuzz_main(queue, uri: str, limit: int, until, seed: int, i: int) -> None:
+    """One fuzzing process: rounds of 5 connections (seeds seed, seed + 1, ...) until the
+    shared value `until` (time.time()), or the first failed check."""
     configure(uri, limit)
     try:
         sweep = FuzzConnection()
         sweep.every_case_once()
         sweep.teardown()
         for r in range(1_000_000):
-            if time.time() >= until:
+            if time.time() >= until.value:
                 break
             fuzz(5, 30, seed + r)
     except BaseException:
@@ -681,24 +701,44 @@ def stress(
     slow_readers: int = 1,
     limit: int = 1 << 20,
     seed: int = 0,
-    warmup_s: float = 3.0,
+    warmup_s: float = 10.0,
 ) -> dict[str, Any]:
-    """Everything at once against a running server; the report (problems: what failed)."""
+    """Everything at once against a running server; the report (problems: what failed).
+
+    The clock starts once the load process has connected its K sessions (a slow machine's
+    process start-up is not counted against the first ticks); the fuzzers start at once."""
     ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    start_at = time.time() + warmup_s  # the load process imports numpy and websockets first
-    until = start_at + duration_s
+    queue, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
+    start_v = ctx.Value("d", 0.0)
+    until_v = ctx.Value("d", time.time() + warmup_s + duration_s)  # moved once the load is ready
     load = ctx.Process(
         target=_load_main,
-        args=(queue, uri, sessions, rate_hz, duration_s, episode_ticks, start_at),
+        args=(queue, ready, go, start_v, uri, sessions, rate_hz, duration_s, episode_ticks),
         daemon=True,
     )
     load.start()
     configure(uri, limit)
     stats, problems = FuzzConnection.stats, FuzzConnection.problems
+    # Hypothesis runs one test at a time per process: each fuzzer is its own process.
+    fuzz_queue = ctx.Queue()
+    fuzzing = [
+        ctx.Process(
+            target=_fuzz_main,
+            args=(fuzz_queue, uri, limit, until_v, seed + 1000 * i, i),
+            daemon=True,
+        )
+        for i in range(fuzzers)
+    ]
+    for f in fuzzing:
+        f.start()
+    if not ready.wait(300):
+        problems.append("the load process did not connect its sessions within 300 s")
+    start_at = time.time() + 0.5
+    until = start_at + duration_s
+    start_v.value, until_v.value = start_at, until
+    go.set()
     rss: list[tuple[float, float]] = []
     done = threading.Event()
-
     health_ms: list[float] = []
 
     def sample():  # every second: the server's memory, and how fast its health check answers
@@ -712,16 +752,6 @@ def stress(
             health_ms.append(1e3 * (time.perf_counter() - t0))
             done.wait(1.0)
 
-    # Hypothesis runs one test at a time per process: each fuzzer is its own process.
-    fuzz_queue = ctx.Queue()
-    fuzzing = [
-        ctx.Process(
-            target=_fuzz_main, args=(fuzz_queue, uri, limit, until, seed + 1000 * i, i), daemon=True
-        )
-        for i in range(fuzzers)
-    ]
-    for f in fuzzing:
-        f.start()
     workers = [threading.Thread(target=sample, daemon=True)]
     if storm_hz > 0:
         storming = (uri, storm_hz, until, stats, problems)

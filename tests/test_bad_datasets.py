@@ -19,21 +19,12 @@ pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
 import bad_datasets as bad  # noqa: E402
+from test_extract_cli import VIEWS_TOML  # noqa: E402  (the views of bad.CAMERA)
 
 from features.store_writer import REPLACED, REPLACING  # noqa: E402
 from vfjax.cli import app  # noqa: E402
 from vfjax.formats.store import open_store  # noqa: E402
 
-VIEWS_TOML = f"""
-[[views]]
-name = "cam_high"
-camera = "{bad.CAMERA}"
-
-[[views]]
-name = "cam_high_roi"
-camera = "{bad.CAMERA}"
-box = [0.3, 0.2, 0.7, 0.8]
-"""
 FAST = ["--random-init", "--encoder-size", "vit-s16", "--resolution", "32", "--stride-s", "1"]
 CASES = [pytest.param(b, id=b.name) for b in bad.CORPUS]
 
