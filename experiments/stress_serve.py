@@ -18,6 +18,10 @@ A real `vf serve` process on loopback, and at once, for --duration-s:
   close handshake, some mid-message, some never sending;
 - **slow reader**: one client that sends ticks at 2 Hz and never reads a reply;
 
+The server runs with one torch thread (OMP_NUM_THREADS=1, --server-threads): it shares the
+CPU with the attacking processes, and torch's OpenMP threads on a CPU other work also uses stall
+each other (docs/reliability.md).
+
 while the server's resident memory is sampled every second. At the end every connection is
 closed and the server must report no session left. Prints the counts and the memory figures
 (and writes them as JSON with --json); exits 1 if any check failed. The export is the paper's
@@ -130,10 +134,16 @@ def rss_mb(pid: int) -> float:
 
 @contextlib.contextmanager
 def serve_process(
-    export: Path, *args: str, log: Path, vf: str | None = None, timeout_s: float = 180
+    export: Path,
+    *args: str,
+    log: Path,
+    threads: int = 1,
+    vf: str | None = None,
+    timeout_s: float = 180,
 ):
     """`vf serve EXPORT` on a free loopback port as its own process, its output to the file
-    `log` (a pipe nobody reads would fill and stall the server's logging); yields
+    `log` (a pipe nobody reads would fill and stall the server's logging), with `threads`
+    torch CPU threads (OMP_NUM_THREADS; 0: torch's default, one per core); yields
     (uri, process) once it answers its health check, and stops it with SIGINT (SIGKILL after
     30 s)."""
     vf = vf or str(Path(sys.executable).parent / "vf")
@@ -143,7 +153,10 @@ def serve_process(
     cmd = [vf, "serve", str(export), "--host", "127.0.0.1", "--port", str(port), *args]
     uri = f"ws://127.0.0.1:{port}"
     with open(log, "w") as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True)
+        env = dict(os.environ)
+        if threads:  # the server shares its CPU with the attackers: one thread (docs)
+            env["OMP_NUM_THREADS"] = str(threads)
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, env=env)
     try:
         deadline = time.monotonic() + timeout_s
         while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
@@ -875,6 +888,9 @@ def main() -> int:
     p.add_argument("--slow-readers", type=int, default=1, choices=(0, 1))
     p.add_argument("--max-message-mb", type=float, default=0.25)
     p.add_argument("--seed", type=int, default=0, help="the fuzzers' hypothesis seeds start here")
+    p.add_argument(
+        "--server-threads", type=int, default=1, help="the server's torch threads (0: default)"
+    )
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     import tempfile
@@ -887,14 +903,17 @@ def main() -> int:
         cap = str(k + args.fuzzers + 8)
         log = tmp / f"serve_{k}.log"
         with serve_process(
-            export, "--max-message-mb", str(args.max_message_mb), "--max-sessions", cap, log=log
-        ) as (uri, proc):
+            export, "--max-message-mb", str(args.max_message_mb), "--max-sessions", cap,
+            log=log, threads=args.server_threads,
+        ) as (uri, proc):  # fmt: skip
             r = stress(
                 uri, proc.pid, sessions=k, rate_hz=args.rate_hz, duration_s=args.duration_s,
                 episode_ticks=args.episode_ticks, fuzzers=args.fuzzers, storm_hz=args.storm_hz,
                 slow_readers=args.slow_readers,
                 limit=limit, seed=args.seed,
             )  # fmt: skip
+        r["server_threads"] = args.server_threads
+        print(f"server: {args.server_threads or 'default'} torch thread(s); log {log}")
         print_report(r)
         reports.append(r)
     if args.json:
