@@ -33,12 +33,28 @@ from vfjax.curves import DEFAULT_LOGS, Curves, Logs
 from vfjax.data import Split, TrainData
 from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
-from vfjax.rundir import HISTORY_COLUMNS, HISTORY_FILE, write_run_files
+from vfjax.rundir import (
+    ASSETS_FILE,
+    CHECKPOINTS_DIR,
+    CONFIG_FILE,
+    HISTORY_COLUMNS,
+    HISTORY_FILE,
+    TENSORBOARD_DIR,
+    WANDB_DIR,
+    write_run_files,
+)
 from vfjax.train import HParams, make_train, member_records
 
 
 class RunExistsError(VfError):
     pass
+
+
+# What a run directory holds before its first checkpoint (and the atomic writes' temporaries).
+RUN_FILES = {
+    *(n + s for n in (CONFIG_FILE, ASSETS_FILE, HISTORY_FILE) for s in ("", atomic.TMP_SUFFIX)),
+    CHECKPOINTS_DIR, TENSORBOARD_DIR, WANDB_DIR,
+}  # fmt: skip
 
 
 @dataclass
@@ -70,20 +86,25 @@ def has_checkpoint(out: Path) -> bool:
 
 
 def prepare_run_dir(out: Path, *, resume: bool, force: bool) -> bool:
-    """Create or reuse `out`; returns whether there is a checkpoint to resume from."""
+    """Create or reuse `out`; returns whether there is a checkpoint to resume from.
+
+    `resume` of a run stopped before its first checkpoint (its directory holds nothing but a
+    run's own files) starts it over: nothing in it was finished."""
     has_ckpt = has_checkpoint(out)
     if out.exists() and any(out.iterdir()):
         if force:
             shutil.rmtree(out)
         elif resume:
-            if not has_ckpt:
+            if has_ckpt:
+                return True
+            if any(p.name not in RUN_FILES for p in out.iterdir()):
                 raise RunExistsError(f"{out}: nothing to resume (no checkpoint); use --force")
-            return True
+            shutil.rmtree(out)
         else:
             raise RunExistsError(
                 f"{out} exists; pass --resume to continue it or --force to start over"
             )
-    elif resume:
+    elif resume and not out.exists():
         raise RunExistsError(f"{out}: nothing to resume (no such run)")
     out.mkdir(parents=True, exist_ok=True)
     return False
@@ -160,6 +181,8 @@ def fit(
     """
     out = Path(out).absolute()
     resuming = prepare_run_dir(out, resume=resume, force=force)
+    if resume and not resuming:
+        log(f"{out}: no checkpoint yet (stopped before its first epoch ended); starting it over")
     trainer = make_train(cfg, data)
     n_members = int(np.asarray(members.seed).shape[0])
     max_epochs = cfg.train.max_epochs if max_epochs is None else max_epochs
@@ -180,7 +203,10 @@ def fit(
 
     manager = ocp.CheckpointManager(
         out / "checkpoints",
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True),
+        # a save cut off by a kill leaves a temporary directory, removed when the run resumes
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=2, create=True, cleanup_tmp_directories=True
+        ),
         item_names=("state", "best", "meta"),
     )
     abstract_state = jax.eval_shape(init, members)
@@ -212,6 +238,7 @@ def fit(
     stopped = lambda: all(s >= patience for s in meta["since_best"])  # noqa: E731
     if meta["epoch"] >= max_epochs or stopped():  # nothing left to train (a finished run)
         manager.close()
+        _catch_up(out, cfg, members, meta["history"], logs)
         return _result(out, meta, traces[0])
     try:
         curves = Curves(out, logs, cfg.to_json(), member_records(members), meta["history"])
@@ -278,6 +305,17 @@ def fit(
         curves.close(failed)
         manager.close()
     return _result(out, meta, traces[0])
+
+
+def _catch_up(out: Path, cfg: Config, members: HParams, history: list, logs: Logs) -> None:
+    """history.csv (and the curves) of a finished run, where a kill came between the last
+    checkpoint and their writes: rewritten from the checkpoint's history, as a resume does."""
+    path = out / HISTORY_FILE
+    text = _history_csv(history)
+    if path.is_file() and path.read_text() == text:
+        return
+    atomic.write_text(path, text)
+    Curves(out, logs, cfg.to_json(), member_records(members), history).close()
 
 
 def _result(out: Path, meta: dict[str, Any], n_traces: int) -> RunResult:

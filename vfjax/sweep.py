@@ -26,6 +26,7 @@ from tqdm import tqdm
 from vfjax.config import SHAPE_NAMES, Config, override
 from vfjax.curves import DEFAULT_LOGS, Logs
 from vfjax.data import build_train_data
+from vfjax.formats import atomic
 from vfjax.run import fit
 from vfjax.sweeps import Sweep
 from vfjax.train import FIELDS, HParams, stack_members
@@ -112,12 +113,13 @@ def run_sweep(
 
 
 def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]]) -> None:
+    """sweep.json, results.md, then results.csv (which `vf eval SWEEP` requires), each
+    atomically: a kill leaves each file old or new, never part of one."""
     columns = list(dict.fromkeys(k for r in rows for k in r))
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    (out / "results.csv").write_text(buf.getvalue())
     shown = [c for c in columns if c not in ("run", "slot", "overrides")]
     fmt = lambda v: f"{v:.5g}" if isinstance(v, float) else str(v)  # noqa: E731
     lines = [f"# Sweep `{sweep.name}`", "", sweep.description, ""]
@@ -126,10 +128,7 @@ def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]]) -> None:
     best = min(rows, key=lambda r: r["best_val_mse"])
     lines += ["", f"Lowest validation MSE: group {best['group']}, member {best['member']} "
               f"({best['best_val_mse']:.5g} at epoch {best['best_epoch']})."]  # fmt: skip
-    (out / "results.md").write_text("\n".join(lines) + "\n")
-    (out / "sweep.json").write_text(
-        json.dumps(
-            {"name": sweep.name, "groups": [vars(g) for g in sweep.groups]}, indent=2, default=str
-        )
-        + "\n"
-    )
+    spec = {"name": sweep.name, "groups": [vars(g) for g in sweep.groups]}
+    atomic.write_text(out / "sweep.json", json.dumps(spec, indent=2, default=str) + "\n")
+    atomic.write_text(out / "results.md", "\n".join(lines) + "\n")
+    atomic.write_text(out / "results.csv", buf.getvalue())
