@@ -27,8 +27,10 @@ def generate(
     max_s: float = E.MAX_S,
     vcodec: str = "libsvtav1",
     progress: Callable[[int, int, str], None] | None = None,
+    force: bool = False,
 ) -> dict:
-    """Simulate and write `episodes` episodes; returns the report (also in sim.json)."""
+    """Simulate and write `episodes` episodes; returns the report (also in sim.json). `force`:
+    replace a dataset at `out` once the new one is complete."""
     from vfjax.formats.stages import get_task
 
     spec = scene.get_task(task)
@@ -81,6 +83,6 @@ def generate(
         "machine": platform.machine(),
     }
     try:
-        return write_dataset(out, task, run(), fps, camera_hw, vcodec, header, done)
+        return write_dataset(out, task, run(), fps, camera_hw, vcodec, header, done, force)
     finally:
         sim.close()

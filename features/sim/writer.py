@@ -11,8 +11,12 @@ DATASET/
   annotations/sim.json         the generator's record: plans, stage times, the clean
                                counterfactual's stage times, mistakes, the report
 
-The whole dataset is written in a temporary sibling directory and renamed into place at the end,
-so an interrupted run leaves nothing at DATASET that looks complete.
+The whole dataset is written in a temporary sibling directory (`.DATASET.partial-PID`) and
+renamed into place at the end, so an interrupted run leaves nothing at DATASET that looks
+complete. With `force`, an existing dataset is replaced only then (moved aside to
+`.DATASET.replaced-PID`, the new one renamed into its place, the old one deleted), so a run killed
+before the end leaves the old dataset as it was. A killed run's siblings are removed by the next
+run of the same DATASET (an old dataset a kill left aside between the two renames is put back).
 """
 
 from __future__ import annotations
@@ -72,18 +76,52 @@ def features(height: int, width: int) -> dict:
 
 
 def prepare_out(out: Path, force: bool) -> None:
-    """Refuse to replace an existing path unless `force`; with it, remove only what looks like a
-    dataset (a LeRobot meta/info.json inside) or an empty directory."""
+    """Refuse to replace an existing path unless `force`; with it, replace only what looks like
+    a dataset (a LeRobot meta/info.json inside) or an empty directory (at the end of the run:
+    write_dataset). A killed run's leftovers beside `out` are cleaned up first."""
+    _clean_siblings(out)
     if not out.exists():
         return
     if not force:
         raise FileExistsError(f"{out} already exists; pass --force to replace it")
     if out.is_dir() and ((out / "meta" / "info.json").is_file() or not any(out.iterdir())):
-        shutil.rmtree(out)
         return
     raise FileExistsError(
         f"{out} exists and is not a LeRobot dataset; not deleting it even with --force"
     )
+
+
+PARTIAL, REPLACED = "partial", "replaced"  # `.DATASET.partial-PID`, `.DATASET.replaced-PID`
+
+
+def _sibling(out: Path, what: str, pid: int) -> Path:
+    return out.parent / f".{out.name}.{what}-{pid}"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _clean_siblings(out: Path) -> None:
+    """Remove what killed runs of `out` left beside it; an old dataset moved aside by a run
+    killed between its two renames goes back to `out` first (nothing finished is lost)."""
+    if not out.parent.is_dir():
+        return
+    for what in (REPLACED, PARTIAL):
+        for p in sorted(out.parent.glob(f".{out.name}.{what}-*")):
+            pid = p.name.rsplit("-", 1)[1]
+            if not pid.isdigit() or _alive(int(pid)):
+                continue
+            if what == REPLACED and not out.exists():
+                os.rename(p, out)
+            else:
+                shutil.rmtree(p, ignore_errors=True)
 
 
 def _plain(x):
@@ -243,14 +281,15 @@ def write_dataset(
     vcodec: str,
     header: dict,
     on_episode: Callable[[Episode], None] | None = None,
+    force: bool = False,
 ) -> dict:
     """Write every episode that `episodes` yields with lerobot's LeRobotDataset, then the ground
-    truth; returns the report. `out` must not exist (see prepare_out)."""
+    truth; returns the report. `out` must not exist unless `force` (see prepare_out)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    prepare_out(out, force=False)
+    prepare_out(out, force=force)
     spec = scene.get_task(task)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    tmp = _sibling(out, PARTIAL, os.getpid())
     if tmp.exists():
         shutil.rmtree(tmp)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -284,8 +323,23 @@ def write_dataset(
             ds.finalize()
             rep = report(task, records, frames, render_s, time.perf_counter() - t0)
             write_ground_truth(tmp, task, records, {**header, "report": rep})
-            os.replace(tmp, out)
+            _put_in_place(tmp, out)
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
     return rep
+
+
+def _put_in_place(tmp: Path, out: Path) -> None:
+    """Rename the finished dataset `tmp` to `out`; an old dataset there (force) is moved aside
+    first and deleted after."""
+    from vfjax.formats.atomic import fsync_dir
+
+    aside = None
+    if out.exists():
+        aside = _sibling(out, REPLACED, os.getpid())
+        os.rename(out, aside)
+    os.rename(tmp, out)
+    fsync_dir(out.parent)
+    if aside is not None:
+        shutil.rmtree(aside)

@@ -51,7 +51,10 @@ def sim(
     vcodec: Annotated[
         str, typer.Option(help="Video codec of lerobot's encoder: libsvtav1 (its default) or h264.")
     ] = "libsvtav1",
-    force: Annotated[bool, typer.Option(help="Replace an existing dataset at --out.")] = False,
+    force: Annotated[
+        bool,
+        typer.Option(help="Replace an existing dataset at --out (once the new one is complete)."),
+    ] = False,
 ) -> None:
     """Simulate ALOHA episodes with real failures, retries and takeovers into a LeRobot dataset.
 
@@ -109,6 +112,7 @@ def sim(
         max_s=max_s,
         vcodec=vcodec,
         progress=progress,
+        force=force,
     )
     bar.close()
     typer.echo(generate.report_line(rep))
