@@ -28,7 +28,9 @@ this module costs neither jax nor huggingface_hub).
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -187,6 +189,10 @@ def torch_to_flax(state: Mapping[str, np.ndarray], cfg: ModelConfig) -> dict:
 # ------------------------------------------------------------------------------ export a run
 
 
+# Beside an export while it is written, and the old one for the moment between the two renames.
+WRITING, REPLACED = ".vf-writing", ".vf-replaced"
+
+
 def _alert(run_dir: Path) -> dict[str, Any]:
     path = run_dir / "eval" / "metrics.json"
     if not path.is_file():
@@ -302,18 +308,27 @@ def export_run(
         hub_datasets,
         meta.get("sources", []),
     )
-    # The weights first, config.json last, each atomically; readers require config.json
-    # (`load_export_config`), and the old config is removed before the new weights land, so a
-    # cut between the two leaves no config beside mismatched weights: the export is then
-    # missing, never half of one (rerunning `vf export --force` writes it whole).
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG_FILE).unlink(missing_ok=True)
+    # Every file is written in a directory beside `out`, config.json (which readers require:
+    # `load_export_config`) last, and the directory renamed into place once whole; an old export
+    # is moved aside first and deleted after. A kill leaves the old export or the new one, never
+    # a part or a mix (or, in the instant between the two renames, none: the next run writes
+    # it); what it leaves beside `out` the next run removes.
+    out = out.absolute()  # `.` has no name to put beside it
+    new, aside = out.with_name(out.name + WRITING), out.with_name(out.name + REPLACED)
+    for leftover in (new, aside):
+        shutil.rmtree(leftover, ignore_errors=True)
+    new.mkdir(parents=True)
     write_safetensors(
-        out / WEIGHTS_FILE, tensors, {"format": FORMAT, "members": json.dumps(chosen)}
+        new / WEIGHTS_FILE, tensors, {"format": FORMAT, "members": json.dumps(chosen)}
     )
-    atomic.write_text(out / TRAINING_CONFIG_FILE, (run_dir / RUN_CONFIG_FILE).read_text())
-    atomic.write_text(out / CARD_FILE, card)
-    atomic.write_json(out / CONFIG_FILE, config)
+    atomic.write_text(new / TRAINING_CONFIG_FILE, (run_dir / RUN_CONFIG_FILE).read_text())
+    atomic.write_text(new / CARD_FILE, card)
+    atomic.write_json(new / CONFIG_FILE, config)
+    if out.exists():
+        os.rename(out, aside)
+    os.rename(new, out)
+    atomic.fsync_dir(out.parent)
+    shutil.rmtree(aside, ignore_errors=True)
     return config
 
 
