@@ -12,7 +12,9 @@ Replacing a complete store (`force`) never loses it to a run that does not finis
 directory the new store is written beside the old one, in `<out>.vf-replacing/`, and the two
 change places only once the new one is complete (the old one is renamed to `<out>.vf-replaced/`,
 the new one into its place, and the old one deleted); a run stopped before that leaves the old
-store as it was, and the next forced run with the same settings resumes the replacement. A
+store as it was, and the next forced run with the same settings resumes the replacement (or,
+if the replacement was complete, swaps it in; one stopped between the two renames is finished
+by the next run of any kind). A
 store at a URL (gs://, s3://) has no rename: there `force` deletes the old store (its meta.json
 first) when the new run starts writing, which is after the whole plan has been checked.
 """
@@ -104,6 +106,17 @@ def _local_dir(url: str) -> Path | None:
     return Path(spec["path"]) if spec["driver"] == "file" else None
 
 
+def _finish_swap(out: Path) -> None:
+    """A forced run killed between the two renames of its swap left no store at `out`, the old
+    one in `<out>.vf-replaced/` and the complete new one in `<out>.vf-replacing/`: finish it."""
+    new, aside = Path(str(out) + REPLACING), Path(str(out) + REPLACED)
+    if out.exists() or not aside.exists() or not (new / META_KEY).is_file():
+        return
+    os.rename(new, out)
+    fsync_dir(out.parent)
+    shutil.rmtree(aside)
+
+
 class StoreWriter:
     """Open (or resume) a store at `url` for a plan; see the module docstring for the protocol."""
 
@@ -114,6 +127,8 @@ class StoreWriter:
         plan = json.loads(json.dumps(plan))
         self.url, self.plan, self.arrays = url, plan, arrays
         self._replaces: Path | None = None  # the complete local store this run replaces
+        if _local_dir(url) is not None:
+            _finish_swap(_local_dir(url))
         self.kv = ts.KvStore.open(kvstore_spec(url)).result()
         meta, old_plan = read_json(self.kv, META_KEY), read_json(self.kv, PLAN_KEY)
         if meta is not None and not force:
@@ -139,6 +154,11 @@ class StoreWriter:
             where = str(self._replaces) + REPLACING
             self.kv = ts.KvStore.open(kvstore_spec(where)).result()
             meta, old_plan = read_json(self.kv, META_KEY), read_json(self.kv, PLAN_KEY)
+            if meta is not None and {k: meta.get(k) for k in plan} == plan:
+                # a replacement a killed run finished but did not swap in: swap it in now
+                self._drop_journal()
+                self._swap(Path(where), self._replaces)
+                raise AlreadyComplete(url)
             if meta is None and old_plan is None and self.kv.list().result():
                 raise StoreError(f"{where} is in the way of replacing {url}; remove it")
             # an unfinished replacement with these settings is resumed, any other restarted
@@ -249,6 +269,12 @@ class StoreWriter:
             ],
         }
         self.kv.write(META_KEY, _dumps(meta)).result()
+        self._drop_journal()
+        if self._replaces is not None:
+            self._swap(Path(self.kv.spec().to_json()["path"]), self._replaces)
+        return meta
+
+    def _drop_journal(self) -> None:
         self.kv.delete_range(
             ts.KvStore.KeyRange(JOURNAL_PREFIX, JOURNAL_PREFIX[:-1] + "0")
         ).result()
@@ -257,9 +283,6 @@ class StoreWriter:
             for folder in (EPISODE_MARKERS, JOURNAL_PREFIX):
                 with contextlib.suppress(OSError):
                     os.rmdir(os.path.join(spec["path"], folder))
-        if self._replaces is not None:
-            self._swap(Path(spec["path"]), self._replaces)
-        return meta
 
     @staticmethod
     def _swap(new: Path, old: Path) -> None:
