@@ -57,7 +57,7 @@ from typing import Any, ClassVar
 import hypothesis
 import msgpack
 import numpy as np
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, Phase, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, get_state_machine_test, invariant, rule
 from websockets.exceptions import ConnectionClosed
@@ -217,15 +217,27 @@ def load_sessions(
             out["problems"].append(f"session {i}: could not connect: {e}")
     start_at = start() if start is not None else time.time() + 0.5
 
+    n = int(duration_s * rate_hz)
+
     def one(i: int) -> None:
+        counted = [0]  # this session's ticks counted so far
+        try:
+            ticks(i, counted)
+        except Exception:
+            with lock:
+                out["problems"].append(f"session {i}: " + traceback.format_exc(limit=3))
+        with lock:  # ticks never sent (the session ended early) are refused ticks
+            out["refused"] += n - counted[0]
+
+    def ticks(i: int, counted: list[int]) -> None:
         images = frames(i)
         state = np.zeros(STATE_DIM, np.float32)
         client = clients[i]
         if client is None:
+            counted[0] = n  # counted as refused when it failed to connect
             return
         with client:
             first = start_at + i * period / k
-            n = int(duration_s * rate_hz)
             for j in range(n):
                 due = first + j * period
                 delay = due - time.time()
@@ -241,12 +253,14 @@ def load_sessions(
                         reset=step == 0 and j > 0,
                     )
                 except (CriticError, TimeoutError, ConnectionClosed) as e:
+                    counted[0] += 1
                     with lock:
                         out["refused"] += 1
                         out["problems"].append(f"session {i} tick {j}: {e}")
                     if not isinstance(e, CriticError):
                         return
                     continue
+                counted[0] += 1
                 rtt = time.perf_counter() - t0
                 ok = reply.get("type") == "value" and reply.get("tick") == step
                 ok = ok and math.isclose(reply.get("timestamp", -1), step * period)
@@ -316,6 +330,7 @@ class FuzzConnection(RuleBasedStateMachine):
         super().__init__()
         self.ws = None
         self._connect()
+        self.stats["hypothesis connections"] += 1
 
     # -- helpers
 
@@ -329,7 +344,7 @@ class FuzzConnection(RuleBasedStateMachine):
                 continue
             if meta.get("type") == "metadata":
                 break
-            self.stats["connect refused: " + str(meta.get("error"))] += 1
+            self.problems.append(f"fuzzer refused a session: {meta.get('error')}")
             self.ws.close()
             time.sleep(0.2)
         else:
@@ -351,7 +366,7 @@ class FuzzConnection(RuleBasedStateMachine):
         session's episode is left as it was."""
         self.stats[kind] += 1
         reply = self._ask(data)
-        if reply["type"] == "reset":  # random bytes that happen to say {reset: true}
+        if reply["type"] == "reset" and _is_reset(data):  # random bytes saying {reset: true}
             self.tick, self.last_t, self.shape = 0, None, None
             return
         error = reply.get("error")
@@ -570,6 +585,15 @@ class FuzzConnection(RuleBasedStateMachine):
             self.problems.append("the health check did not answer")
 
 
+def _is_reset(data: bytes | str) -> bool:
+    """Whether a message is a reset alone, which the server answers with "reset"."""
+    try:
+        m = unpack(data) if isinstance(data, bytes) else None
+    except Exception:
+        return False
+    return isinstance(m, dict) and m.get("reset") is True and not {"images", "state"} & set(m)
+
+
 def ws_connect(uri: str, **kwargs):
     """A raw websocket to the server (no proxy, no compression, no size limit on replies)."""
     kwargs = {"max_size": None, "open_timeout": REPLY_TIMEOUT_S, **kwargs}
@@ -597,6 +621,7 @@ def _fuzz_main(queue, uri: str, limit: int, until, seed: int, i: int) -> None:
         sweep = FuzzConnection()
         sweep.every_case_once()
         sweep.teardown()
+        FuzzConnection.stats["hypothesis connections"] -= 1  # the sweep's is not hypothesis's
         for r in range(1_000_000):
             if time.time() >= until.value:
                 break
@@ -623,7 +648,9 @@ def configure(uri: str, limit: int) -> None:
 
 def fuzz(examples: int, steps: int, seed: int) -> None:
     """Hypothesis's run of the state machine, seeded: `examples` connections of up to `steps`
-    steps each; a failed check raises with the shrunk sequence of steps that led to it."""
+    steps each. A failed check is recorded in `FuzzConnection.problems` and the run goes on; an
+    exception (a connection that broke, a reply that never came) ends the run with the steps
+    that led to it, unshrunk (shrinking would replay sequences against the live server)."""
     test = get_state_machine_test(
         FuzzConnection,
         settings=settings(
@@ -632,6 +659,7 @@ def fuzz(examples: int, steps: int, seed: int) -> None:
             deadline=None,
             database=None,
             suppress_health_check=list(HealthCheck),
+            phases=[Phase.explicit, Phase.generate],
         ),
     )
     hypothesis.seed(seed)(test)()
@@ -655,7 +683,7 @@ def storm(uri: str, hz: float, until: float, stats: Counter, problems: list[str]
             problems.append(f"storm connection {k}: {type(e).__name__}: {e}")
             continue
         if first.get("type") != "metadata":
-            stats["storm: refused (" + str(first.get("error")) + ")"] += 1
+            problems.append(f"storm connection {k} refused: {first.get('error')}")
             ws.close()
             continue
         kind = k % 3
@@ -678,9 +706,9 @@ def storm(uri: str, hz: float, until: float, stats: Counter, problems: list[str]
 
 def slow_reader(uri: str, until: float, stats: Counter) -> None:
     """A client that sends ticks at 2 Hz (a policy's rate) and never reads a reply: its client
-    stops reading the socket once one reply waits (max_queue=1), so the replies back up into
-    the server's send buffer, and it answers no keepalive ping; if the server drops it (the
-    ping timeout), it connects again. The server's memory must not grow with it."""
+    stops reading the socket once one reply waits (max_queue=1), so its replies wait in the
+    kernel's socket buffers, and it answers no keepalive ping; the server drops it (its ping
+    timeout, about 40 s), and it connects again. The server's memory must not grow with it."""
     m = {"images": {CAMERA: np.zeros((*IMAGE, 3), np.uint8)}, "state": np.zeros(STATE_DIM)}
     while time.time() < until:
         ws = ws_connect(uri, max_queue=1, ping_interval=None)
@@ -714,45 +742,39 @@ def stress(
     slow_readers: int = 1,
     limit: int = 1 << 20,
     seed: int = 0,
-    warmup_s: float = 10.0,
 ) -> dict[str, Any]:
     """Everything at once against a running server; the report (problems: what failed).
 
     The clock starts once the load process has connected its K sessions (a slow machine's
-    process start-up is not counted against the first ticks); the fuzzers start at once."""
+    process start-up is not counted against the first ticks); the fuzzers start at once and
+    stop at the end of the load's window. Whatever goes wrong, no process of the run outlives
+    it."""
     ctx = mp.get_context("spawn")
     queue, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
     start_v = ctx.Value("d", 0.0)
-    until_v = ctx.Value("d", time.time() + warmup_s + duration_s)  # moved once the load is ready
+    until_v = ctx.Value("d", math.inf)  # the end, set once the load is ready
     load = ctx.Process(
         target=_load_main,
         args=(queue, ready, go, start_v, uri, sessions, rate_hz, duration_s, episode_ticks),
         daemon=True,
     )
-    load.start()
     configure(uri, limit)
     stats, problems = FuzzConnection.stats, FuzzConnection.problems
-    # Hypothesis runs one test at a time per process: each fuzzer is its own process.
-    fuzz_queue = ctx.Queue()
+    # Hypothesis runs one test at a time per process: each fuzzer is its own process, with its
+    # own queue for its result.
+    fuzz_queues = [ctx.Queue() for _ in range(fuzzers)]
     fuzzing = [
         ctx.Process(
             target=_fuzz_main,
-            args=(fuzz_queue, uri, limit, until_v, seed + 1000 * i, i),
+            args=(fuzz_queues[i], uri, limit, until_v, seed + 1000 * i, i),
             daemon=True,
         )
         for i in range(fuzzers)
     ]
-    for f in fuzzing:
-        f.start()
-    if not ready.wait(300):
-        problems.append("the load process did not connect its sessions within 300 s")
-    start_at = time.time() + 0.5
-    until = start_at + duration_s
-    start_v.value, until_v.value = start_at, until
-    go.set()
     rss: list[tuple[float, float]] = []
-    done = threading.Event()
     health_ms: list[float] = []
+    done = threading.Event()
+    start_at = time.time()
 
     def sample():  # every second: the server's memory, and how fast its health check answers
         while not done.is_set():
@@ -765,37 +787,57 @@ def stress(
             health_ms.append(1e3 * (time.perf_counter() - t0))
             done.wait(1.0)
 
-    workers = [threading.Thread(target=sample, daemon=True)]
-    if storm_hz > 0:
-        storming = (uri, storm_hz, until, stats, problems)
-        workers.append(threading.Thread(target=storm, args=storming, daemon=True))
-    if slow_readers:
-        workers.append(threading.Thread(target=slow_reader, args=(uri, until, stats), daemon=True))
-    for w in workers:
-        w.start()
-    result = _result(queue, load, until + 120)
-    for f in fuzzing:
-        r = _result(fuzz_queue, f, until + 300)
-        problems += r.get("problems", []) + ([r["error"]] if "error" in r else [])
-        stats.update(r.get("stats", {}))
-    for w in workers[1:]:
-        w.join(REPLY_TIMEOUT_S + 60)
-    # Every connection closed: the server holds no session (dropped ones are noticed by TCP).
-    left = sessions_open(uri)
-    deadline = time.time() + 30
-    while left and time.time() < deadline:
-        time.sleep(0.5)
+    try:
+        for proc in (load, *fuzzing):
+            proc.start()
+        if not ready.wait(300):
+            problems.append("the load process did not connect its sessions within 300 s")
+        start_at = time.time() + 0.5
+        until = start_at + duration_s
+        start_v.value, until_v.value = start_at, until
+        go.set()
+        workers = [threading.Thread(target=sample, daemon=True)]
+        if storm_hz > 0:
+            storming = (uri, storm_hz, until, stats, problems)
+            workers.append(threading.Thread(target=storm, args=storming, daemon=True))
+        if slow_readers:
+            reading = (uri, until, stats)
+            workers.append(threading.Thread(target=slow_reader, args=reading, daemon=True))
+        for w in workers:
+            w.start()
+        result = _result(queue, load, until + 120)
+        for f, q in zip(fuzzing, fuzz_queues, strict=True):
+            r = _result(q, f, until + 300)
+            problems += r.get("problems", []) + ([r["error"]] if "error" in r else [])
+            stats.update(r.get("stats", {}))
+        for w in workers[1:]:
+            w.join(REPLY_TIMEOUT_S + 60)
+        # Every client has closed: the server holds no session (dropped ones are noticed by
+        # TCP, within seconds).
         left = sessions_open(uri)
-    done.set()
-    workers[0].join()
+        deadline = time.time() + 30
+        while left and time.time() < deadline:
+            time.sleep(0.5)
+            left = sessions_open(uri)
+    finally:
+        done.set()
+        for proc in (load, *fuzzing):
+            if proc.is_alive():
+                proc.kill()
+            if proc.pid is not None:
+                proc.join(10)
     if "error" in result:
         problems.append("load: " + result["error"])
         result = {"served": 0, "late": 0, "refused": 0, "problems": [], "rtt_ms": [], "tick_ms": []}
     problems += result["problems"]
+    expected = sessions * int(duration_s * rate_hz)
+    if sum(result[k] for k in ("served", "late", "refused")) != expected:
+        problems.append(f"{expected} ticks, but counted {result}")
     if left:
         problems.append(f"{left} session(s) still open after every client closed")
     rtt = np.array(result["rtt_ms"] or [math.nan])
     tick = np.array(result["tick_ms"] or [math.nan])
+    checks = np.array(health_ms or [math.nan])
     return {
         "sessions": sessions,
         "rate_hz": rate_hz,
@@ -815,9 +857,9 @@ def stress(
         },
         "attack": {"fuzzers": fuzzers, "storm_hz": storm_hz, "slow_readers": slow_readers},
         "fuzz": dict(sorted(stats.items())),
-        "fuzz_messages": int(sum(stats.values())),
+        "fuzz_messages": int(sum(n for k, n in stats.items() if k != "hypothesis connections")),
         "memory": memory_report(rss),
-        "health_check_ms": {"p50": float(np.median(health_ms)), "max": float(max(health_ms))},
+        "health_check_ms": {"p50": float(np.median(checks)), "max": float(checks.max())},
         "sessions_left": left,
         "server_alive": bool(health(uri)),
         "problems": problems,

@@ -19,7 +19,7 @@ pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
 import bad_datasets as bad  # noqa: E402
-from test_extract_cli import VIEWS_TOML  # noqa: E402  (the views of bad.CAMERA)
+from test_extract_cli import VIEWS_TOML  # noqa: E402  (its camera is bad.CAMERA)
 
 from features.store_writer import REPLACED, REPLACING  # noqa: E402
 from vfjax.cli import app  # noqa: E402
@@ -64,6 +64,7 @@ def corpus(tmp_path_factory):
     base = tmp_path_factory.mktemp("bad")
     roots = bad.build(base / "corpus")
     views = base / "views.toml"
+    assert f'camera = "{bad.CAMERA}"' in VIEWS_TOML
     views.write_text(VIEWS_TOML)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(dinov3, "load_model", functools.cache(dinov3.load_model))

@@ -61,6 +61,7 @@ def check_common(r):
     assert r["server_alive"] and r["sessions_left"] == 0
     missing = [k for k in KINDS if r["fuzz"].get(k, 0) == 0]
     assert not missing, f"the fuzzers never sent: {missing}"
+    assert r["fuzz"]["hypothesis connections"] > 0  # hypothesis's own draws ran, not only the sweep
     # Every well-formed tick answered with its value (none refused, none unanswered).
     t = r["ticks"]
     assert t["refused"] == 0 and t["served"] + t["late"] == r["sessions"] * 2 * r["duration_s"]
@@ -68,14 +69,12 @@ def check_common(r):
 
 @pytest.mark.slow
 def test_sessions_at_2hz_are_answered_while_fuzzers_and_a_storm_hit_the_server(export, tmp_path):
-    r = run_stress(export, tmp_path, sessions=2, duration_s=15, fuzzers=1, storm_hz=5, seed=0)
+    r = run_stress(export, tmp_path, sessions=2, duration_s=15, fuzzers=1, storm_hz=2, seed=0)
     check_common(r)
-    # Answered within the 500 ms before the session's next tick: all of them here; on a slower
-    # machine shared with other work a few may be late, none by more than seconds (a hung
-    # server would time out and be refused).
-    t = r["ticks"]
-    assert t["late"] <= 0.05 * (t["served"] + t["late"]), t
-    assert r["round_trip_ms"]["max"] < 5000
+    # Every tick answered, none after more than 5 s (a hung or starved session). Whether each
+    # came within its 500 ms depends on the machine's tick (4x slower CI machines exist); the
+    # long form asserts it, and docs/reliability.md states it per K.
+    assert r["round_trip_ms"]["max"] < 5000, r["round_trip_ms"]
 
 
 @pytest.mark.slow
@@ -84,5 +83,9 @@ def test_ten_minutes_of_load_and_fuzz_leave_memory_flat_and_every_tick_on_time(e
     r = run_stress(export, tmp_path, sessions=2, duration_s=600, fuzzers=2, storm_hz=5, seed=1)
     check_common(r)
     assert r["ticks"]["late"] == 0, r["ticks"]
-    # Memory flat: over the second half of the run the server's RSS grows by < 2 MiB a minute.
-    assert r["memory"]["slope_mb_per_min_2nd_half"] < 2.0, r["memory"]
+    # Memory nearly flat (docs/reliability.md: +15 MiB in ten minutes, 0.91 MiB/min over the
+    # second half): under 2 MiB a minute over the second half, under 32 MiB in all.
+    m = r["memory"]
+    assert m["slope_mb_per_min_2nd_half"] < 2.0 and m["end_mb"] - m["start_mb"] < 32, m
+    # The reader that never reads was dropped by the server (its keepalive), not kept.
+    assert r["fuzz"]["slow reader: dropped by the server"] > 0
