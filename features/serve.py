@@ -244,7 +244,7 @@ class Critic:
         if o.threshold_rule != "export":
             raise ExportError(f"threshold rule {o.threshold_rule!r}: export or conformal")
         source = alert["threshold_source"]
-        if source != "default":
+        if not source.startswith("default"):
             source = f"{source} ({alert.get('rule')}, fpr {alert.get('fpr')})"
         return float(alert["threshold"]), source
 

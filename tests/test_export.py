@@ -211,6 +211,16 @@ def test_vf_export_threshold_default_and_from_evaluation(run_dir, tmp_path):
         assert alert["threshold"] == 0.37 and alert["conformal_threshold"] == 0.6
         assert alert["threshold_source"] == "eval/metrics.json" and alert["fpr"] == 0.05
         assert alert["sustain_samples"] == 2
+        # An evaluation that matched no threshold (no frame to match the rate on): the default,
+        # and the export says why.
+        metrics["alert"]["threshold"] = None
+        (run_dir / "eval" / "metrics.json").write_text(json.dumps(metrics))
+        res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "a"), "--force"])
+        assert res.exit_code == 0, res.output
+        alert = json.loads((tmp_path / "a" / "config.json").read_text())["alert"]
+        assert alert["threshold"] == 0.5 and alert["rule"] == "default"
+        assert alert["threshold_source"].startswith("default (eval/metrics.json matched none")
+        assert "alert threshold 0.5 (default (eval/metrics.json matched none" in res.output
         # --force replaces an export, never a directory holding anything else (the run, say).
         res = runner.invoke(app, ["export", str(run_dir), "--out", str(run_dir), "--force"])
         assert res.exit_code == 2 and "other files than an export" in res.output

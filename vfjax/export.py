@@ -206,6 +206,18 @@ def _alert(run_dir: Path) -> dict[str, Any]:
         }
     try:
         alert = json.loads(path.read_text())["alert"]
+        if alert["threshold"] is None:
+            # The evaluation had no frame to match the false-alarm rate on (a split without
+            # good frames of a scored episode, say): the default threshold, and it says so.
+            where = path.relative_to(run_dir)
+            return {
+                "threshold": DEFAULT_THRESHOLD,
+                "rule": "default",
+                "fpr": None,
+                "conformal_threshold": None,
+                "sustain_samples": int(alert.get("sustain_samples", 1)),
+                "threshold_source": f"default ({where} matched none: no frame to match on)",
+            }
         threshold = float(alert["threshold"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise ExportError(f"{path}: no alert threshold in it ({e!r})") from e
