@@ -18,17 +18,16 @@ A real `vf serve` process on loopback, and at once, for --duration-s:
   close handshake, some mid-message, some never sending;
 - **slow reader**: one client that sends ticks at 2 Hz and never reads a reply;
 
-The server runs with one torch thread (OMP_NUM_THREADS=1, --server-threads): it shares the
-CPU with the attacking processes, and torch's OpenMP threads on a CPU other work also uses stall
-each other (docs/reliability.md).
-
 while the server's resident memory is sampled every second. At the end every connection is
 closed and the server must report no session left. Prints the counts and the memory figures
 (and writes them as JSON with --json); exits 1 if any check failed. The export is the paper's
 architecture at the tiny config's size with random weights (`write_random_export`), or --export.
+The server runs with one torch thread (OMP_NUM_THREADS=1, --server-threads): it shares the
+CPU with the attacking processes, and torch's OpenMP threads on a CPU other work also uses stall
+each other (docs/reliability.md).
 
-    python experiments/stress_serve.py --duration-s 600 --sessions 4   # the long form
-    python experiments/stress_serve.py --duration-s 20 --sessions 2    # about the test's form
+    python experiments/stress_serve.py --sessions 2 --duration-s 600 --fuzzers 2 --seed 1  # long
+    python experiments/stress_serve.py --sessions 2 --duration-s 15 --fuzzers 1 --storm-hz 2
 
 docs/reliability.md records the figures.
 """
