@@ -25,13 +25,14 @@ export MUJOCO_GL ?= egl
 setup: $(STAMP)
 
 # Everything: the JAX side, the PyTorch side (torch, lerobot, transformers), the simulator, dev
-# tools. System packages (FFmpeg for torchcodec, Mesa/EGL for MuJoCo rendering) via apt as root.
+# tools. System packages (FFmpeg for torchcodec, Mesa/EGL for MuJoCo rendering, Chromium for the
+# browser tests, driven by Playwright) via apt as root.
 $(STAMP): pyproject.toml uv.lock
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	  need=""; for p in ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6; do dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; done; \
+	  need=""; for p in ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6 chromium; do dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; done; \
 	  python3 -m pip --version >/dev/null 2>&1 || $(HAVE_UV) || need="$$need python3-pip"; \
 	  if [ -n "$$need" ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need; fi; \
-	else echo "not root: skipping apt packages (ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6); install them yourself"; fi
+	else echo "not root: skipping apt packages (ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6 chromium); install them yourself"; fi
 	@$(INSTALL_UV)
 	$(UV) sync --frozen --all-extras
 	@touch $@

@@ -49,26 +49,36 @@ def vf_exe() -> str:
 def vf_serve_process(vf_exe: str, export, *args: str, timeout_s: float = 180):
     """`vf serve EXPORT` on a free loopback port as its own process, until it answers its health
     check; yields `(uri, log)`, `log` a list that holds the server's output once it stopped
-    (SIGINT, as a user's Ctrl-C; SIGKILL if it does not stop within 30 s)."""
+    (SIGINT, as a user's Ctrl-C; SIGKILL if it does not stop within 30 s). The output goes to a
+    temporary file, not a pipe: a pipe nobody reads fills up and stalls a talkative server."""
+    import tempfile
+
     from vfjax.client import health
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cmd = [vf_exe, "serve", str(export), "--host", "127.0.0.1", "--port", str(port), *args]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    uri, log = f"ws://127.0.0.1:{port}", []
-    try:
-        deadline = time.monotonic() + timeout_s
-        while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert health(uri), proc.stdout.read() if proc.poll() is not None else "no health"
-        yield uri, log
-    finally:
-        proc.send_signal(signal.SIGINT)
+    with tempfile.TemporaryFile(mode="w+") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True)
+        uri, log = f"ws://127.0.0.1:{port}", []
+
+        def output() -> str:
+            out.flush()
+            out.seek(0)
+            return out.read()
+
         try:
-            out, _ = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            out, _ = proc.communicate()
-        log.append(out)
+            deadline = time.monotonic() + timeout_s
+            while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert health(uri), output() if proc.poll() is not None else "no health"
+            yield uri, log
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+            log.append(output())
