@@ -32,9 +32,13 @@ ONE_OF_EACH = "expert=1,clean=1,retry=1,collapse=1,stuck=1,takeover=1"
 HW = (64, 80)
 
 
-def _make(root: Path, task: str, n: int = 6, mix: str = ONE_OF_EACH, seed: int = 0) -> Path:
+def _make(
+    root: Path, task: str, n: int = 6, mix: str = ONE_OF_EACH, seed: int = 0, workers: int = 2
+) -> Path:
     out = root / f"{task}-{seed}-{n}"
-    generate.generate(task, out, n, seed=seed, mix=generate.parse_mix(mix), camera_hw=HW)
+    generate.generate(
+        task, out, n, seed=seed, mix=generate.parse_mix(mix), camera_hw=HW, workers=workers
+    )
     return out
 
 
@@ -194,12 +198,13 @@ def test_episode_table_matches_the_annotations(dataset):
     assert rep["episodes"] == 6 and sum(v["episodes"] for v in rep["per_kind"].values()) == 6
 
 
-def test_the_same_seed_gives_the_same_dataset(tmp_path):
-    """Same: identical parquet data, episode metadata, annotation tables and video frames;
+def test_the_same_seed_gives_the_same_dataset_in_one_process_or_several(tmp_path):
+    """Same, whether one process simulates every episode or two worker processes share them:
+    identical parquet data, episode metadata, annotation tables and video frames;
     meta/stats.json equal as JSON (lerobot writes its keys in set order); sim.json equal but for
     the timings of its report."""
-    a = _make(tmp_path / "a", "transfer-cube", 2, "retry=1,takeover=1", seed=3)
-    b = _make(tmp_path / "b", "transfer-cube", 2, "retry=1,takeover=1", seed=3)
+    a = _make(tmp_path / "a", "transfer-cube", 3, "retry=1,takeover=1,collapse=1", 3, workers=1)
+    b = _make(tmp_path / "b", "transfer-cube", 3, "retry=1,takeover=1,collapse=1", 3, workers=2)
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
     for rel in files:

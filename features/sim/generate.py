@@ -1,9 +1,21 @@
-"""One benchmark dataset from a seed: draw the episode kinds, simulate each, write them."""
+"""One benchmark dataset from a seed: draw the episode kinds, simulate each, write them.
+
+Episodes are independent (each has its own plan from the seed and its index, and its own MjData),
+so `workers > 1` simulates and renders them in worker processes, each with its own MuJoCo scenes
+and EGL context (spawned, not forked: a forked GL context is not safe), while this process feeds
+lerobot's writer in episode order: the dataset is the same, byte for byte but for the timings of
+sim.json's report, as the one of a single process.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
+import os
 import platform
+from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import mujoco
@@ -12,8 +24,33 @@ from features.sim import episodes as E
 from features.sim import physics, scene, truth
 from features.sim.writer import FORMAT, FORMAT_VERSION, prepare_out, report_line, write_dataset
 
-__all__ = ["generate", "parse_mix", "prepare_out", "report_line"]
+__all__ = ["default_workers", "generate", "parse_mix", "prepare_out", "report_line"]
 parse_mix = E.parse_mix
+
+
+def default_workers() -> int:
+    """Worker processes by default: one per CPU this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+# One worker process's scenes and cameras, made once by _init_worker.
+_WORKER: tuple[physics.Sim, Callable[[str], int]] | None = None
+
+
+def _init_worker(task: str, frame_steps: int, camera_hw: tuple[int, int]) -> None:
+    global _WORKER
+    from vfjax.formats.stages import get_task
+
+    _WORKER = physics.Sim(scene.get_task(task), frame_steps, camera_hw), get_task(task).match
+
+
+def _run_in_worker(task: str, kind: str, seed: int, index: int, max_s: float) -> E.Episode:
+    assert _WORKER is not None, "worker not initialised"
+    sim, match = _WORKER
+    return E.run_episode(sim, kind, E.make_plan(task, kind, seed, index, max_s), index, match)
 
 
 def generate(
@@ -28,9 +65,11 @@ def generate(
     vcodec: str = "libsvtav1",
     progress: Callable[[int, int, str], None] | None = None,
     force: bool = False,
+    workers: int = 1,
 ) -> dict:
     """Simulate and write `episodes` episodes; returns the report (also in sim.json). `force`:
-    replace a dataset at `out` once the new one is complete."""
+    replace a dataset at `out` once the new one is complete. `workers`: processes that simulate
+    and render (1: this process; more: at most `workers + 1` episodes' frames held at once)."""
     from vfjax.formats.stages import get_task
 
     spec = scene.get_task(task)
@@ -39,13 +78,44 @@ def generate(
     frame_steps = 50 // fps
     mix = mix or dict(E.DEFAULT_MIX)
     kinds = E.assign_kinds(episodes, mix, E.kinds_rng(seed))
-    match = get_task(task).match
-    sim = physics.Sim(spec, frame_steps, camera_hw)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    workers = min(workers, episodes)
 
     def run() -> Iterator[E.Episode]:
-        for i, kind in enumerate(kinds):
-            plan = E.make_plan(task, kind, seed, i, max_s)
-            yield E.run_episode(sim, kind, plan, i, match)
+        match = get_task(task).match
+        sim = physics.Sim(spec, frame_steps, camera_hw)
+        try:
+            for i, kind in enumerate(kinds):
+                plan = E.make_plan(task, kind, seed, i, max_s)
+                yield E.run_episode(sim, kind, plan, i, match)
+        finally:
+            sim.close()
+
+    def run_parallel() -> Iterator[E.Episode]:
+        pool = ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(task, frame_steps, camera_hw),
+        )
+        pending: deque = deque()
+        todo = iter(enumerate(kinds))
+        try:
+            # One episode queued beyond the busy workers keeps them fed; the frames of at most
+            # `workers + 1` episodes wait here for the writer.
+            for i, kind in todo:
+                pending.append(pool.submit(_run_in_worker, task, kind, seed, i, max_s))
+                if len(pending) > workers:
+                    break
+            while pending:
+                ep = pending.popleft().result()
+                nxt = next(todo, None)
+                if nxt is not None:
+                    pending.append(pool.submit(_run_in_worker, task, nxt[1], seed, nxt[0], max_s))
+                yield ep
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def done(ep: E.Episode) -> None:
         if progress is not None:
@@ -82,7 +152,5 @@ def generate(
         },
         "machine": platform.machine(),
     }
-    try:
-        return write_dataset(out, task, run(), fps, camera_hw, vcodec, header, done, force)
-    finally:
-        sim.close()
+    with contextlib.closing(run() if workers == 1 else run_parallel()) as in_order:
+        return write_dataset(out, task, in_order, fps, camera_hw, vcodec, header, done, force)

@@ -55,6 +55,13 @@ def sim(
         bool,
         typer.Option(help="Replace an existing dataset at --out (once the new one is complete)."),
     ] = False,
+    workers: Annotated[
+        int,
+        typer.Option(
+            help="Processes that simulate and render episodes in parallel (the dataset is the "
+            "same for any number); 0: one per CPU."
+        ),
+    ] = 0,
 ) -> None:
     """Simulate ALOHA episodes with real failures, retries and takeovers into a LeRobot dataset.
 
@@ -79,6 +86,7 @@ def sim(
     # the clean scripts take up to 24.5 s
     check(25.0 <= max_s <= 120.0, f"--max-s must be within 25 to 120 s, got {max_s}")
     check(vcodec in ("libsvtav1", "h264"), f"--vcodec must be libsvtav1 or h264, not {vcodec!r}")
+    check(workers >= 0, f"--workers must be >= 0 (0: one per CPU), got {workers}")
 
     import datasets
     from tqdm import tqdm
@@ -89,6 +97,8 @@ def sim(
 
     kinds_mix = generate.parse_mix(mix)
     generate.prepare_out(out, force)
+    workers = min(workers or generate.default_workers(), episodes)
+    typer.echo(f"simulating with {workers} worker process(es)", err=True)
 
     t0 = time.perf_counter()
     # A line per episode always; the bar below them only on a terminal.
@@ -113,6 +123,7 @@ def sim(
         vcodec=vcodec,
         progress=progress,
         force=force,
+        workers=workers,
     )
     bar.close()
     typer.echo(generate.report_line(rep))
