@@ -101,6 +101,106 @@ def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
     np.testing.assert_allclose(sharded["mse"], single.best_val_mse, rtol=1e-4)
 
 
+DISTRIBUTED = """
+import json, sys
+from vfjax.run import init_distributed
+init_distributed({coordinator!r}, 2, int(sys.argv[1]))
+import jax
+from toy import toy_corpus
+from vfjax.config import get_config, override
+from vfjax.sweep import run_sweep
+from vfjax.sweeps import Group, Sweep
+cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+corpus, anns = toy_corpus(n_episodes=16)
+sweep = Sweep("hosts", "two processes", (
+    Group("two", members=({{"seed": 0}}, {{"seed": 1}})),
+    Group("three", overrides=("model.seq_len=4",), members=tuple({{"seed": s}} for s in (2, 3, 4))),
+))
+rows = run_sweep(sweep, cfg, corpus, anns, 4, {out!r})
+print(json.dumps({{"devices": jax.device_count(), "process": jax.process_index(),
+                  "mse": [r["best_val_mse"] for r in rows]}}))
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp_path):
+    """Two processes on this machine (one CPU device each, gloo collectives), as two hosts would
+    run: the two-member group sharded over both, the three-member one replicated (3 does not
+    divide over 2 devices); every process's results equal the single-process sweep's (validation
+    MSE to 1e-5); process 0 alone prints and writes results and history; the checkpoints restore
+    in one process to the same weights (to 1e-3)."""
+    path = os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=path.rstrip(os.pathsep))
+    env.pop("XLA_FLAGS", None)
+    out = tmp_path / "hosts"
+    code = DISTRIBUTED.format(coordinator=f"127.0.0.1:{_free_port()}", out=str(out))
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, str(i)],
+            env=env,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for i in (0, 1)
+    ]
+    outputs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outputs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+    got = [json.loads(o.strip().splitlines()[-1]) for o, _ in outputs]
+    assert [g["process"] for g in got] == [0, 1] and all(g["devices"] == 2 for g in got)
+    assert got[0]["mse"] == got[1]["mse"]
+    assert "[hosts] group two" in outputs[0][0] and "[hosts]" not in outputs[1][0]
+
+    from vfjax.sweeps import Group, Sweep
+
+    cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+    corpus, anns = toy
+    sweep = Sweep(
+        "hosts",
+        "one process",
+        (
+            Group("two", members=({"seed": 0}, {"seed": 1})),
+            Group(
+                "three",
+                overrides=("model.seq_len=4",),
+                members=tuple({"seed": s} for s in (2, 3, 4)),
+            ),
+        ),
+    )
+    # vmapped as the several-device run is (one CPU device alone would lax.map them)
+    one = override(cfg, ["train.members=vmap"])
+    rows = run_sweep(sweep, one, corpus, anns, 4, tmp_path / "one", log=lambda s: None)
+    np.testing.assert_allclose(got[0]["mse"], [r["best_val_mse"] for r in rows], rtol=1e-5)
+    written = (out / "results.csv").read_text().splitlines()
+    assert len(written) == 1 + 5
+    from vfjax.run import load_best_params
+
+    for group, n, c in (("two", 2, cfg), ("three", 3, override(cfg, ["model.seq_len=4"]))):
+        hist = (out / group / "chunk-0" / "history.csv").read_text().splitlines()
+        assert len(hist) == 1 + 2 * n  # two epochs of every member, written once
+        a = load_best_params(out / group / "chunk-0", c, n)
+        b = load_best_params(tmp_path / "one" / group / "chunk-0", c, n)
+        for x, y in zip(jax_leaves(a), jax_leaves(b), strict=True):
+            # Adam's normalised steps make rounding differences of near-zero gradients (one
+            # member per device against two on one) visible in the weights; the MSEs agree above
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-3)
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
 def test_named_sweeps_are_well_formed():
     from vfjax.sweeps import SWEEPS
 

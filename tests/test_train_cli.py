@@ -120,3 +120,24 @@ def test_sweep_of_the_five_label_shapes_writes_its_results_table(store, tmp_path
         "sweep", store, "--out", tmp_path / "sweep", "--sweep", "label-ablaton", "--config", "tiny"
     )
     assert res.exit_code == 2 and "did you mean 'label-ablation'" in res.output
+
+
+@pytest.mark.parametrize(
+    ("flags", "problem"),
+    [
+        (["--coordinator", "127.0.0.1:1"], "go together, with --distributed"),
+        (["--distributed", "--coordinator", "127.0.0.1:1", "--num-processes", "2"], "go together"),
+        (
+            ["--distributed", "--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"],
+            "--process-id must be within 0..1, got 2",
+        ),
+        (
+            ["--distributed", "--coordinator", "h:1", "--num-processes", "0", "--process-id", "0"],
+            "--num-processes must be >= 1",
+        ),
+    ],
+)
+def test_sweep_names_bad_distributed_flags_before_starting_jax(tmp_path, flags, problem):
+    res = run("sweep", tmp_path / "store", "--out", tmp_path / "s", "--sweep", "seeds", *flags)
+    assert res.exit_code == 2 and problem in res.output, res.output
+    assert not (tmp_path / "s").exists()

@@ -85,6 +85,62 @@ def has_checkpoint(out: Path) -> bool:
     return ckpt.is_dir() and any(p.is_dir() and p.name.isdigit() for p in ckpt.iterdir())
 
 
+# ------------------------------------------------------------------------- several processes
+# One program over every device of every process (`jax.distributed`): each process reads the
+# store itself, the members are sharded over the global mesh, and process 0 alone writes the run
+# directory's own files (config, history, curves) and prints; Orbax writes each checkpoint once
+# (every process saves its shards, the primary host the metadata).
+
+
+def init_distributed(
+    coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None
+) -> None:
+    """`jax.distributed.initialize`, before any JAX computation: with no arguments the cluster
+    is detected (SLURM, Open MPI); else all three. On CPUs the processes' collectives are gloo's.
+    """
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+    )
+
+
+def is_primary() -> bool:
+    """Whether this process writes the run's own files and prints (always, in one process)."""
+    return jax.process_index() == 0
+
+
+def _agree(what: str, fn):
+    """`fn()` on process 0 alone; the others wait for it and raise if it raised (with one
+    process, just `fn()`). Returns fn's bool result on every process."""
+    if jax.process_count() == 1:
+        return fn()
+    from jax.experimental import multihost_utils
+
+    # Every process here first: none has yet done (or been refused) what comes before.
+    multihost_utils.sync_global_devices(what)
+    status, error = 0, None
+    if is_primary():
+        try:
+            status = 2 if fn() else 1
+        except BaseException as e:
+            error = e
+    status = int(multihost_utils.broadcast_one_to_all(np.int32(status)))
+    if error is not None:
+        raise error
+    if status == 0:
+        raise VfError(f"{what} failed on process 0 (its error is in process 0's output)")
+    return status == 2
+
+
+def _fetch(tree):
+    """The values of a (possibly member-sharded, several-process) result on this host."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
 def prepare_run_dir(out: Path, *, resume: bool, force: bool) -> bool:
     """Create or reuse `out`; returns whether there is a checkpoint to resume from.
 
@@ -114,17 +170,41 @@ def member_sharding(n_members: int):
     """(member-axis placement, replicated placement) over the devices, or None with one device.
 
     On a multi-GPU machine the same sweep then runs its members in parallel without code
-    changes; with a member count the devices do not divide, everything stays on one device.
+    changes; with a member count the devices do not divide, everything stays on one device (on
+    several processes, where every process must take part: replicated on every device).
     """
     n_dev = jax.device_count()
-    if n_dev == 1 or n_members % n_dev:
+    if n_dev == 1 or (n_members % n_dev and jax.process_count() == 1):
         return None
     from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
     # Auto axes: XLA propagates the member sharding through gathers and the vmapped switch
     # (jax 0.10's default, explicit axes, asks for an output sharding on every gather).
     mesh = jax.make_mesh((n_dev,), ("members",), axis_types=(AxisType.Auto,))
-    return NamedSharding(mesh, PartitionSpec("members")), NamedSharding(mesh, PartitionSpec())
+    replicated = NamedSharding(mesh, PartitionSpec())
+    if n_members % n_dev:
+        return replicated, replicated
+    return NamedSharding(mesh, PartitionSpec("members")), replicated
+
+
+def _one_device():
+    from jax.sharding import SingleDeviceSharding
+
+    return SingleDeviceSharding(jax.local_devices()[0])
+
+
+def _put(tree, sharding):
+    """Host values onto a global sharding. On several processes each holds the same values (it
+    read the same store) and places its own devices' shards from them: jax.device_put would
+    first check the values equal across processes, which arrays holding NaN never are."""
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree.map(put, tree)
 
 
 def member_strategy(cfg: Config) -> str:
@@ -180,7 +260,10 @@ def fit(
     `logs`: where the curves go besides history.csv (TensorBoard by default; `vfjax.curves`).
     """
     out = Path(out).absolute()
-    resuming = prepare_run_dir(out, resume=resume, force=force)
+    primary = is_primary()
+    if not primary:  # process 0 prints and writes the run's own files
+        log = lambda *_: None  # noqa: E731
+    resuming = _agree(f"preparing {out}", lambda: prepare_run_dir(out, resume=resume, force=force))
     if resume and not resuming:
         log(f"{out}: no checkpoint yet (stopped before its first epoch ended); starting it over")
     trainer = make_train(cfg, data)
@@ -190,8 +273,9 @@ def fit(
 
     sharding = member_sharding(n_members)
     place = (lambda tree: tree) if sharding is None else (lambda t: jax.device_put(t, sharding[0]))
+    records = member_records(members)  # from the host values, before they are placed
     if sharding is not None:
-        members, data = place(members), jax.device_put(data, sharding[1])
+        members, data = _put(members, sharding[0]), _put(data, sharding[1])
     init = jax.jit(jax.vmap(trainer.init))
     epoch_fn, traces = traced(members_epoch(trainer, member_strategy(cfg)))
     epoch_fn = jax.jit(epoch_fn, donate_argnums=0)
@@ -209,7 +293,13 @@ def fit(
         ),
         item_names=("state", "best", "meta"),
     )
-    abstract_state = jax.eval_shape(init, members)
+    # Restored straight onto this run's devices (each process its shards), whatever devices
+    # saved it: a sweep of several hosts resumes on one, and the other way round.
+    target = _one_device() if sharding is None else sharding[0]
+    abstract_state = jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=target),
+        jax.eval_shape(init, members),
+    )
     if resuming:
         step = manager.latest_step()
         restored = manager.restore(
@@ -223,7 +313,8 @@ def fit(
         state, best, meta = place(restored.state), place(restored.best), restored.meta
         log(f"resuming {out} after epoch {meta['epoch']}")
     else:
-        write_run_files(out, cfg, vars(split), member_records(members), assets)
+        if primary:
+            write_run_files(out, cfg, vars(split), records, assets)
         state = place(init(members))
         best = place(jax.tree.map(jnp.copy, state.params))
         meta = {
@@ -238,23 +329,24 @@ def fit(
     stopped = lambda: all(s >= patience for s in meta["since_best"])  # noqa: E731
     if meta["epoch"] >= max_epochs or stopped():  # nothing left to train (a finished run)
         manager.close()
-        _catch_up(out, cfg, members, meta["history"], logs)
+        if primary:
+            _catch_up(out, cfg, records, meta["history"], logs)
         return _result(out, meta, traces[0])
     try:
-        curves = Curves(out, logs, cfg.to_json(), member_records(members), meta["history"])
+        curves = Curves(out, logs, cfg.to_json(), records, meta["history"]) if primary else None
     except BaseException:
         manager.close()
         raise
     bar = tqdm(
         total=max_epochs, initial=meta["epoch"], desc=logs.name or out.name, unit="epoch",
-        disable=None, leave=None, file=sys.stderr, dynamic_ncols=True,
+        disable=None if primary else True, leave=None, file=sys.stderr, dynamic_ncols=True,
     )  # fmt: skip
     first, failed = True, True
     try:
         while meta["epoch"] < max_epochs and not stopped():
             t0 = time.perf_counter()
             state, metrics = epoch_fn(state, members, data)
-            metrics = jax.device_get(metrics)  # the only host fetch of the epoch
+            metrics = _fetch(metrics)  # the only host fetch of the epoch
             rate = windows_per_epoch / (time.perf_counter() - t0)
             meta["epoch"] += 1
             epoch = meta["epoch"]
@@ -276,7 +368,7 @@ def fit(
                     {"epoch": epoch, "member": m, **row, "windows_per_s": rate, "wall_time": now}
                 )
             meta["history"] += rows
-            best = keep_best(best, state.params, jnp.asarray(improved))
+            best = keep_best(best, state.params, improved)
             manager.save(
                 epoch,
                 args=ocp.args.Composite(
@@ -286,8 +378,9 @@ def fit(
                 ),
             )
             manager.wait_until_finished()
-            atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
-            curves.log(rows)  # the rows just written to history.csv, nothing recomputed
+            if primary:
+                atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
+                curves.log(rows)  # the rows just written to history.csv, nothing recomputed
             i = int(np.argmin(meta["best_val_mse"]))
             with tqdm.external_write_mode():  # the line goes above the bar, not through it
                 log(
@@ -302,12 +395,13 @@ def fit(
         failed = False
     finally:
         bar.close()
-        curves.close(failed)
+        if curves is not None:
+            curves.close(failed)
         manager.close()
     return _result(out, meta, traces[0])
 
 
-def _catch_up(out: Path, cfg: Config, members: HParams, history: list, logs: Logs) -> None:
+def _catch_up(out: Path, cfg: Config, records: list, history: list, logs: Logs) -> None:
     """history.csv (and the curves) of a finished run, where a kill came between the last
     checkpoint and their writes: rewritten from the checkpoint's history, as a resume does."""
     path = out / HISTORY_FILE
@@ -315,7 +409,7 @@ def _catch_up(out: Path, cfg: Config, members: HParams, history: list, logs: Log
     if path.is_file() and path.read_text() == text:
         return
     atomic.write_text(path, text)
-    Curves(out, logs, cfg.to_json(), member_records(members), history).close()
+    Curves(out, logs, cfg.to_json(), records, history).close()
 
 
 def _result(out: Path, meta: dict[str, Any], n_traces: int) -> RunResult:
@@ -336,7 +430,11 @@ def load_best_params(run_dir: Path, cfg: Config, n_members: int = 1):
     run_dir = Path(run_dir).absolute()
     manager = ocp.CheckpointManager(run_dir / "checkpoints", item_names=("state", "best", "meta"))
     one = jax.eval_shape(lambda k: init_params(cfg.model, k), jax.random.key(0))
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_members, *x.shape), x.dtype), one)
+    # onto this process's first device, whatever devices (or hosts) saved it
+    abstract = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct((n_members, *x.shape), x.dtype, sharding=_one_device()),
+        one,
+    )
     restored = manager.restore(
         manager.latest_step(), args=ocp.args.Composite(best=ocp.args.StandardRestore(abstract))
     )

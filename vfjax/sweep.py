@@ -27,7 +27,7 @@ from vfjax.config import SHAPE_NAMES, Config, override
 from vfjax.curves import DEFAULT_LOGS, Logs
 from vfjax.data import build_train_data
 from vfjax.formats import atomic
-from vfjax.run import fit
+from vfjax.run import fit, is_primary
 from vfjax.sweeps import Sweep
 from vfjax.train import FIELDS, HParams, stack_members
 
@@ -69,11 +69,14 @@ def run_sweep(
     """
     out = Path(out)
     rows: list[dict[str, Any]] = []
-    n_devices = jax.device_count()
+    n_devices = jax.device_count()  # every process's (`vfjax.run.init_distributed`)
+    primary = is_primary()
+    if not primary:  # process 0 prints and writes the results
+        log = lambda *_: None  # noqa: E731
     plan = [(g, _chunks(len(g.members), chunk, n_devices)) for g in sweep.groups]
     bar = tqdm(
         total=sum(len(c) for _, c in plan), desc=f"sweep {sweep.name}", unit="run",
-        disable=None, file=sys.stderr, dynamic_ncols=True,
+        disable=None if primary else True, file=sys.stderr, dynamic_ncols=True,
     )  # fmt: skip
     for group, chunks in plan:
         cfg = override(base_cfg, list(group.overrides))
@@ -108,7 +111,8 @@ def run_sweep(
                     **{k: best.get(k) for k in ("val_mae", "val_loss_mc", "val_loss_bin")},
                 })  # fmt: skip
     bar.close()
-    _write_results(out, sweep, rows)
+    if primary:
+        _write_results(out, sweep, rows)
     return rows
 
 

@@ -205,15 +205,54 @@ def sweep(
     force: Annotated[bool, typer.Option(help="Delete an existing sweep in --out first.")] = False,
     tensorboard: TensorBoard = True,
     wandb: Wandb = False,
+    distributed: Annotated[
+        bool,
+        typer.Option(
+            help="Run as one of several JAX processes (hosts) that share the members: on SLURM "
+            "or Open MPI with no other option, else with --coordinator, --num-processes and "
+            "--process-id. Start the same command once per process, --out on a filesystem "
+            "they share."
+        ),
+    ] = False,
+    coordinator: Annotated[
+        str | None,
+        typer.Option(help="HOST:PORT where process 0 listens for the others (with --distributed)."),
+    ] = None,
+    num_processes: Annotated[
+        int | None, typer.Option(help="How many processes (with --coordinator).")
+    ] = None,
+    process_id: Annotated[
+        int | None, typer.Option(help="This process's number, 0 to N-1 (with --coordinator).")
+    ] = None,
 ) -> None:
     """Train a named grid of members, one vmapped program per static shape.
 
     Example (five seeds of a configuration, on your own task):
 
         vf sweep STORE --sweep seeds --out runs/seeds --config paper-live --task-file task.toml
+
+    On two hosts (the members sharded over every device of both; docs/training.md):
+
+        vf sweep STORE --sweep seeds --out /shared/seeds --distributed \
+            --coordinator host0:4321 --num-processes 2 --process-id 0   # and 1 on host1
     """
     spec = _named_sweep(sweep_name, sweep_file)  # before the JAX core loads
     logs = _logs(tensorboard, wandb)
+    explicit = (coordinator, num_processes, process_id)
+    check(
+        all(x is None for x in explicit) or (distributed and None not in explicit),
+        "--coordinator, --num-processes and --process-id go together, with --distributed",
+    )
+    if num_processes is not None:
+        check(num_processes >= 1, f"--num-processes must be >= 1, got {num_processes}")
+        check(
+            0 <= process_id < num_processes,
+            f"--process-id must be within 0..{num_processes - 1}, got {process_id}",
+        )
+    if distributed:  # before any JAX computation
+        from vfjax.run import init_distributed
+
+        init_distributed(coordinator, num_processes, process_id)
     check(
         not (out.exists() and any(out.iterdir())) or resume or force,
         f"{out} exists; pass --resume to continue it or --force to start over",
@@ -237,5 +276,8 @@ def sweep(
         assets=run_assets(fs, stages, store, annotations),
         logs=logs,
     )
-    typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")
-    _where_logs(out, logs, "*/chunk-*")
+    from vfjax.run import is_primary
+
+    if is_primary():
+        typer.echo(f"{len(rows)} members; results in {out / 'results.md'}")
+        _where_logs(out, logs, "*/chunk-*")
