@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -304,9 +304,9 @@ def _encode(
 
 
 def _rows(
-    p: PlannedEpisode, decoded: _Decoded, features: np.ndarray, episode: int, arrays: dict
+    p: PlannedEpisode, cols: dict[str, np.ndarray], features: np.ndarray, episode: int, arrays: dict
 ) -> dict[str, np.ndarray]:
-    cols, keep = decoded.cols, p.samples
+    keep = p.samples
     ts = cols["timestamp"]
     span = ts[-1] - ts[0]
     rows = {
@@ -395,6 +395,44 @@ def _decoded(
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+@dataclass(frozen=True)
+class Encoded:
+    """One episode, encoded: its frame table's columns and every sample's features (numpy, in
+    the storage dtype)."""
+
+    cols: dict[str, np.ndarray]
+    features: np.ndarray
+
+
+def encode_episode(encoder: ViewEncoder, decoded: _Decoded, options: Options) -> Encoded:
+    features = _encode(
+        encoder, decoded.frames, options.batch_size, getattr(torch, options.features_dtype)
+    )
+    return Encoded(decoded.cols, features.cpu().numpy())
+
+
+def encode_here(
+    encoder: ViewEncoder,
+    todo: list[PlannedEpisode],
+    datasets: list[LocalDataset],
+    views: ViewSet,
+    options: Options,
+) -> Iterator[tuple[PlannedEpisode, Encoded | EpisodeError]]:
+    """The episodes to do, decoded and encoded in this process, in plan order."""
+    prefetch = (
+        options.prefetch if options.prefetch is not None else int(encoder.device.type != "cpu")
+    )
+    episodes = _decoded(todo, datasets, views, options, prefetch)
+    try:
+        for p, decoded in episodes:
+            if isinstance(decoded, EpisodeError):
+                yield p, decoded
+            else:
+                yield p, encode_episode(encoder, decoded, options)
+    finally:
+        episodes.close()
+
+
 def extract(
     url: str,
     specs: list[DatasetSpec],
@@ -402,10 +440,14 @@ def extract(
     encoder: ViewEncoder,
     options: Options,
     planned: tuple[list[LocalDataset], list[PlannedEpisode]] | None = None,
+    encoded: Callable[..., Iterator[tuple[PlannedEpisode, Encoded | EpisodeError]]] | None = None,
 ) -> Report:
     """Write (or finish) the feature store at url; see the module docstring.
 
     `planned`: what `plan(specs, views, options)` returned, where the caller planned first.
+    `encoded`: what decodes and encodes the episodes to do, given `(todo, datasets, views,
+    options)`, yielding each in plan order (default: this process, `encode_here` with this
+    `encoder`; `features.extract_ray` on a Ray cluster). This process writes every row.
     """
     datasets, planned = plan(specs, views, options) if planned is None else planned
     header = _header(datasets, specs, views, encoder, options)
@@ -424,7 +466,6 @@ def extract(
         return report
     resumed = len(writer.markers)
     todo = planned[resumed:]
-    dtype = getattr(torch, options.features_dtype)
     from tqdm import tqdm
 
     bar = tqdm(
@@ -435,28 +476,27 @@ def extract(
         file=sys.stderr,
         dynamic_ncols=True,
     )
-    prefetch = (
-        options.prefetch if options.prefetch is not None else int(encoder.device.type != "cpu")
-    )
-    episodes = _decoded(todo, datasets, views, options, prefetch)
+    if encoded is None:
+        episodes = encode_here(encoder, todo, datasets, views, options)
+    else:
+        episodes = encoded(todo, datasets, views, options)
     try:
-        for p, decoded in episodes:
+        for p, done in episodes:
             ds, spec = datasets[p.dataset], specs[p.dataset]
-            if isinstance(decoded, EpisodeError):
+            if isinstance(done, EpisodeError):
                 if not options.skip_bad_episodes:
-                    raise decoded
-                writer.skip_episode(p.ordinal, _skip_record(p, decoded))
+                    raise done
+                writer.skip_episode(p.ordinal, _skip_record(p, done))
                 continue
             bar.set_postfix_str(f"{ds.root.name} episode {p.ref.episode_index}", refresh=False)
-            features = _encode(encoder, decoded.frames, options.batch_size, dtype)
-            if not torch.isfinite(features).all():
+            if not np.isfinite(done.features).all():
                 raise DatasetError(
                     ds.root,
                     f"the encoder gave non-finite features (overflow in {options.features_dtype}?)",
                     p.ref.episode_index,
                 )
-            rows = _rows(p, decoded, features.cpu().numpy(), writer.next_episode, arrays)
-            writer.write_episode(p.ordinal, rows, _record(ds, spec, p, decoded.cols))
+            rows = _rows(p, done.cols, done.features, writer.next_episode, arrays)
+            writer.write_episode(p.ordinal, rows, _record(ds, spec, p, done.cols))
             bar.update(len(p.samples))
     finally:
         episodes.close()

@@ -6,6 +6,7 @@ works on a JAX-only install.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Annotated
 
@@ -77,6 +78,21 @@ def extract(
     force: Annotated[
         bool, typer.Option(help="Overwrite a complete store, or restart an unfinished one.")
     ] = False,
+    ray: Annotated[
+        str | None,
+        typer.Option(
+            help="Decode and encode on a Ray cluster (docs/feature_store.md): `local` starts one "
+            "on this machine; else its address (`auto`, HOST:PORT, ray://HOST:10001). The "
+            "datasets and --out must be paths every node sees."
+        ),
+    ] = None,
+    ray_workers: Annotated[
+        int, typer.Option(help="Ray actors, each holding the encoder once (with --ray).")
+    ] = 2,
+    ray_cpus: Annotated[
+        float, typer.Option(help="CPUs per Ray actor, also its torch threads (with --ray).")
+    ] = 1.0,
+    ray_gpus: Annotated[float, typer.Option(help="GPUs per Ray actor (with --ray).")] = 0.0,
 ) -> None:
     """Encode every stride_s-th second of each episode through a frozen DINOv3 into a feature store.
 
@@ -95,8 +111,10 @@ def extract(
         encoder_weights is None or not random_init,
         "--encoder-weights and --random-init are exclusive",
     )
+    check(ray_workers >= 1, f"--ray-workers must be >= 1, got {ray_workers}")
+    check(ray_cpus > 0 and ray_gpus >= 0, "--ray-cpus must be > 0 and --ray-gpus >= 0")
     offline()
-    from features.dinov3 import SIZES, ViewEncoder, check_resolution, load_model, pick_device
+    from features.dinov3 import SIZES, check_resolution
     from features.extract import DatasetSpec, Options, plan
     from features.extract import extract as run_extract
     from features.views import load_views
@@ -122,12 +140,40 @@ def extract(
     # Every dataset and episode is checked before the encoder's weights are read (seconds to
     # minutes for ViT-L), so bad input is refused at once and nothing is written.
     planned = plan(specs, view_set, options)
-    model, info = load_model(encoder_weights, size=encoder_size, random_init=random_init, seed=seed)
-    encoder = ViewEncoder(
-        model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32
-    )
-    report = run_extract(out, specs, view_set, encoder, options, planned)
+    make_encoder = functools.partial(
+        build_encoder, encoder_weights, encoder_size, random_init, seed, view_set, resolution,
+        device, bf16, tf32,
+    )  # fmt: skip
+    encoder = make_encoder()
+    encoded = None
+    if ray is not None:
+        from features.extract_ray import RayOptions, connect, ray_encoded
+
+        ray_options = RayOptions(
+            address=None if ray == "local" else ray,
+            workers=ray_workers,
+            cpus_per_worker=ray_cpus,
+            gpus_per_worker=ray_gpus,
+        )
+        resources = connect(ray_options)
+        typer.echo(
+            f"ray: {ray_workers} actor(s) of {ray_cpus:g} CPU / {ray_gpus:g} GPU on a cluster of "
+            f"{resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs",
+            err=True,
+        )
+        encoded = ray_encoded(make_encoder, ray_options)
+    report = run_extract(out, specs, view_set, encoder, options, planned, encoded)
     typer.echo("\n".join(report.lines))
+
+
+def build_encoder(
+    weights, size, random_init, seed, view_set, resolution, device, bf16, tf32
+):  # fmt: skip
+    """The extraction's encoder; a Ray actor builds its own with the same arguments."""
+    from features.dinov3 import ViewEncoder, load_model, pick_device
+
+    model, info = load_model(weights, size=size, random_init=random_init, seed=seed)
+    return ViewEncoder(model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32)
 
 
 @views_app.command("init")
