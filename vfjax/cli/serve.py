@@ -115,7 +115,9 @@ def serve(
             f"${API_KEY_ENV} if set)."
         ),
     ] = None,
-    port: Annotated[int, typer.Option(help="Port of the websocket and of GET /healthz.")] = 8765,
+    port: Annotated[
+        int, typer.Option(help="Port of the websocket, GET /healthz and the monitor page /monitor.")
+    ] = 8765,
     p_fail_threshold: Annotated[
         float | None,
         typer.Option(help="p_fail alert threshold (default: the export's, from evaluation)."),
@@ -203,7 +205,14 @@ def serve(
     import logging
 
     from features.dinov3 import SIZES, pick_device
-    from features.serve import Critic, CriticServer, ServeOptions, Session, build_encoder
+    from features.serve import (
+        Critic,
+        CriticServer,
+        ServeOptions,
+        Session,
+        build_encoder,
+        usable_host,
+    )
     from vfjax.formats.export import load_export_config
 
     check(
@@ -233,8 +242,16 @@ def serve(
     critic = Critic(export_dir, enc, options)
     server = CriticServer(critic, host, port, api_key=api_key)
     meta = critic.metadata(Session(0, critic.seq_len))
+    # An address a browser can open (not 0.0.0.0; IPv6 in brackets). The key is not printed:
+    # the log is no place for it; in the address it goes percent-encoded
+    # (urllib.parse.quote(KEY, safe="")), as `+` and `/` of a base64 key would be misread.
+    web = f"http://{usable_host(host)}:{port}"
+    monitor = f"{web}/monitor" + ("?token=KEY (KEY percent-encoded)" if api_key else "")
     typer.echo(
-        f"serving {export_dir} on ws://{host}:{port} (health: http://{host}:{port}/healthz)\n"
+        f"serving {export_dir} on ws://{usable_host(host)}:{port}"
+        f"{' (all interfaces)' if host.strip('[]') in ('0.0.0.0', '::', '') else ''} "
+        f"(health: {web}/healthz)\n"
+        f"  monitor page: {monitor}\n"
         f"  cameras {', '.join(meta['cameras'])}; state {meta['state_dim']}; window "
         f"{meta['seq_len']} x {meta['stride_s']} s; {meta['members']} member(s)\n"
         f"  encoder {meta['encoder']} on {meta['device']}\n"
