@@ -40,6 +40,7 @@ import ipaddress
 import itertools
 import json
 import logging
+import os
 import socket
 import threading
 import time
@@ -310,6 +311,8 @@ class Critic:
             "protocol": PROTOCOL,
             "protocol_version": PROTOCOL_VERSION,
             "session": session.id,
+            # which server process took the session (several may share one port: --reuse-port)
+            "worker_pid": os.getpid(),
             "cameras": list(self.cameras),
             "image": "uint8 [H, W, 3] RGB per camera",
             "views": c["views"],
@@ -637,13 +640,21 @@ class CriticServer:
     monitor page."""
 
     def __init__(
-        self, critic: Critic, host: str = "127.0.0.1", port: int = 8765, api_key: str | None = None
+        self,
+        critic: Critic,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        api_key: str | None = None,
+        reuse_port: bool = False,
     ):
         """`api_key`: when set, a websocket must send the header `Authorization: Api-Key KEY`
         (what openpi's client sends) or is refused with 401; /healthz stays open. The monitor
         wants the key too, as that header or `?token=KEY` (a browser cannot set headers on a
         websocket)."""
         self.critic, self.host, self.port, self.api_key = critic, host, port, api_key
+        # SO_REUSEPORT: several server processes on one port, the kernel handing each new
+        # connection to one of them (a session stays with the process that accepted it)
+        self.reuse_port = reuse_port
         self.sessions: dict[int, Session] = {}
         self.traces: dict[int, Trace] = {}  # the monitor's view: live sessions, recent closed
         self._encoder_line = encoder_provenance(critic.encoder.info.to_json())
@@ -1007,6 +1018,7 @@ class CriticServer:
             # memory a flood of large messages can hold (websockets' default is 16).
             max_queue=4,
             compression=None,
+            reuse_port=self.reuse_port or None,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()

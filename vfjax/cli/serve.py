@@ -161,6 +161,13 @@ def serve(
         bool,
         typer.Option(help="Serve with weights other than those the feature store was made with."),
     ] = False,
+    reuse_port: Annotated[
+        bool,
+        typer.Option(
+            help="Share --port with other `vf serve --reuse-port` processes (SO_REUSEPORT): the "
+            "kernel gives each new session to one of them, and it stays there (docs/serving.md)."
+        ),
+    ] = False,
 ) -> None:
     """Serve the critic over a websocket: per-session windows, V_mc, p_fail and the alert.
 
@@ -240,7 +247,7 @@ def serve(
         max_rate_hz=max_rate_hz,
     )
     critic = Critic(export_dir, enc, options)
-    server = CriticServer(critic, host, port, api_key=api_key)
+    server = CriticServer(critic, host, port, api_key=api_key, reuse_port=reuse_port)
     meta = critic.metadata(Session(0, critic.seq_len))
     # An address a browser can open (not 0.0.0.0; IPv6 in brackets). The key is not printed:
     # the log is no place for it; in the address it goes percent-encoded
