@@ -101,6 +101,66 @@ def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
     np.testing.assert_allclose(sharded["mse"], single.best_val_mse, rtol=1e-4)
 
 
+SIDE_BY_SIDE = """
+import json, threading, time
+import jax
+from toy import toy_corpus
+import vfjax.sweep as S
+from vfjax.config import get_config, override
+from vfjax.sweeps import Group, Sweep
+calls = []
+real_fit = S.fit
+def spy(*args, devices=None, **kwargs):  # the real fit, its devices and times noted
+    t0 = time.monotonic()
+    result = real_fit(*args, devices=devices, **kwargs)
+    calls.append({{"ids": [d.id for d in devices or []], "t": [t0, time.monotonic()]}})
+    return result
+S.fit = spy
+cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+corpus, anns = toy_corpus(n_episodes=16)
+sweep = Sweep("side", "two shapes", (
+    Group("a", members=({{"seed": 0}}, {{"seed": 1}})),
+    Group("b", overrides=("model.seq_len=4",), members=({{"seed": 2}}, {{"seed": 3}})),
+))
+together = S.run_sweep(sweep, cfg, corpus, anns, 4, {out!r} + "/together", log=lambda s: None)
+side = calls[:]
+calls.clear()
+apart = S.run_sweep(sweep, cfg, corpus, anns, 4, {out!r} + "/apart", log=lambda s: None,
+                    side_by_side=False)
+print(json.dumps({{"devices": jax.device_count(), "side": side, "apart": calls,
+                  "together": [r["best_val_mse"] for r in together],
+                  "groups": [r["group"] for r in together],
+                  "one_by_one": [r["best_val_mse"] for r in apart]}}))
+"""
+
+
+@pytest.mark.slow
+def test_groups_of_a_sweep_run_side_by_side_on_disjoint_devices(tmp_path):
+    """Four (fake CPU) devices, two groups of two members with different static shapes: the two
+    programs run at the same time, each on its own two devices, and give the results of the
+    groups run one after another over all four."""
+    path = os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=4",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=path.rstrip(os.pathsep),
+    )
+    code = SIDE_BY_SIDE.format(out=str(tmp_path))
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["devices"] == 4 and got["groups"] == ["a", "a", "b", "b"]
+    side = got["side"]
+    assert len(side) == 2 and sorted(i for c in side for i in c["ids"]) == [0, 1, 2, 3]
+    (a0, a1), (b0, b1) = (c["t"] for c in side)
+    assert max(a0, b0) < min(a1, b1), "the two groups' runs did not overlap in time"
+    assert [c["ids"] for c in got["apart"]] == [[], []]  # every device, one after another
+    np.testing.assert_allclose(got["together"], got["one_by_one"], rtol=1e-4)
+
+
 DISTRIBUTED = """
 import json, sys
 from vfjax.run import init_distributed

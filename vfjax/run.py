@@ -166,21 +166,28 @@ def prepare_run_dir(out: Path, *, resume: bool, force: bool) -> bool:
     return False
 
 
-def member_sharding(n_members: int):
+def member_sharding(n_members: int, devices=None):
     """(member-axis placement, replicated placement) over the devices, or None with one device.
 
     On a multi-GPU machine the same sweep then runs its members in parallel without code
     changes; with a member count the devices do not divide, everything stays on one device (on
     several processes, where every process must take part: replicated on every device).
+    `devices`: a subset to run on (a sweep's groups run side by side on disjoint subsets).
     """
+    from jax.sharding import AxisType, NamedSharding, PartitionSpec, SingleDeviceSharding
+
+    if devices is not None and (len(devices) == 1 or n_members % len(devices)):
+        one = SingleDeviceSharding(devices[0])
+        return one, one
     n_dev = jax.device_count()
     if n_dev == 1 or (n_members % n_dev and jax.process_count() == 1):
         return None
-    from jax.sharding import AxisType, NamedSharding, PartitionSpec
-
     # Auto axes: XLA propagates the member sharding through gathers and the vmapped switch
     # (jax 0.10's default, explicit axes, asks for an output sharding on every gather).
-    mesh = jax.make_mesh((n_dev,), ("members",), axis_types=(AxisType.Auto,))
+    mesh = jax.make_mesh(
+        (len(devices) if devices else n_dev,), ("members",), axis_types=(AxisType.Auto,),
+        devices=devices,
+    )  # fmt: skip
     replicated = NamedSharding(mesh, PartitionSpec())
     if n_members % n_dev:
         return replicated, replicated
@@ -254,11 +261,12 @@ def fit(
     max_epochs: int | None = None,
     logs: Logs = DEFAULT_LOGS,
     log=print,
+    devices=None,
 ) -> RunResult:
     """Train the stacked `members` (leading axis M) on `data` and checkpoint into `out`.
 
     `logs`: where the curves go besides history.csv (TensorBoard by default; `vfjax.curves`).
-    """
+    `devices`: the devices to run on (default: every device; `member_sharding`)."""
     out = Path(out).absolute()
     primary = is_primary()
     if not primary:  # process 0 prints and writes the run's own files
@@ -271,7 +279,7 @@ def fit(
     max_epochs = cfg.train.max_epochs if max_epochs is None else max_epochs
     patience = cfg.train.patience
 
-    sharding = member_sharding(n_members)
+    sharding = member_sharding(n_members, devices)
     place = (lambda tree: tree) if sharding is None else (lambda t: jax.device_put(t, sharding[0]))
     records = member_records(members)  # from the host values, before they are placed
     if sharding is not None:

@@ -61,11 +61,14 @@ def run_sweep(
     assets: dict[str, Any] | None = None,
     logs: Logs = DEFAULT_LOGS,
     log: Callable[[str], None] = print,
+    side_by_side: bool = True,
 ) -> list[dict[str, Any]]:
     """Train every member of every group; returns (and writes) one results row per member.
 
     `logs`: where the curves go besides each run's history.csv (`vfjax.curves`; a W&B run per
-    member, grouped by the sweep's name).
+    member, grouped by the sweep's name). `side_by_side`: with several devices (in one process)
+    and several groups, the devices are split into disjoint sets and the groups' programs run at
+    the same time, one set each (`device_sets`); else one after another over every device.
     """
     out = Path(out)
     rows: list[dict[str, Any]] = []
@@ -73,12 +76,16 @@ def run_sweep(
     primary = is_primary()
     if not primary:  # process 0 prints and writes the results
         log = lambda *_: None  # noqa: E731
-    plan = [(g, _chunks(len(g.members), chunk, n_devices)) for g in sweep.groups]
+    sets = device_sets(len(sweep.groups)) if side_by_side else [None]
+    size = n_devices if sets[0] is None else len(sets[0])
+    plan = [(g, _chunks(len(g.members), chunk, size)) for g in sweep.groups]
     bar = tqdm(
         total=sum(len(c) for _, c in plan), desc=f"sweep {sweep.name}", unit="run",
         disable=None if primary else True, file=sys.stderr, dynamic_ncols=True,
     )  # fmt: skip
-    for group, chunks in plan:
+
+    def run_group(group, chunks, devices) -> list[dict[str, Any]]:
+        rows: list[dict[str, Any]] = []
         cfg = override(base_cfg, list(group.overrides))
         data, split = build_train_data(
             corpus, annotations, cfg, n_stages, val_episodes=val_episodes
@@ -92,7 +99,7 @@ def run_sweep(
             result = fit(
                 cfg, data, split, stack_members([hps[i] for i in idx]), run_dir,
                 resume=resume and run_dir.exists(), force=force, assets=assets, logs=named,
-                log=log,
+                log=log, devices=devices,
             )  # fmt: skip
             bar.update()
             for j, i in enumerate(idx):
@@ -110,10 +117,38 @@ def run_sweep(
                     "best_val_mse": result.best_val_mse[j],
                     **{k: best.get(k) for k in ("val_mae", "val_loss_mc", "val_loss_bin")},
                 })  # fmt: skip
+        return rows
+
+    if len(sets) == 1:
+        for group, chunks in plan:
+            rows += run_group(group, chunks, sets[0])
+    else:  # each device set takes every len(sets)-th group, in order
+        from concurrent.futures import ThreadPoolExecutor
+
+        def run_set(k: int) -> list[list[dict[str, Any]]]:
+            return [run_group(g, c, sets[k]) for g, c in plan[k :: len(sets)]]
+
+        with ThreadPoolExecutor(len(sets), thread_name_prefix="group") as pool:
+            done = list(pool.map(run_set, range(len(sets))))
+        for i in range(len(plan)):  # the results in the sweep's order, not the finishing order
+            rows += done[i % len(sets)][i // len(sets)]
     bar.close()
     if primary:
         _write_results(out, sweep, rows)
     return rows
+
+
+def device_sets(n_groups: int) -> list:
+    """Disjoint sets of this process's devices for groups to run side by side: as many sets as
+    groups (at most one per device), of equal size; [None] (every device, one group after
+    another) with one device, one group, or several processes (where every process must take
+    part in every program)."""
+    devices = jax.devices()
+    k = min(n_groups, len(devices))
+    if k < 2 or jax.process_count() > 1:
+        return [None]
+    size = len(devices) // k
+    return [devices[i * size : (i + 1) * size] for i in range(k)]
 
 
 def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]]) -> None:
