@@ -169,8 +169,8 @@ def test_annotations_check_lists_every_problem_with_file_and_line(shared_dir, tm
 # ------------------------------------------------------------------------ the app shell
 
 
-JOB_ORDER = ["views", "task", "annotations", "extract", "config", "labels", "train", "sweep",
-             "eval", "weights", "progress", "filter", "export", "push", "serve", "replay",
+JOB_ORDER = ["views", "task", "annotations", "annotate", "extract", "config", "labels", "train",
+             "sweep", "eval", "weights", "progress", "filter", "export", "push", "serve", "replay",
              "sim", "demo"]  # fmt: skip
 PANELS = ["1. Set up", "2. Features", "3. Train", "4. Evaluate", "Data of its own"]
 

@@ -124,12 +124,20 @@ LAYERS = {
     ),
     "the vf shell at start-up (vf --help)": (_layer("vfjax.cli"), (), True),
     "the JAX core": (  # wandb only inside vfjax.curves, for --wandb
-        _layer("vfjax", but=("vfjax.formats", "vfjax.client", "vfjax.cli")), ("jax", "wandb"),
-        False,
+        _layer("vfjax", but=("vfjax.formats", "vfjax.client", "vfjax.cli", "vfjax.annotate")),
+        ("jax", "wandb"), False,
     ),
-    "features (the PyTorch side)": (_layer("features", but=("features.sim",)), ("torch",), False),
+    # vf annotate's web application: the formats layer and aiohttp, no jax or torch
+    "the annotation app": (_layer("vfjax.annotate"), ("annotate",), False),
+    "features (the PyTorch side)": (
+        _layer("features", but=("features.sim", "features.extract_ray")), ("torch",), False,
+    ),
+    # vf extract --ray: the PyTorch side on a Ray cluster
+    "features.extract_ray": (_layer("features.extract_ray"), ("torch", "ray"), False),
     "features.sim (the simulator)": (_layer("features.sim"), ("sim",), False),
-    "the app (every vf command)": (_layer("vfjax.cli"), ("jax", "torch", "sim", "wandb"), False),
+    "the app (every vf command)": (
+        _layer("vfjax.cli"), ("jax", "torch", "sim", "wandb", "annotate", "ray"), False,
+    ),
 }  # fmt: skip
 
 
@@ -164,7 +172,9 @@ def test_the_walk_sees_function_level_imports_and_the_extras_exist():
     _, everything = _closure(["vfjax.cli.extract"], top_level_only=False)
     _, at_start = _closure(["vfjax.cli.extract"], top_level_only=True)
     assert "torch" in everything and "torch" not in at_start
-    assert set(PYPROJECT["project"]["optional-dependencies"]) == {"jax", "torch", "sim", "wandb"}
+    assert set(PYPROJECT["project"]["optional-dependencies"]) == {
+        "jax", "torch", "sim", "wandb", "annotate", "ray"
+    }  # fmt: skip
     assert not declared() & {"jax", "flax", "optax", "orbax-checkpoint", "torch", "lerobot"}
 
 

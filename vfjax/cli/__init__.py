@@ -14,6 +14,7 @@ import inspect
 import typer
 from typer.core import TyperGroup
 
+from vfjax.cli import annotate as annotate_cli
 from vfjax.cli import annotations, config, demo, evaluate, extract, hub, labels, serve, sim, train
 from vfjax.cli import filter as filter_cli
 from vfjax.cli import weights as weights_cli
@@ -33,6 +34,7 @@ COMMANDS: tuple[tuple[str, object, tuple[str, ...], str], ...] = (
     ("views", extract.views_app, ("torch",), SETUP),  # `views draw` decodes video with torch
     ("task", annotations.task_app, (), SETUP),
     ("annotations", annotations.annotations_app, (), SETUP),
+    ("annotate", annotate_cli.annotate, ("annotate",), SETUP),  # aiohttp serves the page
     ("extract", extract.extract, ("torch",), FEATURES),
     ("config", config.config_app, (), TRAIN),
     ("labels", labels.labels_app, ("jax",), TRAIN),

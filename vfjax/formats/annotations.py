@@ -206,16 +206,22 @@ def _read_csv(path: Path, label: str, problems: list[Problem]) -> list[_Row]:
     """The rows of one table as stripped text cells; header problems are recorded, not raised."""
     if not path.exists():
         return []
+    return _parse_csv(path.read_bytes(), path.name, label, problems)
+
+
+def _parse_csv(data: bytes, name: str, label: str, problems: list[Problem]) -> list[_Row]:
+    """`_read_csv` of a table's bytes (`name`: failures.csv, intervals.csv or severity.csv)."""
 
     def problem(line: int | None, message: str) -> None:
         problems.append(Problem(label, line, None, message))
 
     try:
-        text = path.read_text(encoding="utf-8-sig")  # -sig: spreadsheets often write a BOM
+        text = data.decode("utf-8-sig")  # -sig: spreadsheets often write a BOM
     except UnicodeDecodeError as e:
         problem(None, f"is not UTF-8 text ({e.reason} at byte {e.start})")
         return []
-    known = _KNOWN[path.name]
+    text = text.replace("\r\n", "\n").replace("\r", "\n")  # as reading in text mode does
+    known = _KNOWN[name]
     reader = csv.reader(io.StringIO(text, newline=""), skipinitialspace=True)
     header: list[str] | None = None
     rows: list[_Row] = []
@@ -237,10 +243,10 @@ def _read_csv(path: Path, label: str, problems: list[Problem]) -> list[_Row]:
                     problem(line, f"column {column!r} appears twice in the header")
                 for column in header:
                     if column not in known and not (
-                        path.name == INTERVALS_CSV and _PAIR.fullmatch(column)
+                        name == INTERVALS_CSV and _PAIR.fullmatch(column)
                     ):
                         problem(line, f"unknown column {column!r} (columns: {', '.join(known)})")
-                if missing := [c for c in _REQUIRED[path.name] if c not in header]:
+                if missing := [c for c in _REQUIRED[name] if c not in header]:
                     problem(line, f"missing required column(s) {', '.join(missing)} in the header")
                 if len(problems) > before:
                     return []  # without a sound header no row can be read
@@ -539,6 +545,35 @@ def read_annotations(
     if problems:
         raise AnnotationError(sorted(problems, key=_order))
     return result
+
+
+def check_tables(
+    directory: str | Path,
+    tables: Mapping[str, bytes | None],
+    episodes: Mapping[int, EpisodeInfo],
+    task: TaskStages,
+    *,
+    default_outcome_by_source: Mapping[str, str] = DEFAULT_OUTCOME_BY_SOURCE,
+) -> tuple[AnnotationSet, list[Problem]]:
+    """`read_annotations`' validator on tables held in memory, without raising.
+
+    `tables` maps failures.csv, intervals.csv and severity.csv to a file's bytes (None or absent:
+    no such file); problems name the files as if they were in `directory`. Returns the
+    annotations of the episodes whose rows are sound and every problem, in file and line order,
+    that `read_annotations` would raise for the same files (`vf annotate` checks an edit so
+    before writing it).
+    """
+    _check_inputs(episodes, default_outcome_by_source)
+    directory = Path(directory)
+    problems: list[Problem] = []
+    rows = {
+        name: []
+        if tables.get(name) is None
+        else _parse_csv(tables[name], name, str(directory / name), problems)
+        for name in (FAILURES_CSV, INTERVALS_CSV, SEVERITY_CSV)
+    }
+    result = _resolve(rows, episodes, task, default_outcome_by_source, problems)
+    return result, sorted(problems, key=_order)
 
 
 def _order(p: Problem):
