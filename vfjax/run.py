@@ -17,6 +17,7 @@ import functools
 import io
 import shutil
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +49,12 @@ from vfjax.train import HParams, make_train, member_records
 
 class RunExistsError(VfError):
     pass
+
+
+# Orbax's checkpoint operations are not safe to run at the same time from several threads of one
+# process (their signalling keys collide: found when a sweep's groups ran side by side), so every
+# CheckpointManager call of this module holds this lock; the epochs themselves run concurrently.
+_ORBAX = threading.RLock()
 
 
 # What a run directory holds before its first checkpoint (and the atomic writes' temporaries).
@@ -293,14 +300,15 @@ def fit(
         pick = lambda b, p: jnp.where(improved.reshape((-1,) + (1,) * (p.ndim - 1)), p, b)  # noqa: E731
         return jax.tree.map(pick, best, params)
 
-    manager = ocp.CheckpointManager(
-        out / "checkpoints",
-        # a save cut off by a kill leaves a temporary directory, removed when the run resumes
-        options=ocp.CheckpointManagerOptions(
-            max_to_keep=2, create=True, cleanup_tmp_directories=True
-        ),
-        item_names=("state", "best", "meta"),
-    )
+    with _ORBAX:
+        manager = ocp.CheckpointManager(
+            out / "checkpoints",
+            # a save cut off by a kill leaves a temporary directory, removed when the run resumes
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=2, create=True, cleanup_tmp_directories=True
+            ),
+            item_names=("state", "best", "meta"),
+        )
     # Restored straight onto this run's devices (each process its shards), whatever devices
     # saved it: a sweep of several hosts resumes on one, and the other way round.
     target = _one_device() if sharding is None else sharding[0]
@@ -309,15 +317,15 @@ def fit(
         jax.eval_shape(init, members),
     )
     if resuming:
-        step = manager.latest_step()
-        restored = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract_state),
-                best=ocp.args.StandardRestore(abstract_state.params),
-                meta=ocp.args.JsonRestore(),
-            ),
-        )
+        with _ORBAX:
+            restored = manager.restore(
+                manager.latest_step(),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract_state),
+                    best=ocp.args.StandardRestore(abstract_state.params),
+                    meta=ocp.args.JsonRestore(),
+                ),
+            )
         state, best, meta = place(restored.state), place(restored.best), restored.meta
         log(f"resuming {out} after epoch {meta['epoch']}")
     else:
@@ -336,14 +344,16 @@ def fit(
     windows_per_epoch = trainer.steps_per_epoch * cfg.train.batch_size * n_members
     stopped = lambda: all(s >= patience for s in meta["since_best"])  # noqa: E731
     if meta["epoch"] >= max_epochs or stopped():  # nothing left to train (a finished run)
-        manager.close()
+        with _ORBAX:
+            manager.close()
         if primary:
             _catch_up(out, cfg, records, meta["history"], logs)
         return _result(out, meta, traces[0])
     try:
         curves = Curves(out, logs, cfg.to_json(), records, meta["history"]) if primary else None
     except BaseException:
-        manager.close()
+        with _ORBAX:
+            manager.close()
         raise
     bar = tqdm(
         total=max_epochs, initial=meta["epoch"], desc=logs.name or out.name, unit="epoch",
@@ -377,15 +387,16 @@ def fit(
                 )
             meta["history"] += rows
             best = keep_best(best, state.params, improved)
-            manager.save(
-                epoch,
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardSave(state),
-                    best=ocp.args.StandardSave(best),
-                    meta=ocp.args.JsonSave(meta),
-                ),
-            )
-            manager.wait_until_finished()
+            with _ORBAX:
+                manager.save(
+                    epoch,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardSave(state),
+                        best=ocp.args.StandardSave(best),
+                        meta=ocp.args.JsonSave(meta),
+                    ),
+                )
+                manager.wait_until_finished()
             if primary:
                 atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
                 curves.log(rows)  # the rows just written to history.csv, nothing recomputed
@@ -405,7 +416,8 @@ def fit(
         bar.close()
         if curves is not None:
             curves.close(failed)
-        manager.close()
+        with _ORBAX:
+            manager.close()
     return _result(out, meta, traces[0])
 
 
@@ -436,15 +448,19 @@ def load_best_params(run_dir: Path, cfg: Config, n_members: int = 1):
     from vfjax.model import init_params
 
     run_dir = Path(run_dir).absolute()
-    manager = ocp.CheckpointManager(run_dir / "checkpoints", item_names=("state", "best", "meta"))
+    with _ORBAX:
+        manager = ocp.CheckpointManager(
+            run_dir / "checkpoints", item_names=("state", "best", "meta")
+        )
     one = jax.eval_shape(lambda k: init_params(cfg.model, k), jax.random.key(0))
     # onto this process's first device, whatever devices (or hosts) saved it
     abstract = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct((n_members, *x.shape), x.dtype, sharding=_one_device()),
         one,
     )
-    restored = manager.restore(
-        manager.latest_step(), args=ocp.args.Composite(best=ocp.args.StandardRestore(abstract))
-    )
-    manager.close()
+    with _ORBAX:
+        restored = manager.restore(
+            manager.latest_step(), args=ocp.args.Composite(best=ocp.args.StandardRestore(abstract))
+        )
+        manager.close()
     return restored.best
