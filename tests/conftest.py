@@ -19,6 +19,11 @@ from pathlib import Path
 import pytest
 
 os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
+# `model.matmul=auto` trains in bf16 on CPUs with fast bf16 matmuls and in float32 elsewhere: the
+# suite's tolerances (golden numbers, vmapped against single runs, two hosts against one) are
+# float32's, so auto is pinned to float32 here, whatever CPU runs the tests (a caller may set
+# VFJAX_MATMUL=bfloat16 to run them in bf16). tests/test_precision.py moves it.
+os.environ.setdefault("VFJAX_MATMUL", "float32")
 if "jax" in sys.modules:  # imported already (by a plugin): the variable came too late
     sys.modules["jax"].config.update("jax_numpy_rank_promotion", "raise")
 

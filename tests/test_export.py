@@ -17,7 +17,7 @@ from vfjax.config import get_config, override
 from vfjax.data import build_train_data
 from vfjax.export import export_run, flax_to_torch, key_map, torch_shapes, torch_to_flax
 from vfjax.formats.export import ExportError, read_safetensors, write_safetensors
-from vfjax.model import ValueFormer, init_params, time_dim
+from vfjax.model import ValueFormer, inference_config, init_params, time_dim
 from vfjax.run import fit, load_best_params
 from vfjax.train import HParams, stack_members
 from vfjax.windows import window_rows
@@ -140,7 +140,7 @@ def test_jax_and_torch_agree_on_a_trained_checkpoint(run_dir, tmp_path):
 
     cfg = CFG.model
     best = load_best_params(run_dir, CFG, n_members=2)
-    model = ValueFormer(cfg)
+    model = ValueFormer(inference_config(cfg))  # what prediction runs
     f, s, t = _inputs(cfg)
     short = tuple(x[:, -3:] for x in (f, s, t))  # windows shorter than seq_len
     for member in (0, 1):

@@ -68,7 +68,7 @@ def offline_values(tmp, episode):
 
     from vfjax.config import config_from_dict
     from vfjax.formats.store import open_store
-    from vfjax.model import ValueFormer, time_features
+    from vfjax.model import ValueFormer, inference_config, time_features
     from vfjax.run import load_best_params
     from vfjax.windows import window_rows
 
@@ -82,7 +82,7 @@ def offline_values(tmp, episode):
     win = np.asarray(window_rows(jnp.asarray(rows), jnp.full(n, first), cfg.model.seq_len))
     feats, state, ts = fs.read("features"), fs.read("state"), fs.read("timestamp")
     tfeat = np.asarray(time_features(ts, float(ep["duration_s"][i]), cfg.model))
-    v_mc, v_bin = ValueFormer(cfg.model).apply(
+    v_mc, v_bin = ValueFormer(inference_config(cfg.model)).apply(
         {"params": params}, feats[win], state[win], tfeat[win]
     )
     return np.asarray(jax.nn.sigmoid(v_mc)), 1 - np.asarray(jax.nn.sigmoid(v_bin)), ts[rows]

@@ -84,6 +84,9 @@ class LabelConfig:
         _check(self.dip_ramp_s >= 0.0, "labels.dip_ramp_s must be >= 0")
 
 
+MATMULS = ("auto", "float32", "bfloat16")  # model.matmul's values
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """ValueFormer's shape (paper: architecture section and Table I)."""
@@ -99,9 +102,13 @@ class ModelConfig:
     bin_dropout: float = 0.4  # on the path that feeds the V_bin head
     time_features: str = "paper"  # "paper" (seconds, fraction), "seconds", "horizon"
     nominal_horizon_s: float = 75.0  # the fraction's denominator for time_features="horizon"
-    # Dense layers' matmuls: "float32", or "bfloat16" inputs with float32 accumulation in the
-    # forward and backward passes (parameters and activations stay float32).
-    matmul: str = "float32"
+    # Training's Dense-layer matmuls: "float32", "bfloat16" (bf16 inputs with float32
+    # accumulation in the forward and backward passes; parameters and activations stay float32)
+    # or "auto": bfloat16 where the hardware has fast bf16 matmuls (GPUs from Ampere on, TPUs,
+    # CPUs with amx_bf16 or avx512_bf16), float32 elsewhere (`vfjax.ops.pick_matmul`; a run
+    # records its pick). Validation, prediction, evaluation and export always run in float32,
+    # the served twin's precision, whatever the model trained in.
+    matmul: str = "auto"
     # Dropout's random draws: 8 (one byte per decision, four from each threefry word: the rate is
     # rounded to k / 256, 0.2 -> 0.1992; about five times cheaper) or 32 (flax's float32
     # Bernoulli, the exact rate). docs/benchmarks.md has the measurement.
@@ -123,8 +130,8 @@ class ModelConfig:
         )
         _check(self.nominal_horizon_s > 0.0, "model.nominal_horizon_s must be > 0")
         _check(
-            self.matmul in ("float32", "bfloat16"),
-            f"model.matmul must be float32 or bfloat16, got {self.matmul!r}",
+            self.matmul in MATMULS,
+            f"model.matmul must be auto, float32 or bfloat16, got {self.matmul!r}",
         )
         _check(self.dropout_bits in (8, 32), "model.dropout_bits must be 8 or 32")
 

@@ -20,6 +20,7 @@ import numpy as np
 from vfjax import labels as L
 from vfjax.config import Config
 from vfjax.model import time_features
+from vfjax.ops import matmul_of
 
 # The paper's four sampler groups; hil rollouts are rollouts (their takeovers are capped apart).
 GROUPS = ("expert-success", "expert-fail", "rollout-success", "rollout-fail")
@@ -71,9 +72,10 @@ def _feature_array(x) -> np.ndarray:
 
 def features_for(x: jax.Array, model_cfg) -> jax.Array:
     """Gathered features in the precision the model's first matmul takes: bfloat16 for
-    `model.matmul=bfloat16` (what its matmul would round them to anyway), else float32 (exact
-    from float16)."""
-    return x.astype(jnp.bfloat16 if model_cfg.matmul == "bfloat16" else jnp.float32)
+    bf16 matmuls (`model.matmul`, auto resolved: what its matmul would round them to anyway),
+    else float32 (exact from float16)."""
+    bf16 = matmul_of(model_cfg.matmul) == "bfloat16"
+    return x.astype(jnp.bfloat16 if bf16 else jnp.float32)
 
 
 @flax.struct.dataclass

@@ -13,6 +13,7 @@ Parameter names follow PyTorch's nn.TransformerEncoderLayer (fused `in_proj` q/k
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import flax.linen as nn
@@ -20,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from vfjax.config import ModelConfig
-from vfjax.ops import bf16_matmul, byte_dropout
+from vfjax.ops import bf16_matmul, byte_dropout, matmul_of
 
 # torch's LayerNorm epsilon (flax defaults to 1e-6): the exported twin must compute the same.
 LayerNorm = functools.partial(nn.LayerNorm, epsilon=1e-5)
@@ -64,8 +65,15 @@ class Bf16Dense(nn.Module):
         return y + jnp.expand_dims(bias, tuple(range(y.ndim - 1)))
 
 
+def inference_config(cfg: ModelConfig) -> ModelConfig:
+    """The model as validation, prediction and evaluation run it: float32 matmuls, whatever it
+    trained in (the parameters are float32 either way), so that every offline figure is the
+    served float32 twin's."""
+    return dataclasses.replace(cfg, matmul="float32")
+
+
 def dense(cfg: ModelConfig, features: int, name: str) -> nn.Module:
-    if cfg.matmul == "bfloat16":
+    if matmul_of(cfg.matmul) == "bfloat16":
         return Bf16Dense(features, name=name)
     return nn.Dense(features, name=name)
 
@@ -103,7 +111,7 @@ class QKVProj(nn.Module):
         # The same parameters (names, shapes, initialisers) as nn.Dense(3 * D, name="in_proj").
         w = self.param("kernel", nn.initializers.lecun_normal(), (D, 3 * D), jnp.float32)
         b = self.param("bias", nn.initializers.zeros_init(), (3 * D,), jnp.float32)
-        if self.cfg.matmul == "bfloat16":
+        if matmul_of(self.cfg.matmul) == "bfloat16":
             mm = bf16_matmul
         else:
             mm = jnp.matmul

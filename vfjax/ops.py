@@ -7,8 +7,101 @@ architecture and the backend-specific forms are in one place (docs/benchmarks.md
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import os
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
+
+from vfjax.config import Config, ConfigError
+
+# What `model.matmul=auto` picks on this machine, when set (float32 or bfloat16): for a user who
+# wants one precision on every machine, and for the tests, whose tolerances must not depend on
+# which CPU runs them.
+MATMUL_ENV = "VFJAX_MATMUL"
+# CPU instructions with which XLA's bf16-in/f32-out dot beats float32 (AMX tiles; AVX-512 BF16's
+# dot products): docs/benchmarks.md has both kinds of machine measured.
+FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def pick_matmul(backend: str, cpu_flags, compute_capability: str | None = None) -> tuple[str, str]:
+    """(the training matmul for `model.matmul=auto`, why): a capability check, no measurement.
+
+    bfloat16 on TPUs, on CUDA GPUs of compute capability 8.0 or more (Ampere's bf16 tensor
+    cores; older ones emulate bf16), on ROCm GPUs, and on CPUs with one of
+    `FAST_BF16_CPU_FLAGS`; float32 elsewhere (a CPU with AVX-512 alone ran bf16 matmuls at
+    two thirds of float32's speed)."""
+    if backend == "tpu":
+        return "bfloat16", "a TPU"
+    if backend in ("gpu", "cuda"):
+        try:
+            major = int(str(compute_capability).split(".")[0])
+        except ValueError:
+            major = 0
+        if major >= 8:
+            return "bfloat16", f"a CUDA GPU of compute capability {compute_capability}"
+        return "float32", f"a CUDA GPU of compute capability {compute_capability} (bf16 from 8.0)"
+    if backend == "rocm":
+        return "bfloat16", "a ROCm GPU"
+    fast = [f for f in FAST_BF16_CPU_FLAGS if f in set(cpu_flags)]
+    if fast:
+        return "bfloat16", f"the CPU has {fast[0]}"
+    return "float32", "the CPU has neither " + " nor ".join(FAST_BF16_CPU_FLAGS)
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The CPU's feature flags (Linux's /proc/cpuinfo; empty elsewhere)."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            return frozenset(value.split())
+    return frozenset()
+
+
+@functools.cache
+def _machine_matmul() -> tuple[str, str]:
+    device = jax.devices()[0]
+    return pick_matmul(
+        jax.default_backend(), cpu_flags(), getattr(device, "compute_capability", None)
+    )
+
+
+def machine_matmul() -> tuple[str, str]:
+    """(what `model.matmul=auto` trains with here, why): `VFJAX_MATMUL` when set, else
+    `pick_matmul` for the default device."""
+    env = os.environ.get(MATMUL_ENV, "").strip()
+    if env:
+        if env not in ("float32", "bfloat16"):
+            raise ConfigError(f"{MATMUL_ENV} must be float32 or bfloat16, got {env!r}")
+        return env, f"{MATMUL_ENV}={env}"
+    return _machine_matmul()
+
+
+def matmul_of(name: str) -> str:
+    """The concrete matmul ("float32" or "bfloat16") of a `model.matmul` value."""
+    return machine_matmul()[0] if name == "auto" else name
+
+
+def training_config(cfg: Config, as_trained: str | None = None) -> tuple[Config, str]:
+    """`cfg` with `model.matmul` concrete (auto resolved), and a line saying which and why.
+    `as_trained`: what a resumed run's auto picked where it started, kept."""
+    if cfg.model.matmul == "auto":
+        if as_trained is not None:
+            pick, why = as_trained, "as the run started"
+        else:
+            pick, why = machine_matmul()
+        why = f"model.matmul=auto: {why}"
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, matmul=pick))
+    else:
+        pick, why = cfg.model.matmul, f"model.matmul={cfg.model.matmul}"
+    rest = "; validation, prediction and export in float32" if pick != "float32" else ""
+    return cfg, f"training matmuls in {pick} ({why}){rest}"
 
 
 @jax.custom_vjp

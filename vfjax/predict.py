@@ -154,10 +154,11 @@ def _predict_fn(cfg: Config, chunk: int):
     import jax
 
     from vfjax.data import features_for
-    from vfjax.model import ValueFormer
+    from vfjax.model import ValueFormer, inference_config
     from vfjax.windows import window_rows
 
-    model = ValueFormer(cfg.model)
+    model_cfg = inference_config(cfg.model)  # float32, as the served twin, whatever it trained in
+    model = ValueFormer(model_cfg)
     S = cfg.model.seq_len
 
     @jax.jit
@@ -165,7 +166,7 @@ def _predict_fn(cfg: Config, chunk: int):
         def one(params):
             def step(_, r):
                 win = window_rows(r, first_row[r], S)
-                f = features_for(features[win], cfg.model)  # as training saw them
+                f = features_for(features[win], model_cfg)
                 v_mc, v_bin = model.apply({"params": params}, f, state[win], time[win])
                 return None, (jax.nn.sigmoid(v_mc), jax.nn.sigmoid(v_bin))
 

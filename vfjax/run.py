@@ -13,13 +13,14 @@ from the place they are appended; a progress bar over the epochs shows on a term
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import io
+import json
 import shutil
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,7 @@ from vfjax.curves import DEFAULT_LOGS, Curves, Logs
 from vfjax.data import Split, TrainData
 from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
+from vfjax.ops import training_config
 from vfjax.rundir import (
     ASSETS_FILE,
     CHECKPOINTS_DIR,
@@ -64,7 +66,7 @@ RUN_FILES = {
 }  # fmt: skip
 
 
-@dataclass
+@dataclasses.dataclass
 class RunResult:
     run_dir: Path
     best_epoch: list[int]  # per member, 1-based (0: never validated)
@@ -255,6 +257,16 @@ def traced(fn):
     return counted, count
 
 
+def _matmul_as_trained(out: Path) -> str | None:
+    """The matmul a run's config.json records (with `model.matmul=auto`, what auto picked where
+    it started: a resumed run keeps it, on whatever machine it resumes)."""
+    try:
+        saved = json.loads((out / CONFIG_FILE).read_text())["model"]["matmul"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return saved if saved in ("float32", "bfloat16") else None
+
+
 def fit(
     cfg: Config,
     data: TrainData,
@@ -278,6 +290,8 @@ def fit(
     primary = is_primary()
     if not primary:  # process 0 prints and writes the run's own files
         log = lambda *_: None  # noqa: E731
+    cfg, precision = training_config(cfg, _matmul_as_trained(out) if resume else None)
+    log(precision)
     resuming = _agree(f"preparing {out}", lambda: prepare_run_dir(out, resume=resume, force=force))
     if resume and not resuming:
         log(f"{out}: no checkpoint yet (stopped before its first epoch ended); starting it over")

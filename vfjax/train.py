@@ -28,7 +28,8 @@ from vfjax.config import Config
 from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
 from vfjax.data import n_train_rows as count_train_rows
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
-from vfjax.model import ValueFormer, init_params
+from vfjax.model import ValueFormer, inference_config, init_params
+from vfjax.ops import training_config
 from vfjax.sampler import row_probabilities, sample_rows
 from vfjax.windows import shared_windows, window_rows
 
@@ -138,8 +139,12 @@ def _optimizer(cfg: Config, hp: HParams, steps_per_epoch: int) -> optax.Gradient
 
 def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) -> Trainer:
     """The training program for `data`: an epoch is as many steps as `n_train_rows` (by
-    default the data's training rows) fill batches."""
+    default the data's training rows) fill batches. Training runs in `model.matmul` (auto
+    resolved), validation in float32 (`inference_config`)."""
+    cfg, _ = training_config(cfg)
     model = ValueFormer(cfg.model)
+    infer_cfg = inference_config(cfg.model)
+    infer = ValueFormer(infer_cfg)
     B, S = cfg.train.batch_size, cfg.model.seq_len
     if n_train_rows is None:
         n_train_rows = count_train_rows(data)
@@ -148,9 +153,9 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
     clip = cfg.train.pos_weight_clip
     K = cfg.train.windows_per_draw
 
-    def gather(data: TrainData, rows: jax.Array):
+    def gather(data: TrainData, rows: jax.Array, model_cfg=cfg.model):
         win = window_rows(rows, data.first_row[rows], S)  # [B, S]
-        return features_for(data.features[win], cfg.model), data.state[win], data.time[win]
+        return features_for(data.features[win], model_cfg), data.state[win], data.time[win]
 
     def sample_batch(data: TrainData, cdf: jax.Array, key: jax.Array):
         """((features, frame index or None, state, time), label rows) of one training batch."""
@@ -219,14 +224,14 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
         return state, metrics
 
     def evaluate(params, hp: HParams, data: TrainData, labels: L.Labels | None = None):
-        """Validation metrics over every validation row (windows ending there)."""
+        """Validation metrics over every validation row (windows ending there), in float32."""
         if labels is None:
             labels = row_labels(data, hp.labels)
         rows = data.val_rows.reshape(-1, EVAL_CHUNK)
 
         def chunk(_, r):
-            feats, state, tfeat = gather(data, r)
-            v_mc, v_bin = model.apply({"params": params}, feats, state, tfeat)
+            feats, state, tfeat = gather(data, r, infer_cfg)
+            v_mc, v_bin = infer.apply({"params": params}, feats, state, tfeat)
             return None, (v_mc, v_bin)
 
         _, (v_mc, v_bin) = jax.lax.scan(chunk, None, rows)

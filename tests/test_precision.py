@@ -1,0 +1,173 @@
+"""`model.matmul=auto` and the split of the training precision from the inference precision.
+
+auto trains in bfloat16 where the hardware has fast bf16 matmuls and in float32 elsewhere (a
+capability check, `vfjax.ops.pick_matmul`); whatever the model trained in, validation,
+prediction, evaluation and export run in float32, so the offline figures are the served float32
+twin's to 1e-5. The rest of the suite pins auto to float32 (`VFJAX_MATMUL`, tests/conftest.py)
+so that its tolerances do not depend on the CPU that runs it; here the variable is moved.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from toy import toy_corpus, toy_store
+
+from vfjax.config import ConfigError, ModelConfig, get_config, override
+from vfjax.data import build_train_data
+from vfjax.evaluate import evaluate
+from vfjax.model import ValueFormer, inference_config
+from vfjax.ops import MATMUL_ENV, cpu_flags, matmul_of, pick_matmul, training_config
+from vfjax.predict import predict
+from vfjax.run import fit, load_best_params
+from vfjax.rundir import load_run
+from vfjax.train import HParams, stack_members
+from vfjax.windows import window_rows
+
+CFG = override(get_config("tiny"), ["train.max_epochs=3", "train.patience=3", "train.lr=0.003"])
+
+
+def test_the_default_is_auto_and_a_wrong_value_is_refused():
+    assert ModelConfig().matmul == "auto"
+    assert get_config("paper-main").model.matmul == "auto"
+    with pytest.raises(ConfigError, match=r"model\.matmul must be auto, float32 or bfloat16"):
+        override(CFG, ["model.matmul=float16"])
+
+
+@pytest.mark.parametrize(
+    "backend, flags, cc, want",
+    [
+        ("cpu", {"avx2", "avx512f", "amx_bf16", "amx_tile"}, None, "bfloat16"),  # AMX
+        ("cpu", {"avx2", "avx512f", "avx512_bf16"}, None, "bfloat16"),  # AVX-512 BF16 (Zen 4)
+        ("cpu", {"avx2", "avx512f", "avx512bw"}, None, "float32"),  # AVX-512 alone
+        ("cpu", set(), None, "float32"),  # no flags known (not Linux)
+        ("gpu", set(), "9.0", "bfloat16"),  # H100
+        ("cuda", set(), "8.6", "bfloat16"),  # RTX 30x0
+        ("gpu", set(), "7.0", "float32"),  # V100: no bf16 tensor cores
+        ("gpu", set(), None, "float32"),
+        ("tpu", set(), None, "bfloat16"),
+    ],
+)
+def test_auto_picks_bf16_only_where_the_hardware_has_fast_bf16_matmuls(backend, flags, cc, want):
+    pick, why = pick_matmul(backend, flags, cc)
+    assert pick == want and why
+
+
+def test_cpu_flags_are_read_from_cpuinfo(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: X\nflags\t\t: fpu avx512f avx512_bf16\n\n")
+    assert cpu_flags(info) == {"fpu", "avx512f", "avx512_bf16"}
+    assert cpu_flags(tmp_path / "missing") == frozenset()
+
+
+def test_the_environment_pins_what_auto_picks_and_explicit_values_win(monkeypatch):
+    monkeypatch.setenv(MATMUL_ENV, "bfloat16")
+    cfg, line = training_config(CFG)
+    assert cfg.model.matmul == "bfloat16" and matmul_of("auto") == "bfloat16"
+    assert (
+        f"{MATMUL_ENV}=bfloat16" in line and "validation, prediction and export in float32" in line
+    )
+    explicit, line = training_config(override(CFG, ["model.matmul=float32"]))
+    assert explicit.model.matmul == "float32" and "model.matmul=float32" in line
+    monkeypatch.setenv(MATMUL_ENV, "fp8")
+    with pytest.raises(ConfigError, match=f"{MATMUL_ENV} must be float32 or bfloat16"):
+        training_config(CFG)
+    monkeypatch.delenv(MATMUL_ENV)
+    assert matmul_of("auto") in ("float32", "bfloat16")  # the machine's own pick
+    assert inference_config(cfg.model).matmul == "float32"
+
+
+@pytest.fixture(scope="module")
+def bf16_run(tmp_path_factory):
+    """A two-member run trained by `model.matmul=auto` where auto picks bfloat16."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv(MATMUL_ENV, "bfloat16")
+    tmp = tmp_path_factory.mktemp("bf16")
+    corpus, anns = toy_corpus()
+    fs = toy_store(tmp / "store", corpus)
+    data, split = build_train_data(corpus, anns, CFG, n_stages=4)
+    members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
+    lines = []
+    result = fit(
+        CFG, data, split, members, tmp / "run",
+        assets={"store": {"url": str(tmp / "store")}, "encoder": fs.provenance()},
+        log=lines.append,
+    )  # fmt: skip
+    mp.undo()
+    return tmp / "run", fs, anns, data, result, lines
+
+
+@pytest.mark.slow
+def test_a_bf16_trained_run_validates_predicts_and_exports_in_float32(bf16_run, tmp_path):
+    run_dir, fs, anns, data, result, lines = bf16_run
+    assert lines[0] == (
+        f"training matmuls in bfloat16 (model.matmul=auto: {MATMUL_ENV}=bfloat16); "
+        "validation, prediction and export in float32"
+    )
+    # The run records the pick, not "auto": it evaluates, exports and resumes as trained.
+    assert json.loads((run_dir / "config.json").read_text())["model"]["matmul"] == "bfloat16"
+    run = load_run(run_dir)
+    assert run.cfg.model.matmul == "bfloat16"
+
+    pred = predict(run, fs, anns, 4)
+    # Validation ran in float32 as prediction does: each member's best validation MSE comes
+    # back from its predictions (the same windows, labels, parameters and precision).
+    m = evaluate(pred, n_boot=0)
+    for k in range(2):
+        assert m.members[k].mse == pytest.approx(result.best_val_mse[k], rel=1e-4)
+
+    # The predictions are the float32 model's, not the bf16 one's it trained as.
+    best = load_best_params(run_dir, run.cfg, n_members=2)
+    rows = jnp.asarray([0, 5, 17, 40, 41, 90, 133], jnp.int32)
+    win = window_rows(rows, data.first_row[rows], CFG.model.seq_len)
+    x = (data.features[win].astype(jnp.float32), data.state[win], data.time[win])
+    f32 = ValueFormer(inference_config(run.cfg.model))
+    bf16 = ValueFormer(run.cfg.model)
+    for k in range(2):
+        params = {"params": jax.tree.map(lambda a, k=k: a[k], best)}
+        want = np.asarray(jax.nn.sigmoid(f32.apply(params, *x)[0]))
+        as_trained = np.asarray(jax.nn.sigmoid(bf16.apply(params, *x)[0]))
+        got = pred.member_v_mc[k, np.asarray(rows)]
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        assert np.max(np.abs(as_trained - want)) > 1e-4  # bf16 is visibly another model
+
+
+@pytest.mark.slow
+@pytest.mark.torch
+def test_a_bf16_trained_run_serves_equal_to_its_offline_predictions(bf16_run, tmp_path):
+    torch = pytest.importorskip("torch")
+    from features.model_torch import load_exported
+    from vfjax.export import export_run
+
+    run_dir, fs, anns, data, _, _ = bf16_run
+    run = load_run(run_dir)
+    pred = predict(run, fs, anns, 4)
+    export_run(run_dir, tmp_path / "export", member=1)
+    twin, _ = load_exported(tmp_path / "export")
+    rows = np.arange(0, int(data.features.shape[0]), 7)
+    win = np.asarray(window_rows(jnp.asarray(rows), data.first_row[rows], CFG.model.seq_len))
+    x = (np.asarray(data.features)[win].astype(np.float32), np.asarray(data.state)[win],
+         np.asarray(data.time)[win])  # fmt: skip
+    with torch.inference_mode():
+        t_mc, t_bin = twin(*(torch.from_numpy(a) for a in x))
+    np.testing.assert_allclose(torch.sigmoid(t_mc).numpy(), pred.member_v_mc[1, rows], atol=1e-5)
+    np.testing.assert_allclose(
+        1.0 - torch.sigmoid(t_bin).numpy(), pred.member_p_fail[1, rows], atol=1e-5
+    )
+
+
+@pytest.mark.slow
+def test_a_resumed_auto_run_keeps_the_matmul_it_started_with(bf16_run, tmp_path, monkeypatch):
+    run_dir, _, anns, data, _, _ = bf16_run
+    monkeypatch.setenv(MATMUL_ENV, "float32")  # auto would now pick float32
+    corpus, _ = toy_corpus()
+    _, split = build_train_data(corpus, anns, CFG, n_stages=4)
+    members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
+    lines = []
+    fit(CFG, data, split, members, run_dir, resume=True, max_epochs=4, log=lines.append)
+    assert lines[0].startswith(
+        "training matmuls in bfloat16 (model.matmul=auto: as the run started)"
+    )
+    assert json.loads((run_dir / "config.json").read_text())["model"]["matmul"] == "bfloat16"
