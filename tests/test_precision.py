@@ -8,6 +8,7 @@ so that its tolerances do not depend on the CPU that runs it; here the variable 
 """
 
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -15,9 +16,10 @@ import numpy as np
 import pytest
 from toy import toy_corpus, toy_store
 
-from vfjax.config import ConfigError, ModelConfig, get_config, override
-from vfjax.data import build_train_data
+from vfjax.config import ConfigError, ModelConfig, config_from_dict, get_config, override
+from vfjax.data import build_train_data, features_for
 from vfjax.evaluate import evaluate
+from vfjax.formats.errors import VfError
 from vfjax.model import ValueFormer, inference_config
 from vfjax.ops import MATMUL_ENV, cpu_flags, matmul_of, pick_matmul, training_config
 from vfjax.predict import predict
@@ -82,26 +84,25 @@ def test_the_environment_pins_what_auto_picks_and_explicit_values_win(monkeypatc
 @pytest.fixture(scope="module")
 def bf16_run(tmp_path_factory):
     """A two-member run trained by `model.matmul=auto` where auto picks bfloat16."""
-    mp = pytest.MonkeyPatch()
-    mp.setenv(MATMUL_ENV, "bfloat16")
     tmp = tmp_path_factory.mktemp("bf16")
     corpus, anns = toy_corpus()
     fs = toy_store(tmp / "store", corpus)
     data, split = build_train_data(corpus, anns, CFG, n_stages=4)
     members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
     lines = []
-    result = fit(
-        CFG, data, split, members, tmp / "run",
-        assets={"store": {"url": str(tmp / "store")}, "encoder": fs.provenance()},
-        log=lines.append,
-    )  # fmt: skip
-    mp.undo()
-    return tmp / "run", fs, anns, data, result, lines
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(MATMUL_ENV, "bfloat16")
+        result = fit(
+            CFG, data, split, members, tmp / "run",
+            assets={"store": {"url": str(tmp / "store")}, "encoder": fs.provenance()},
+            log=lines.append,
+        )  # fmt: skip
+    return tmp / "run", fs, anns, data, split, result, lines
 
 
 @pytest.mark.slow
 def test_a_bf16_trained_run_validates_predicts_and_exports_in_float32(bf16_run, tmp_path):
-    run_dir, fs, anns, data, result, lines = bf16_run
+    run_dir, fs, anns, data, _, result, lines = bf16_run
     assert lines[0] == (
         f"training matmuls in bfloat16 (model.matmul=auto: {MATMUL_ENV}=bfloat16); "
         "validation, prediction and export in float32"
@@ -141,7 +142,7 @@ def test_a_bf16_trained_run_serves_equal_to_its_offline_predictions(bf16_run, tm
     from features.model_torch import load_exported
     from vfjax.export import export_run
 
-    run_dir, fs, anns, data, _, _ = bf16_run
+    run_dir, fs, anns, data, _, _, _ = bf16_run
     run = load_run(run_dir)
     pred = predict(run, fs, anns, 4)
     export_run(run_dir, tmp_path / "export", member=1)
@@ -159,15 +160,57 @@ def test_a_bf16_trained_run_serves_equal_to_its_offline_predictions(bf16_run, tm
 
 
 @pytest.mark.slow
-def test_a_resumed_auto_run_keeps_the_matmul_it_started_with(bf16_run, tmp_path, monkeypatch):
-    run_dir, _, anns, data, _, _ = bf16_run
+def test_a_resumed_run_keeps_the_matmul_it_started_with(bf16_run, tmp_path, monkeypatch):
+    src, _, _, data, split, _, _ = bf16_run
+    run_dir = tmp_path / "run"
+    shutil.copytree(src, run_dir)
     monkeypatch.setenv(MATMUL_ENV, "float32")  # auto would now pick float32
-    corpus, _ = toy_corpus()
-    _, split = build_train_data(corpus, anns, CFG, n_stages=4)
     members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
+    # An explicit other precision would change the run's midway: refused, nothing written.
+    before = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+    with pytest.raises(VfError, match=r"trained with bfloat16 matmuls.*model\.matmul=float32"):
+        fit(override(CFG, ["model.matmul=float32"]), data, split, members, run_dir, resume=True,
+            max_epochs=4, log=lambda s: None)  # fmt: skip
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == before
     lines = []
     fit(CFG, data, split, members, run_dir, resume=True, max_epochs=4, log=lines.append)
-    assert lines[0].startswith(
-        "training matmuls in bfloat16 (model.matmul=auto: as the run started)"
+    assert lines[0] == (
+        "training matmuls in bfloat16 (model.matmul=auto: as the run started); "
+        "validation, prediction and export in float32"
     )
-    assert json.loads((run_dir / "config.json").read_text())["model"]["matmul"] == "bfloat16"
+    # Started over (--force), the run takes this machine's pick again.
+    lines = []
+    fit(CFG, data, split, members, run_dir, force=True, max_epochs=1, log=lines.append)
+    assert lines[0] == f"training matmuls in float32 (model.matmul=auto: {MATMUL_ENV}=float32)"
+    assert json.loads((run_dir / "config.json").read_text())["model"]["matmul"] == "float32"
+
+
+def test_a_run_from_before_the_setting_trained_in_float32():
+    d = CFG.to_dict()
+    del d["model"]["matmul"]
+    assert config_from_dict(d).model.matmul == "float32"
+
+
+def test_auto_gives_the_training_program_bf16_inputs_where_it_picks_bf16(monkeypatch):
+    x = jnp.ones((2, 3), jnp.float16)
+    monkeypatch.setenv(MATMUL_ENV, "bfloat16")
+    assert features_for(x, ModelConfig()).dtype == jnp.bfloat16
+    assert features_for(x, inference_config(ModelConfig())).dtype == jnp.float32
+    monkeypatch.setenv(MATMUL_ENV, "float32")
+    assert features_for(x, ModelConfig()).dtype == jnp.float32
+
+
+def test_vf_train_refuses_a_bad_environment_value_before_reading_anything(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from vfjax.cli import app
+
+    monkeypatch.setenv(MATMUL_ENV, "fp8")
+    for cmd in (["train", str(tmp_path / "no-store"), "--out", str(tmp_path / "run")],
+                ["sweep", str(tmp_path / "no-store"), "--out", str(tmp_path / "sw"),
+                 "--sweep", "seeds"]):  # fmt: skip
+        res = CliRunner().invoke(app, cmd)
+        assert res.exit_code == 2, res.output
+        assert f"{MATMUL_ENV} must be float32 or bfloat16, got 'fp8'" in res.output
+        assert "Traceback" not in res.output
+    assert not (tmp_path / "run").exists() and not (tmp_path / "sw").exists()

@@ -85,6 +85,22 @@ class LabelConfig:
 
 
 MATMULS = ("auto", "float32", "bfloat16")  # model.matmul's values
+# What `model.matmul=auto` picks on this machine, when set (float32 or bfloat16): for a user who
+# wants one precision on every machine, and for the tests, whose tolerances must not depend on
+# which CPU runs them (`vfjax.ops.machine_matmul`).
+MATMUL_ENV = "VFJAX_MATMUL"
+
+
+def matmul_env() -> str | None:
+    """`VFJAX_MATMUL`'s value (None when unset), refused unless float32 or bfloat16; the
+    commands check it before they read any data."""
+    import os
+
+    env = os.environ.get(MATMUL_ENV, "").strip()
+    if not env:
+        return None
+    _check(env in MATMULS[1:], f"{MATMUL_ENV} must be float32 or bfloat16, got {env!r}")
+    return env
 
 
 @dataclass(frozen=True)
@@ -230,6 +246,8 @@ def config_from_dict(d: dict[str, Any]) -> Config:
         for f in dataclasses.fields(kind):  # JSON turns tuples into lists
             if isinstance(raw.get(f.name), list):
                 raw[f.name] = tuple(raw[f.name])
+        if name == "model" and name in d and "matmul" not in raw:
+            raw["matmul"] = "float32"  # a run from before the field: it trained in float32
         fields[name] = kind(**raw)
     return Config(name=d["name"], description=d.get("description", ""), **fields)
 

@@ -9,24 +9,19 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
-from vfjax.config import Config, ConfigError
+from vfjax.config import MATMUL_ENV, Config, matmul_env
 
-# What `model.matmul=auto` picks on this machine, when set (float32 or bfloat16): for a user who
-# wants one precision on every machine, and for the tests, whose tolerances must not depend on
-# which CPU runs them.
-MATMUL_ENV = "VFJAX_MATMUL"
 # CPU instructions with which XLA's bf16-in/f32-out dot beats float32 (AMX tiles; AVX-512 BF16's
 # dot products): docs/benchmarks.md has both kinds of machine measured.
 FAST_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
-def pick_matmul(backend: str, cpu_flags, compute_capability: str | None = None) -> tuple[str, str]:
+def pick_matmul(backend: str, cpu_flags, compute_capability=None) -> tuple[str, str]:
     """(the training matmul for `model.matmul=auto`, why): a capability check, no measurement.
 
     bfloat16 on TPUs, on CUDA GPUs of compute capability 8.0 or more (Ampere's bf16 tensor
@@ -67,20 +62,28 @@ def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
 @functools.cache
 def _machine_matmul() -> tuple[str, str]:
     device = jax.devices()[0]
-    return pick_matmul(
-        jax.default_backend(), cpu_flags(), getattr(device, "compute_capability", None)
-    )
+    backend = jax.default_backend()
+    # jax names ROCm's backend "gpu" too; its platform version says which it is.
+    version = str(getattr(getattr(device, "client", None), "platform_version", "")).lower()
+    if backend == "gpu":
+        backend = "rocm" if "rocm" in version else "cuda"
+    return pick_matmul(backend, cpu_flags(), getattr(device, "compute_capability", None))
 
 
 def machine_matmul() -> tuple[str, str]:
     """(what `model.matmul=auto` trains with here, why): `VFJAX_MATMUL` when set, else
     `pick_matmul` for the default device."""
-    env = os.environ.get(MATMUL_ENV, "").strip()
+    env = matmul_env()
     if env:
-        if env not in ("float32", "bfloat16"):
-            raise ConfigError(f"{MATMUL_ENV} must be float32 or bfloat16, got {env!r}")
         return env, f"{MATMUL_ENV}={env}"
     return _machine_matmul()
+
+
+def full_precision():
+    """The context inference is traced in: float32 matmuls at full precision. On a CPU float32
+    is float32 already; on GPUs JAX's default float32 matmul is TF32 and on TPUs one bf16 pass,
+    and the served twin runs its head in float32 without TF32."""
+    return jax.default_matmul_precision("highest")
 
 
 def matmul_of(name: str) -> str:

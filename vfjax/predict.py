@@ -155,6 +155,7 @@ def _predict_fn(cfg: Config, chunk: int):
 
     from vfjax.data import features_for
     from vfjax.model import ValueFormer, inference_config
+    from vfjax.ops import full_precision
     from vfjax.windows import window_rows
 
     model_cfg = inference_config(cfg.model)  # float32, as the served twin, whatever it trained in
@@ -167,7 +168,8 @@ def _predict_fn(cfg: Config, chunk: int):
             def step(_, r):
                 win = window_rows(r, first_row[r], S)
                 f = features_for(features[win], model_cfg)
-                v_mc, v_bin = model.apply({"params": params}, f, state[win], time[win])
+                with full_precision():
+                    v_mc, v_bin = model.apply({"params": params}, f, state[win], time[win])
                 return None, (jax.nn.sigmoid(v_mc), jax.nn.sigmoid(v_bin))
 
             _, out = jax.lax.scan(step, None, rows_C.reshape(-1, chunk))

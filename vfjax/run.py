@@ -257,13 +257,26 @@ def traced(fn):
     return counted, count
 
 
+def _process_0s_matmul(cfg: Config) -> Config:
+    """Every process of a run trains in process 0's matmul (auto picks by each machine's own
+    hardware and environment, and the members of one program must agree)."""
+    if jax.process_count() == 1:
+        return cfg
+    from jax.experimental import multihost_utils
+
+    mine = np.int32(cfg.model.matmul == "bfloat16")
+    pick = "bfloat16" if int(multihost_utils.broadcast_one_to_all(mine)) else "float32"
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, matmul=pick))
+
+
 def _matmul_as_trained(out: Path) -> str | None:
     """The matmul a run's config.json records (with `model.matmul=auto`, what auto picked where
     it started: a resumed run keeps it, on whatever machine it resumes)."""
     try:
-        saved = json.loads((out / CONFIG_FILE).read_text())["model"]["matmul"]
+        model = json.loads((out / CONFIG_FILE).read_text())["model"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
+    saved = model.get("matmul", "float32") if isinstance(model, dict) else None  # older: float32
     return saved if saved in ("float32", "bfloat16") else None
 
 
@@ -290,11 +303,20 @@ def fit(
     primary = is_primary()
     if not primary:  # process 0 prints and writes the run's own files
         log = lambda *_: None  # noqa: E731
-    cfg, precision = training_config(cfg, _matmul_as_trained(out) if resume else None)
-    log(precision)
+    as_trained = _matmul_as_trained(out) if resume else None  # read before a restart clears it
     resuming = _agree(f"preparing {out}", lambda: prepare_run_dir(out, resume=resume, force=force))
     if resume and not resuming:
         log(f"{out}: no checkpoint yet (stopped before its first epoch ended); starting it over")
+    as_trained = as_trained if resuming else None
+    if as_trained is not None and cfg.model.matmul not in ("auto", as_trained):
+        raise VfError(
+            f"{out}: the run trained with {as_trained} matmuls (its config.json); resuming it "
+            f"with model.matmul={cfg.model.matmul} would change its precision midway; resume "
+            f"with model.matmul=auto or {as_trained}, or start over with --force"
+        )
+    cfg, precision = training_config(cfg, as_trained)
+    cfg = _process_0s_matmul(cfg)
+    log(precision)
     trainer = make_train(cfg, data)
     n_members = int(np.asarray(members.seed).shape[0])
     max_epochs = cfg.train.max_epochs if max_epochs is None else max_epochs

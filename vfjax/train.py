@@ -29,7 +29,7 @@ from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
 from vfjax.data import n_train_rows as count_train_rows
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
 from vfjax.model import ValueFormer, inference_config, init_params
-from vfjax.ops import training_config
+from vfjax.ops import full_precision, training_config
 from vfjax.sampler import row_probabilities, sample_rows
 from vfjax.windows import shared_windows, window_rows
 
@@ -231,7 +231,8 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
 
         def chunk(_, r):
             feats, state, tfeat = gather(data, r, infer_cfg)
-            v_mc, v_bin = infer.apply({"params": params}, feats, state, tfeat)
+            with full_precision():
+                v_mc, v_bin = infer.apply({"params": params}, feats, state, tfeat)
             return None, (v_mc, v_bin)
 
         _, (v_mc, v_bin) = jax.lax.scan(chunk, None, rows)

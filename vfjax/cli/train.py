@@ -10,6 +10,7 @@ import typer
 from vfjax.cli.annotations import TaskFile, task_stages
 from vfjax.cli.config import SetOverrides
 from vfjax.cli.errors import check
+from vfjax.config import matmul_env
 
 AnnotationDirs = Annotated[
     list[Path] | None,
@@ -125,6 +126,7 @@ def train(
 
         vf train STORE --out runs/main --config paper-live --task-file task.toml
     """
+    matmul_env()  # a bad VFJAX_MATMUL is refused before any data is read
     logs = _logs(tensorboard, wandb)
     fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
     from vfjax.data import build_train_data, describe, load_corpus
@@ -237,6 +239,7 @@ def sweep(
             --coordinator host0:4321 --num-processes 2 --process-id 0   # and 1 on host1
     """
     spec = _named_sweep(sweep_name, sweep_file)  # before the JAX core loads
+    matmul_env()
     logs = _logs(tensorboard, wandb)
     explicit = (coordinator, num_processes, process_id)
     check(
