@@ -76,12 +76,14 @@ class Options:
     skip_bad_episodes: bool = False  # skip (and report) episodes with bad videos or frames
     force: bool = False  # overwrite a complete store or restart an unfinished one
     progress: bool = True  # a progress bar on stderr, when stderr is a terminal
-    prefetch: int | None = None  # episodes decoded ahead of the encoder; None: 1 on CUDA, 0 on CPU
+    prefetch: int = 1  # episodes decoded ahead of the encoder in a thread; 0: in line
     tolerance_s: float = TOLERANCE_S
 
     def __post_init__(self):
         if not self.stride_s > 0:
             raise ValueError(f"stride_s must be > 0, got {self.stride_s}")
+        if self.prefetch < 0:
+            raise ValueError(f"prefetch must be >= 0, got {self.prefetch}")
         if self.batch_size < 1:
             raise ValueError(f"batch size must be >= 1, got {self.batch_size}")
         if self.features_dtype not in FEATURE_DTYPES:
@@ -365,9 +367,9 @@ def _decoded(
     """Each planned episode with its decoded frames (or its problem), in plan order.
 
     With prefetch > 0 a background thread decodes that many episodes ahead (PyAV releases the
-    GIL), overlapping the decode with the device's encoding. On the CPU the two would share the
-    same cores, and the encoder's OpenMP threads slow down several-fold beside a running
-    decoder, so there the default is to decode in line.
+    GIL), overlapping the decode with the device's encoding. On a CPU the two share the cores;
+    with torch's threads at every core it still paid (1.15x on two cores, docs/benchmarks.md),
+    and with one core left to the decoder it lost (0.68x), so the default is 1 on every device.
     """
     tables = [FrameTables(ds) for ds in datasets]
 
@@ -419,10 +421,7 @@ def encode_here(
     options: Options,
 ) -> Iterator[tuple[PlannedEpisode, Encoded | EpisodeError]]:
     """The episodes to do, decoded and encoded in this process, in plan order."""
-    prefetch = (
-        options.prefetch if options.prefetch is not None else int(encoder.device.type != "cpu")
-    )
-    episodes = _decoded(todo, datasets, views, options, prefetch)
+    episodes = _decoded(todo, datasets, views, options, options.prefetch)
     try:
         for p, decoded in episodes:
             if isinstance(decoded, EpisodeError):

@@ -78,6 +78,13 @@ def extract(
     force: Annotated[
         bool, typer.Option(help="Overwrite a complete store, or restart an unfinished one.")
     ] = False,
+    decode_ahead: Annotated[
+        int,
+        typer.Option(
+            help="Episodes decoded ahead of the encoder, in a thread (0: decode in line; "
+            "docs/benchmarks.md measures both on a CPU)."
+        ),
+    ] = 1,
     ray: Annotated[
         str | None,
         typer.Option(
@@ -111,6 +118,7 @@ def extract(
         encoder_weights is None or not random_init,
         "--encoder-weights and --random-init are exclusive",
     )
+    check(decode_ahead >= 0, f"--decode-ahead must be >= 0, got {decode_ahead}")
     check(ray_workers >= 1, f"--ray-workers must be >= 1, got {ray_workers}")
     check(ray_cpus > 0 and ray_gpus >= 0, "--ray-cpus must be > 0 and --ray-gpus >= 0")
     offline()
@@ -135,6 +143,7 @@ def extract(
         features_dtype=features_dtype,
         skip_bad_episodes=skip_bad_episodes,
         force=force,
+        prefetch=decode_ahead,
     )
     view_set = load_views(views)
     # Every dataset and episode is checked before the encoder's weights are read (seconds to
