@@ -20,13 +20,14 @@ export MPLBACKEND := Agg
 # Headless MuJoCo rendering on the CPU (Mesa's EGL); mujoco reads it at its first import.
 export MUJOCO_GL ?= egl
 
-.PHONY: setup setup-jax setup-client test test-fast test-long lint format demo bench clean
+.PHONY: setup setup-jax setup-client setup-gpu test test-fast test-long lint format demo bench bench-gpu clean
 
 setup: $(STAMP)
 
-# Everything: the JAX side, the PyTorch side (torch, lerobot, transformers), the simulator, dev
-# tools. System packages (FFmpeg for torchcodec, Mesa/EGL for MuJoCo rendering, Chromium for the
-# browser tests, driven by Playwright) via apt as root.
+# Everything but CUDA JAX (the `gpu` extra: `make setup-gpu`): the JAX side, the PyTorch side
+# (torch, lerobot, transformers), the simulator, dev tools. System packages (FFmpeg for
+# torchcodec, Mesa/EGL for MuJoCo rendering, Chromium for the browser tests, driven by Playwright)
+# via apt as root.
 $(STAMP): pyproject.toml uv.lock
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  need=""; for p in ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6 chromium; do dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; done; \
@@ -34,8 +35,15 @@ $(STAMP): pyproject.toml uv.lock
 	  if [ -n "$$need" ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need; fi; \
 	else echo "not root: skipping apt packages (ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6 chromium); install them yourself"; fi
 	@$(INSTALL_UV)
-	$(UV) sync --frozen --all-extras
+	$(UV) sync --frozen --all-extras --no-extra gpu
 	@touch $@
+
+# The same plus CUDA JAX for an NVIDIA GPU: the `gpu` extra (jax[cuda12] at the locked jax's
+# version, in uv.lock beside torch's nvidia-* pins). `make bench-gpu` runs it first; a later
+# `make setup` after a change of pyproject.toml or uv.lock takes the extra out again.
+setup-gpu: $(STAMP)
+	@$(INSTALL_UV)
+	$(UV) sync --frozen --all-extras
 
 # Part of it (uv sync removes what the chosen extras leave out, so the full stamp goes too):
 # the core and the JAX side (train and evaluate on a precomputed feature store; no torch), or the
@@ -82,6 +90,14 @@ bench: setup
 	$(BIN)/python experiments/bench_train.py --steps 4
 	$(BIN)/python experiments/bench_sweep.py --members 5 --steps 3
 	$(BIN)/python experiments/bench_serve.py --ticks 20 --warmup 3 --sessions 1,2,4
+
+# Every benchmark at the paper's shapes on one CUDA GPU (training step, 100 epochs of 181k
+# windows, the sweep, the serving table's encoder paths with ViT-L/16 at 512 px, the serving tick
+# under K sessions), unattended in under 10 minutes: a markdown table each in bench-gpu/
+# (docs/benchmarks.md). Installs CUDA JAX first (setup-gpu). Without a CUDA GPU it refuses;
+# `--toy` runs it at tiny shapes on the CPU.
+bench-gpu: setup-gpu
+	$(BIN)/python experiments/bench_gpu.py --out bench-gpu
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

@@ -29,9 +29,21 @@ ROWS, EP_LEN = 20_000, 160
 FEATURES_DTYPE = ["float16"]  # set by --features-dtype
 
 
-def corpus(cfg):
+def random_features(rng, rows: int, width: int, dtype, chunk: int = 8192) -> np.ndarray:
+    """Standard normal features, drawn in chunks of rows (no float64 copy of the whole)."""
+    out = np.empty((rows, width), dtype)
+    for i in range(0, rows, chunk):
+        out[i : i + chunk] = rng.standard_normal((min(chunk, rows - i), width), np.float32)
+    return out
+
+
+def corpus(cfg, rows: int | None = None):
+    """A random corpus of `rows` rows (default ROWS) in episodes of EP_LEN samples, one failure
+    in ten."""
+    rows = ROWS if rows is None else rows
     rng = np.random.default_rng(0)
-    n_ep = ROWS // EP_LEN
+    n_ep = rows // EP_LEN
+    rows = n_ep * EP_LEN
     F = cfg.model.n_views * cfg.model.view_dim
     records = tuple(
         EpisodeRecord(e, "rollout", e * EP_LEN, EP_LEN, EP_LEN * 0.5) for e in range(n_ep)
@@ -40,10 +52,10 @@ def corpus(cfg):
     c = Corpus(
         # float16, as `vf extract` stores features by default (--features-dtype float32 for
         # the store's other choice); the PyTorch stack keeps them in float32.
-        features=rng.normal(size=(ROWS, F)).astype(FEATURES_DTYPE[0]),
-        state=rng.normal(size=(ROWS, cfg.model.state_dim)).astype(np.float32),
+        features=random_features(rng, rows, F, FEATURES_DTYPE[0]),
+        state=rng.normal(size=(rows, cfg.model.state_dim)).astype(np.float32),
         timestamp=t,
-        takeover=np.zeros(ROWS, bool),
+        takeover=np.zeros(rows, bool),
         episodes=records,
     )
     from vfjax.formats.annotations import EpisodeAnnotation
@@ -56,8 +68,8 @@ def corpus(cfg):
     return c, anns
 
 
-def bench_jax(cfg, steps, repeats=3):
-    c, anns = corpus(cfg)
+def bench_jax(cfg, steps, repeats=3, rows=None):
+    c, anns = corpus(cfg, rows)
     # Train on just enough rows for `steps` steps; validate on one chunk (timed apart).
     val = list(range(0, len(c.episodes), len(c.episodes) // 2))[:1]
     data, _ = build_train_data(c, anns, cfg, n_stages=6, val_episodes=val)
@@ -118,12 +130,14 @@ def step_flops(cfg):
     (with `train.windows_per_draw` K > 1, on the batch's shared frames)."""
     from vfjax.losses import bin_loss, mc_loss
     from vfjax.model import ValueFormer, init_params
+    from vfjax.ops import matmul_of
 
     m, B, K = cfg.model, cfg.train.batch_size, cfg.train.windows_per_draw
     model = ValueFormer(m)
     params = jax.eval_shape(lambda k: init_params(m, k), jax.random.key(0))
     F = m.n_views * m.view_dim
-    fdt = jnp.bfloat16 if m.matmul == "bfloat16" else jnp.float32  # as `features_for` gives
+    # as `features_for` gives (model.matmul=auto resolved as training resolves it)
+    fdt = jnp.bfloat16 if matmul_of(m.matmul) == "bfloat16" else jnp.float32
     if K == 1:
         frames, index = jax.ShapeDtypeStruct((B, m.seq_len, F), fdt), None
     else:
@@ -229,25 +243,50 @@ def last_token_check(cfg) -> float:
     return max(float((u - v).abs().max()) for u, v in zip(a, b, strict=True))
 
 
-def bench_torch(cfg, steps, mode):
+def bench_torch(cfg, steps, mode, device=None, tf32=False, rows=None):
+    """Seconds per training step of the PyTorch twin and the first step's seconds. `mode`:
+    eager, bf16 (autocast), eager-last / bf16-last (the last layer for the last token alone),
+    compile. `device`: a torch device (default CPU); `tf32`: TF32 matmuls (CUDA only)."""
+    device = torch.device("cpu" if device is None else device)
+    rows = ROWS if rows is None else rows
+    cuda = device.type == "cuda"
+    if cuda:  # a process-wide switch, restored on the way out
+        tf32_was = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = tf32
+    try:
+        return _bench_torch(cfg, steps, mode, device, rows)
+    finally:
+        if cuda:
+            torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = tf32_was
+
+
+def _bench_torch(cfg, steps, mode, device, rows):
     torch.manual_seed(0)
     m = cfg.model
-    model = ValueFormerTorch(vars(m) | {})
+    model = ValueFormerTorch(vars(m) | {}).to(device)
     last = mode.endswith("last")
     if mode == "compile":
         model = torch.compile(model)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.05)
     B, S, F = cfg.train.batch_size, m.seq_len, m.n_views * m.view_dim
-    feats = torch.randn(ROWS, F)
-    state, tfeat = torch.randn(ROWS, m.state_dim), torch.rand(ROWS, 2)
-    gen = torch.Generator().manual_seed(0)
+    feats = torch.randn(rows, F, device=device)
+    state = torch.randn(rows, m.state_dim, device=device)
+    tfeat = torch.rand(rows, 2, device=device)
+    gen = torch.Generator(device=device).manual_seed(0)
     bce = torch.nn.functional.binary_cross_entropy_with_logits
+    offsets = torch.arange(1 - S, 1, device=device)
+
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
 
     def step():
-        rows = torch.randint(S, ROWS, (B,), generator=gen)
-        win = rows[:, None] + torch.arange(1 - S, 1)
-        v, vb = torch.rand(B), (torch.rand(B) > 0.05).float()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode.startswith("bf16")):
+        ends = torch.randint(S, rows, (B,), generator=gen, device=device)
+        win = ends[:, None] + offsets
+        v = torch.rand(B, device=device, generator=gen)
+        vb = (torch.rand(B, device=device, generator=gen) > 0.05).float()
+        bf16 = mode.startswith("bf16")
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             v_mc, v_bin = model(feats[win], state[win], tfeat[win], last_token_only=last)
         alpha = torch.clamp((vb == 0).sum() / (vb == 1).sum().clamp(min=1), 0.1, 10.0)
         loss = bce(v_mc.float(), v) + bce(v_bin.float(), vb, pos_weight=alpha)
@@ -258,11 +297,14 @@ def bench_torch(cfg, steps, mode):
     model.train()
     t0 = time.perf_counter()
     step()
+    sync()
     compile_s = time.perf_counter() - t0
     step()
+    sync()
     t0 = time.perf_counter()
     for _ in range(steps):
         step()
+    sync()
     return (time.perf_counter() - t0) / steps, compile_s
 
 

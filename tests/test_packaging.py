@@ -173,7 +173,7 @@ def test_the_walk_sees_function_level_imports_and_the_extras_exist():
     _, at_start = _closure(["vfjax.cli.extract"], top_level_only=True)
     assert "torch" in everything and "torch" not in at_start
     assert set(PYPROJECT["project"]["optional-dependencies"]) == {
-        "jax", "torch", "sim", "wandb", "annotate", "ray"
+        "jax", "torch", "sim", "wandb", "annotate", "ray", "gpu"
     }  # fmt: skip
     assert not declared() & {"jax", "flax", "optax", "orbax-checkpoint", "torch", "lerobot"}
 
