@@ -1,15 +1,17 @@
 """Does decoding ahead of the encoder pay on the CPU, with the thread pools sized?
 
-`vf extract` decodes an episode's videos in line on the CPU and decodes the next one ahead in a
-thread only on CUDA (`features.extract.Options.prefetch`): an early measurement had the CPU
-encoder about 6x slower beside a running decoder, its OpenMP threads competing with FFmpeg's for
-the cores. This measures the store written end to end (`features.extract.extract`, the same
+`vf extract` decodes the next episode's videos in a thread while the current one is encoded
+(`--decode-ahead`, `features.extract.Options.prefetch`, default 1); until 2026-12-20 it decoded
+in line on the CPU, after an early measurement had the CPU encoder about 6x slower beside a
+running decoder, its OpenMP threads competing with FFmpeg's for the cores. This measures the store written end to end (`features.extract.extract`, the same
 function `vf extract` runs) on a real LeRobot dataset in one process, the variants interleaved
 so that machine noise hits them alike:
 
-- in line, torch at every core (today's CPU default);
-- decoding one episode ahead, torch at every core;
-- decoding one episode ahead, torch at one core fewer (the decoder's core left to it).
+- in line, torch at every core (the CPU default before 2026-12-20);
+- decoding one episode ahead, torch at every core (the default now);
+- decoding one episode ahead, torch at one thread fewer (a core left to the decoder).
+
+Only torch's pool is sized; the decoder's slice and dav1d threads stay at PyAV's defaults.
 
 It prints each variant's median wall time, its ratio to the first, and whether the stores'
 features are equal (they must be, to the encoder's own float noise across thread counts).
@@ -60,7 +62,7 @@ def main() -> None:
     variants = [
         ("in line, torch at every core", 0, cores),
         ("decode 1 episode ahead, torch at every core", 1, cores),
-        ("decode 1 episode ahead, torch at one core fewer", 1, max(1, cores - 1)),
+        ("decode 1 episode ahead, torch at one thread fewer", 1, max(1, cores - 1)),
     ]
     view_set = views(args.camera)
     specs = [DatasetSpec.parse(str(args.dataset))]

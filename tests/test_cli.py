@@ -377,7 +377,8 @@ def test_torch_side_options_restate_the_library_defaults():
 
     cli = _defaults(extract.extract)
     options = dict(stride_s="stride_s", batch_size="batch_size", features_dtype="features_dtype",
-                   skip_bad_episodes="skip_bad_episodes", force="force")  # fmt: skip
+                   skip_bad_episodes="skip_bad_episodes", force="force",
+                   decode_ahead="prefetch")  # fmt: skip
     _same(cli, _fields(Options), options)
     _same(cli, _defaults(dinov3.load_model), {"seed": "seed", "encoder_size": "size"})
     _same(cli, _defaults(dinov3.ViewEncoder.__init__), {"bf16": "bf16", "tf32": "tf32"})

@@ -214,3 +214,104 @@ def test_vf_train_refuses_a_bad_environment_value_before_reading_anything(tmp_pa
         assert f"{MATMUL_ENV} must be float32 or bfloat16, got 'fp8'" in res.output
         assert "Traceback" not in res.output
     assert not (tmp_path / "run").exists() and not (tmp_path / "sw").exists()
+
+
+def _dot_precisions(jaxpr) -> list[str]:
+    """The precision of every dot_general in a jaxpr, sub-jaxprs (scan, jit, map) included."""
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            out.append(str(eqn.params["precision"]))
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, tuple | list) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    out += _dot_precisions(inner)
+    return out
+
+
+def test_inference_is_traced_at_full_precision_and_training_at_the_default():
+    from vfjax.model import init_params
+    from vfjax.predict import _predict_fn
+    from vfjax.train import make_train
+
+    corpus, anns = toy_corpus()
+    data, _ = build_train_data(corpus, anns, CFG, n_stages=4)
+    trainer = make_train(CFG, data)
+    hp = HParams.from_config(CFG)
+    params = init_params(CFG.model, jax.random.key(0))
+    evaluate_ = jax.make_jaxpr(lambda p: trainer.evaluate(p, hp, data))(params).jaxpr
+    stacked = jax.tree.map(lambda a: a[None], params)
+    rows = jnp.arange(256, dtype=jnp.int32)
+    predict_ = jax.make_jaxpr(_predict_fn(CFG, 128))(
+        stacked, data.features, data.state, data.time, data.first_row, rows
+    ).jaxpr
+    for jaxpr in (evaluate_, predict_):
+        found = _dot_precisions(jaxpr)
+        assert found and all("HIGHEST" in p for p in found), found
+    state = trainer.init(hp)
+    epoch = jax.make_jaxpr(lambda s: trainer.epoch(s, hp, data))(state).jaxpr
+    found = _dot_precisions(epoch)
+    assert any("HIGHEST" not in p for p in found)  # the training steps: JAX's default
+
+
+def test_rocm_and_cuda_devices_are_told_apart(monkeypatch):
+    import vfjax.ops as ops
+
+    class Client:
+        platform_version = "rocm 6.2.41133"
+
+    class Device:
+        client = Client()
+        compute_capability = "gfx90a"
+
+    monkeypatch.delenv(MATMUL_ENV)
+    monkeypatch.setattr(ops.jax, "devices", lambda *a: [Device()])
+    monkeypatch.setattr(ops.jax, "default_backend", lambda: "gpu")
+    ops._machine_matmul.cache_clear()
+    try:
+        assert ops.machine_matmul() == ("bfloat16", "a ROCm GPU")
+        ops._machine_matmul.cache_clear()
+        Client.platform_version, Device.compute_capability = "PJRT C API\ncuda 12080", "7.0"
+        assert ops.machine_matmul()[0] == "float32"  # a V100
+    finally:
+        ops._machine_matmul.cache_clear()
+
+
+def test_every_process_trains_in_process_0s_pick(monkeypatch):
+    from jax.experimental import multihost_utils
+
+    import vfjax.run as run
+
+    f32 = override(CFG, ["model.matmul=float32"])
+    assert run._process_0s_matmul(f32) is f32  # one process: its own pick
+    monkeypatch.setattr(run.jax, "process_count", lambda: 2)
+    monkeypatch.setattr(multihost_utils, "broadcast_one_to_all", lambda x: np.int32(1))
+    assert run._process_0s_matmul(f32).model.matmul == "bfloat16"
+
+
+@pytest.mark.slow
+def test_a_resume_that_starts_over_or_reads_an_older_run(bf16_run, tmp_path, monkeypatch):
+    src, _, _, data, split, _, _ = bf16_run
+    members = stack_members([HParams.from_config(CFG, seed=s) for s in (0, 1)])
+    # No checkpoint yet: the run starts over, with this machine's pick, not the record's.
+    monkeypatch.setenv(MATMUL_ENV, "float32")
+    fresh = tmp_path / "fresh"
+    shutil.copytree(src, fresh)
+    shutil.rmtree(fresh / "checkpoints")
+    lines = []
+    fit(CFG, data, split, members, fresh, resume=True, max_epochs=1, log=lines.append)
+    assert "no checkpoint yet" in lines[0]
+    assert lines[1] == f"training matmuls in float32 (model.matmul=auto: {MATMUL_ENV}=float32)"
+    # A run from before the setting (no matmul in its config.json) trained in float32.
+    monkeypatch.setenv(MATMUL_ENV, "bfloat16")
+    old = tmp_path / "old"
+    shutil.copytree(src, old)
+    cfg = json.loads((old / "config.json").read_text())
+    del cfg["model"]["matmul"]
+    (old / "config.json").write_text(json.dumps(cfg))
+    lines = []
+    fit(CFG, data, split, members, old, resume=True, max_epochs=4, log=lines.append)
+    assert lines[0].startswith(
+        "training matmuls in float32 (model.matmul=auto: as the run started)"
+    )

@@ -82,7 +82,8 @@ def extract(
         int,
         typer.Option(
             help="Episodes decoded ahead of the encoder, in a thread (0: decode in line; "
-            "docs/benchmarks.md measures both on a CPU)."
+            "docs/benchmarks.md measures both on a CPU). Not with --ray: each actor decodes "
+            "its episode, then encodes it."
         ),
     ] = 1,
     ray: Annotated[
