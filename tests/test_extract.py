@@ -140,6 +140,23 @@ def test_v30_datasets_into_one_store_with_source_tags(v30, tmp_path):
         np.testing.assert_array_equal(data["intervention"][rows], np.asarray(expected, np.uint8))
 
 
+def test_decoding_in_line_or_ahead_writes_the_same_store(v30, tmp_path):
+    """`--decode-ahead 0` (in line) and the default 1 (the next episode in a thread)."""
+    rollouts, demos = v30
+    specs = [DatasetSpec.parse(f"{demos}=expert"), DatasetSpec.parse(f"{rollouts}=rollout")]
+    enc = encoder(TINY_VIEWS)
+    stores = {}
+    for ahead in (0, 1, 3):
+        opts = Options(progress=False, batch_size=8, prefetch=ahead)
+        extract(str(tmp_path / f"s{ahead}"), specs, TINY_VIEWS, enc, opts)
+        stores[ahead] = open_store(tmp_path / f"s{ahead}").load()
+    for ahead in (1, 3):
+        for name, array in stores[0].items():
+            np.testing.assert_array_equal(stores[ahead][name], array, err_msg=name)
+    with pytest.raises(ValueError, match="prefetch must be >= 0"):
+        Options(prefetch=-1)
+
+
 def test_v30_decoding_finds_each_episodes_own_frames(v30):
     """Episodes 1 and 2 start mid-file in v3.0's concatenated videos: the seek must land right."""
     ds = open_dataset(v30[0])
