@@ -41,6 +41,7 @@ import itertools
 import json
 import logging
 import os
+import signal
 import socket
 import threading
 import time
@@ -1000,11 +1001,29 @@ class CriticServer:
 
     async def serve(self) -> None:
         """Serve until `stop()` (or forever)."""
-        from websockets.asyncio.server import serve
 
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         limit = self.critic.options.max_message_bytes
+        # In the main thread (`vf serve`), Ctrl-C and SIGTERM stop the server through the loop's
+        # own handlers, which wake the loop whichever thread the signal lands on; asyncio.run's
+        # SIGINT handler runs only when the main thread next runs Python, which an idle loop
+        # blocked in epoll does not do if another thread took the signal (a `vf serve` was once
+        # seen not to stop within 60 s of a SIGINT). SIGTERM now closes sessions as Ctrl-C does.
+        signals = ()
+        if threading.current_thread() is threading.main_thread():
+            signals = (signal.SIGINT, signal.SIGTERM)
+            for sig in signals:
+                self._loop.add_signal_handler(sig, self._stop.set)
+        try:
+            await self._serve(limit)
+        finally:
+            for sig in signals:
+                self._loop.remove_signal_handler(sig)
+
+    async def _serve(self, limit: int) -> None:
+        from websockets.asyncio.server import serve
+
         async with serve(
             self._handler,
             self.host,
