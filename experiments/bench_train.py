@@ -101,16 +101,14 @@ def bench_jax(cfg, steps, repeats=3, rows=None):
 def sampling_share(cfg, data, trainer, hp, steps):
     """Time of the epoch's sampling + batch gathering alone (`Trainer.sample_batch`), per step."""
     from vfjax.data import row_labels
-    from vfjax.sampler import row_probabilities
+    from vfjax.train import sampling_probabilities
 
     hp1 = jax.tree.map(lambda x: x[0], hp)
 
     @jax.jit
     def gather_only(key):
         labels = row_labels(data, hp1.labels)
-        cdf = jnp.cumsum(
-            row_probabilities(data.group, data.is_train, data.takeover, hp1.takeover_share)
-        )
+        cdf = jnp.cumsum(sampling_probabilities(data, hp1))
 
         def step(acc, k):
             (f, index, state, time_f), rows = trainer.sample_batch(data, cdf, k)

@@ -130,6 +130,7 @@ def main(argv=None):
                 n, kind, m.get("takeover_share", "-"), m.get("beta", 1.0), m["seed"],
                 od.average_precision, od.auroc, od.detected_before_takeover_share,
                 od.median_takeover_lead_s, one.value.mse,
+                od.paper_detected_before_takeover_share, od.paper_median_takeover_lead_s,
             ])  # fmt: skip
         ens = evaluate(members_subset(pred, DEPLOYED), n_boot=args.n_boot)
         headline[n] = ens
@@ -151,7 +152,8 @@ def main(argv=None):
         "",
         *table(
             ["seq_len", "labels", "takeover share", "beta", "seed", "AP", "AUROC",
-             "before takeover", "median lead (s)", "val MSE"],
+             "before takeover", "median lead (s)", "val MSE",
+             "before takeover (paper's count)", "median lead (paper's, s)"],
             detail,
         ),
         "",
@@ -171,10 +173,15 @@ def main(argv=None):
                 ["average precision", best_manual[5], best_hil[5], ed.average_precision,
                  *PAPER["average_precision"]],
                 ["AUROC", best_manual[6], best_hil[6], ed.auroc, *PAPER["auroc"]],
-                ["detected before takeover", best_manual[7], best_hil[7],
-                 ed.detected_before_takeover_share, *PAPER["detected_before_takeover_share"]],
-                ["median lead (s)", best_manual[8], best_hil[8], ed.median_takeover_lead_s,
-                 *PAPER["median_takeover_lead_s"]],
+                ["detected before takeover (the paper's count)", best_manual[10], best_hil[10],
+                 ed.paper_detected_before_takeover_share,
+                 *PAPER["detected_before_takeover_share"]],
+                ["median lead over detected takeovers (s)", best_manual[11], best_hil[11],
+                 ed.paper_median_takeover_lead_s, *PAPER["median_takeover_lead_s"]],
+                ["detected before takeover (the project's count)", best_manual[7],
+                 best_hil[7], ed.detected_before_takeover_share, "", "", ""],
+                ["median lead, every matched alert (s)", best_manual[8], best_hil[8],
+                 ed.median_takeover_lead_s, "", "", ""],
                 ["val MSE", best_manual[9], best_hil[9], e.value.mse,
                  *PAPER["manual_val_mse"]],
             ],

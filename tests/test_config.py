@@ -119,5 +119,8 @@ def test_the_live_configuration_needs_no_episode_length():
 def test_label_config_becomes_traced_parameters():
     p = L.LabelParams.from_config(LabelConfig(shape="c-late", vbin_route="intervals"))
     assert int(p.shape) == L.SHAPE_NAMES.index("c-late")
-    assert bool(p.use_intervals) and bool(p.use_takeovers)
+    assert bool(p.use_intervals) and not bool(p.use_takeovers)
+    # Takeovers are the manual + intervention recipe's (paper-hil), not the default's.
+    assert get_config("paper-hil").labels.use_takeovers
+    assert not get_config("paper-main").labels.use_takeovers
     np.testing.assert_allclose(float(p.gamma), 0.99)

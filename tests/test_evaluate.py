@@ -13,7 +13,7 @@ from toy import toy_corpus, toy_store
 from vfjax.config import get_config, override
 from vfjax.data import build_train_data
 from vfjax.eval_run import write_metrics
-from vfjax.evaluate import EvaluatedRun, evaluate, read_metrics
+from vfjax.evaluate import EvaluatedRun, Metrics, evaluate, read_metrics
 from vfjax.formats.predictions import PREDICTION_COLUMNS
 from vfjax.predict import EpisodeInfo, Predictions, members_subset, mistake_segments, predict
 from vfjax.report import write_report
@@ -100,6 +100,7 @@ def golden_trace():
     return Predictions(cols, v_mc, p_fail, episodes, "dinov3-vit-s16 (golden)", 0.5)
 
 
+PAPER_KEYS = ["paper_detected_before_takeover_share", "paper_median_takeover_lead_s"]
 GOLDEN_HPARAMS = [
     {"seed": 0, "lr": 0.001, "label_shape": 0},
     {"seed": 1, "lr": 0.001, "label_shape": 2},
@@ -125,9 +126,21 @@ def test_metrics_json_keeps_its_bytes(tmp_path):
     for name, metrics in (("run", m), ("member-1", mm),
                           ("one-episode", evaluate(one, fpr=0.01, n_boot=0))):  # fmt: skip
         write_metrics(tmp_path / f"{name}.json", metrics)
-        assert (tmp_path / f"{name}.json").read_bytes() == (GOLDEN / f"{name}.json").read_bytes()
-        # ... and reads back to the same records.
-        assert read_metrics(GOLDEN / f"{name}.json") == metrics
+        # The golden files predate the paper's takeover counting, the detection record's last
+        # two keys: without them the file is the same, byte for byte ...
+        written = json.loads((tmp_path / f"{name}.json").read_text())
+        assert list(written["detection"])[-2:] == PAPER_KEYS
+        for key in PAPER_KEYS:
+            del written["detection"][key]
+        assert json.dumps(written, indent=2) + "\n" == (GOLDEN / f"{name}.json").read_text()
+        assert read_metrics(tmp_path / f"{name}.json") == metrics
+        # ... and an older file reads back to the same records, the new figures null.
+        older = replace(metrics.detection, **dict.fromkeys(PAPER_KEYS))
+        assert read_metrics(GOLDEN / f"{name}.json") == replace(metrics, detection=older)
+    # The golden run's takeover (3.5 s) is flagged 1 s late: no detection either way.
+    assert m.detection.median_takeover_lead_s == -1.0
+    assert m.detection.paper_detected_before_takeover_share == 0.0
+    assert m.detection.paper_median_takeover_lead_s is None
 
 
 def test_every_figure_on_a_hand_made_trace():
@@ -185,6 +198,69 @@ def test_a_takeover_counts_as_caught_when_an_alert_precedes_it():
     d = evaluate(pred, fpr=0.2, sustain=2, n_boot=0).detection
     assert d.takeovers == 1 and d.detected_before_takeover_share == 1.0
     assert d.median_takeover_lead_s == pytest.approx(1.0)
+
+
+def alerting(*episodes):
+    """Successes of 40 samples (0.5 s apart, 0 to 19.5 s), one per `(alert_from, takeover)`:
+    p_fail 0.9 from `alert_from` s to the end (None: never), 0.1 before. The 0.9 frames are the
+    positives, so every good frame scores 0.1 and any 0.9 alerts at the 5 % threshold; with
+    two samples to sustain, the alert is raised 0.5 s after `alert_from`."""
+    n, k = 40, len(episodes)
+    t = np.tile(np.arange(n) * 0.5, k)
+    alert = np.concatenate([t[:n] >= (a if a is not None else np.inf) for a, _ in episodes])
+    p = np.where(alert, 0.9, 0.1)
+    cols = {
+        "timestamp": t, "source": np.array(["hil"] * n * k), "takeover": np.zeros(n * k, bool),
+        "v_mc": 1 - p, "p_fail": p, "label_mc": np.full(n * k, 0.5),
+        "label_bin": (~alert).astype(float), "mask_bin": np.ones(n * k),
+    }  # fmt: skip
+    eps = [
+        EpisodeInfo(i, "hil", "success", "val", i * n, n, 20.0, takeover_starts=[tk])
+        for i, (_, tk) in enumerate(episodes)
+    ]
+    return Predictions(cols, cols["v_mc"][None], p[None], eps, RANDOM, 0.5)
+
+
+def test_an_alert_on_since_before_the_window_is_the_papers_detection_not_the_projects():
+    # Raised at 2.0 s, 12 s before the 14 s takeover, and still on at it: the paper counts it,
+    # its lead capped at the 10 s window (first on-sample inside it: 4.0 s); the project's
+    # counting matches only an alert that begins within the window.
+    d = evaluate(alerting((1.5, 14.0)), sustain=2, window_s=10.0, n_boot=0).detection
+    assert d.takeovers == 1
+    assert d.paper_detected_before_takeover_share == 1.0
+    assert d.paper_median_takeover_lead_s == 10.0
+    assert d.detected_before_takeover_share == 0.0 and d.median_takeover_lead_s is None
+
+
+def test_an_alert_after_the_takeover_has_a_negative_lead_only_in_the_projects_counting():
+    # Raised at 15.0 s, 1 s after the takeover.
+    d = evaluate(alerting((14.5, 14.0)), sustain=2, n_boot=0).detection
+    assert d.detected_before_takeover_share == 0.0 and d.median_takeover_lead_s == -1.0
+    assert d.paper_detected_before_takeover_share == 0.0
+    assert d.paper_median_takeover_lead_s is None  # over detected takeovers only: none
+
+
+def test_the_papers_median_lead_is_over_the_detected_takeovers(tmp_path):
+    # One takeover flagged 2 s before (raised at 12.0 s), one never flagged.
+    pred = alerting((11.5, 14.0), (None, 14.0))
+    m = evaluate(pred, sustain=2, n_boot=0)
+    d = m.detection
+    assert d.takeovers == 2
+    assert d.paper_detected_before_takeover_share == 0.5
+    assert d.paper_median_takeover_lead_s == 2.0
+    assert d.detected_before_takeover_share == 0.5 and d.median_takeover_lead_s == 2.0
+    report = write_report(tmp_path, pred, m, run_dir=tmp_path).read_text()
+    assert "| flagged before takeover, the paper's way | 0.500 |" in report
+    assert "| median lead before takeover, the paper's way | 2.000 s |" in report
+
+
+def test_a_metrics_json_from_before_the_papers_takeover_counting_still_loads():
+    d = json.loads((GOLDEN / "run.json").read_text())
+    assert not set(PAPER_KEYS) & set(d["detection"])
+    det = Metrics.from_dict(d).detection
+    assert det.paper_detected_before_takeover_share is None
+    assert det.paper_median_takeover_lead_s is None
+    assert det.median_takeover_lead_s == -1.0  # the project's figures as the file has them
 
 
 def test_bootstrap_intervals_bracket_the_estimate():

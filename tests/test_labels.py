@@ -241,7 +241,7 @@ def test_interval_route_falls_back_to_the_single_point_without_intervals():
 def test_severity_dips_v_mc_with_a_trapezoid_over_its_interval():
     t = np.arange(40) * 0.5
     ep = L.pack_episode(40, t, success=True, n_stages=4, intervals=((8.0, 12.0, 0.4),))
-    out = L.episode_labels(ep, L.LabelParams.create(dip_ramp_s=1.0))
+    out = L.episode_labels(ep, L.LabelParams.create(dip_ramp_s=1.0, use_intervals=True))
     factor = np.asarray(out.v_mc) / v_mc(40, 4)
     want = np.ones(40)
     want[t == 8.5] = want[t == 11.5] = 1 - 0.4 * 0.5  # half-way up / down the 1 s ramps
@@ -257,7 +257,8 @@ def test_takeover_lead_shift_ignore_mask_and_weight_on_hand_made_flags():
     flag[12:16] = True  # takeover on [6.0, 8.0)
     flag[28:30] = True  # takeover on [14.0, 15.0)
     ep = L.pack_episode(40, t, success=True, n_stages=4, takeover=flag)
-    out = L.episode_labels(ep, L.LabelParams.create(lead_s=1.5, ambiguous_s=5.0))
+    p = L.LabelParams.create(lead_s=1.5, ambiguous_s=5.0, use_takeovers=True)
+    out = L.episode_labels(ep, p)
     v_bin = np.ones(40)
     v_bin[9:16] = 0  # [6.0 - 1.5, 8.0) = [4.5, 8.0): k = 9 .. 15
     v_bin[25:30] = 0  # [14.0 - 1.5, 15.0) = [12.5, 15.0): k = 25 .. 29
@@ -282,12 +283,36 @@ def test_takeover_running_to_the_episode_end_and_from_the_first_frame():
     flag[:3] = True
     flag[16:] = True
     ep = L.pack_episode(20, t, success=True, n_stages=4, takeover=flag, duration=10.0)
-    out = L.episode_labels(ep, L.LabelParams.create())
+    out = L.episode_labels(ep, L.LabelParams.create(use_takeovers=True))
     want = np.ones(20)
     want[:3] = 0
     want[13:] = 0  # lead 1.5 s before the onset at 8.0 s
     np.testing.assert_array_equal(out.v_bin, want)
     assert np.all(np.asarray(out.v_mc) <= v_mc(20, 4) + 1e-7)
+
+
+def test_the_default_labels_read_neither_takeovers_nor_severity():
+    # Issue 20's couplings: the paper's headline recipe (paper-main: single-point V_bin, no
+    # intervention supervision) gives the same targets whatever takeover flags and severity
+    # rows the dataset carries; only paper-hil's interval route and takeovers read them.
+    from vfjax.config import get_config
+
+    t = np.arange(40) * 0.5
+    flag = (t >= 6.0) & (t < 8.0)
+    plain = L.pack_episode(40, t, success=False, n_stages=4, stages_done=2, t_fail=12.0)
+    marked = L.pack_episode(
+        40, t, success=False, n_stages=4, stages_done=2, t_fail=12.0,
+        intervals=((3.0, 5.0, 0.8),), takeover=flag,
+    )  # fmt: skip
+    main = L.LabelParams.from_config(get_config("paper-main").labels)
+    a, b = L.episode_labels(plain, main), L.episode_labels(marked, main)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    hil = L.episode_labels(marked, L.LabelParams.from_config(get_config("paper-hil").labels))
+    assert np.all(np.asarray(hil.v_bin)[(t >= 4.5) & (t < 8.0)] == 0)  # lead 1.5 s + segment
+    np.testing.assert_array_equal(np.asarray(hil.weight), np.where(flag, 0.5, 1.0))
+    dip = np.asarray(hil.v_mc)[8] / v_mc(40, 4, 2)[8]  # t = 4.0 s: the 0.8 interval's bottom
+    np.testing.assert_allclose(dip, 1 - 0.8, rtol=1e-5)
 
 
 @settings(max_examples=60, deadline=None)
@@ -299,7 +324,7 @@ def test_takeover_targets_match_the_segment_by_segment_transcription(flags, stri
     n = len(flags)
     t = (np.arange(n) * stride).astype(np.float32)
     ep = L.pack_episode(n, t, success=True, n_stages=4, takeover=np.array(flags), length=PAD)
-    out = _jit_labels(ep, L.LabelParams.create())
+    out = _jit_labels(ep, L.LabelParams.create(use_takeovers=True))
     v_bin, mask = labels_np.takeover_targets(flags, t.tolist())
     np.testing.assert_array_equal(np.asarray(out.v_bin)[:n], v_bin)
     np.testing.assert_array_equal(np.asarray(out.bin_mask)[:n], mask)
@@ -326,6 +351,8 @@ def test_labels_from_an_annotation_row():
     by_interval = L.episode_labels(ep, L.LabelParams.create(use_intervals=True))
     bad = ((t >= 4.0) & (t < 6.0)) | (t >= 9.0)
     np.testing.assert_array_equal(np.asarray(by_interval.v_bin)[:30], (~bad).astype(np.float32))
-    assert np.asarray(single.v_mc)[10] < v_mc(30, 4, 2)[10]  # the severity-0.5 dip at 5 s
+    # The severity-0.5 dip at 5 s on the interval route; the single point reads no interval.
+    assert np.asarray(by_interval.v_mc)[10] < v_mc(30, 4, 2)[10]
+    np.testing.assert_allclose(np.asarray(single.v_mc)[:30], v_mc(30, 4, 2), rtol=1e-6)
     with pytest.raises(ValueError, match="episode 3 failed but has no completed-stage count"):
         L.inputs_from_annotation(EpisodeAnnotation(episode=3, outcome="failure"), t, 4)

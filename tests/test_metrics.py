@@ -99,6 +99,31 @@ def test_sustained_alerts_and_onset_lead():
     assert again.lead_s == 0.5 and again.alert_index == 9
 
 
+def test_takeover_detection_as_the_paper_counts_it():
+    t = np.arange(40) * 0.5  # 0 to 19.5 s
+    # A sustained alert raised at 2.0 s, 12 s before the 14 s takeover, still on at it: detected
+    # under the paper's counting, its lead the first on-sample of the 10 s window (4.0 s) ...
+    early = (t >= 1.5).astype(float)
+    (hit,) = M.takeover_detection_paper(t, early, [14.0], 0.5, min_samples=2, window_s=10.0)
+    assert hit == M.PaperTakeoverMatch(onset=14.0, detected=True, lead_s=10.0)
+    # ... and not under the project's, which matches only an alert beginning in its window.
+    (old,) = M.onset_detection(t, early, [14.0], 0.5, min_samples=2, window_s=10.0)
+    assert not old.before and np.isnan(old.lead_s)
+    # An alert raised 1 s after the takeover: the project's lead is -1 s, the paper's a miss.
+    late = (t >= 14.5).astype(float)
+    (miss,) = M.takeover_detection_paper(t, late, [14.0], 0.5)
+    assert not miss.detected and np.isnan(miss.lead_s)
+    assert M.onset_detection(t, late, [14.0], 0.5)[0].lead_s == -1.0
+    # An alert on only at the takeover's own sample is not before it; one that ended within the
+    # window still counts; a single-sample blip is no alert.
+    (at,) = M.takeover_detection_paper(t, (t >= 13.5).astype(float), [14.0], 0.5)
+    assert not at.detected
+    (ended,) = M.takeover_detection_paper(t, ((t >= 8.0) & (t < 10.0)).astype(float), [14.0], 0.5)
+    assert ended.detected and ended.lead_s == 5.5
+    (blip,) = M.takeover_detection_paper(t, (t == 12.0).astype(float), [14.0], 0.5)
+    assert not blip.detected
+
+
 def test_false_alarms_per_minute():
     t = np.arange(240) * 0.5  # two minutes
     p = np.zeros(240)

@@ -11,7 +11,7 @@ from vfjax.config import get_config, override
 from vfjax.data import GROUPS, build_train_data
 from vfjax.run import RunExistsError, fit, load_best_params, members_epoch, traced
 from vfjax.sampler import row_probabilities, sample_rows
-from vfjax.train import HParams, make_train, stack_members
+from vfjax.train import HParams, make_train, sampling_probabilities, stack_members
 
 CFG = override(get_config("tiny"), ["train.max_epochs=8", "train.patience=8", "train.lr=0.001"])
 
@@ -29,7 +29,9 @@ def members(*seeds):
 # One epoch (20 steps of 32 windows) of the `tiny` configuration on the toy corpus, seed 0, on a
 # CPU, as the code computed it when this test was written: a change to any number of the
 # training program (labels, sampler, windows, model, dropout draws, loss, AdamW, schedule, keys,
-# validation) shows here. Biases start at zero, so theirs are the training's alone.
+# validation) shows here. Biases start at zero, so theirs are the training's alone. The labels
+# use the toy corpus's takeovers (labels.use_takeovers, off by default), so that the takeover
+# targets and the sampler's cap are pinned too.
 GOLDEN_KEY = [928981903, 3453687069]  # the state's key data: split(key(0))[1]
 GOLDEN_METRICS = {
     "loss": 0.8974248170852661,
@@ -49,7 +51,7 @@ GOLDEN_PARAMS = {  # (path, flat index): value
 
 
 def test_one_epoch_of_tiny_gives_the_golden_numbers():
-    cfg = get_config("tiny")
+    cfg = override(get_config("tiny"), ["labels.use_takeovers=true"])
     corpus, anns = toy_corpus()
     with jax.default_device(jax.devices("cpu")[0]):
         data, _ = build_train_data(corpus, anns, cfg, n_stages=4)
@@ -154,6 +156,39 @@ def test_sampler_balances_groups_and_caps_takeovers():
     assert not np.any(np.asarray(rows) >= 100)
     np.testing.assert_allclose(np.mean(np.asarray(rows) >= 95), 0.1, atol=0.01)
     assert GROUPS[1] == "expert-fail"  # the empty group dropped out above
+
+
+def test_takeover_frames_are_ordinary_frames_unless_the_labels_use_takeovers(toy):
+    # A store with an intervention column, trained under the default (paper-main's) labels:
+    # no takeover target, weight or dip, and the sampler's takeover cap does not apply.
+    from vfjax.data import row_labels
+    from vfjax.labels import LabelParams
+
+    data, _ = toy
+    flag = np.asarray(data.takeover)
+    assert flag.any()  # the toy corpus has takeovers
+    unflagged = data.replace(
+        takeover=jnp.zeros_like(data.takeover),
+        episodes=data.episodes.replace(takeover=jnp.zeros_like(data.episodes.takeover)),
+    )
+    for cfg, uses in ((CFG, False), (override(CFG, ["labels.use_takeovers=true"]), True)):
+        lab = LabelParams.from_config(cfg.labels)
+        a, b = row_labels(data, lab), row_labels(unflagged, lab)
+        same = all(
+            np.array_equal(np.asarray(x), np.asarray(y))
+            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+        )
+        assert same != uses
+        if not uses:
+            assert np.all(np.asarray(a.weight)[np.asarray(a.valid)] == 1.0)
+    free = row_probabilities(data.group, data.is_train, jnp.zeros_like(flag), jnp.float32(1.0))
+    assert float(free[flag].sum()) > 0.02  # what the toy's takeover frames get uncapped
+    for cfg, uses in ((CFG, False), (override(CFG, ["labels.use_takeovers=true"]), True)):
+        p = sampling_probabilities(data, HParams.from_config(cfg, takeover_share=0.01))
+        if uses:
+            np.testing.assert_allclose(float(p[flag].sum()), 0.01, rtol=1e-4)  # capped
+        else:
+            np.testing.assert_allclose(np.asarray(p), np.asarray(free), rtol=1e-6)
 
 
 def test_losses_match_hand_computed_values():

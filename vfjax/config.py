@@ -59,7 +59,9 @@ class LabelConfig:
     gamma: float = 0.99  # horizon discount per sample (paper: 0.99 in all experiments)
     rho: float = 0.25  # C-late: share of the pre-failure window that diverges (paper: 0.25)
     vbin_route: str = "single-point"  # V_bin from "single-point" t_fail or mistake "intervals"
-    use_takeovers: bool = True  # add intervention-derived segments from the takeover flag
+    # Learn from the dataset's takeover flag (intervention-derived segments, their sampling
+    # cap): the paper's manual + intervention recipe only (paper-hil), so off by default.
+    use_takeovers: bool = False
     lead_s: float = 1.5  # lambda: takeover V_bin target starts this much before the flag
     ambiguous_s: float = 5.0  # run-up before a takeover left out of the binary loss
     takeover_weight: float = 0.5  # V_mc regression weight on takeover frames (paper: 0.5)
@@ -389,7 +391,7 @@ register(
             "The simulated ALOHA benchmark: three cameras + three gripper ROIs of a small "
             "DINOv3 (384-dim CLS), 4 task stages, V_bin from intervals and takeovers."
         ),
-        labels=LabelConfig(vbin_route="intervals"),
+        labels=LabelConfig(vbin_route="intervals", use_takeovers=True),
         model=ModelConfig(view_dim=384),
         data=DataConfig(task="transfer-cube"),
     )

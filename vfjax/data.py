@@ -216,6 +216,47 @@ def n_train_rows(data: TrainData) -> int:
     return int(np.asarray(data.is_train).sum())
 
 
+def describe_supervision(cfg: Config, corpus: Corpus, annotations: Mapping[int, object]) -> str:
+    """One line on what the run learns from: the `V_bin` route and whether the dataset's mistake
+    intervals and takeover flags are used, with how many of each the data holds (so that a flag
+    left unused is said, not silent)."""
+    lab = cfg.labels
+    annotated = [ep for ep in corpus.episodes if ep.episode in annotations]
+    with_intervals = sum(
+        bool(getattr(annotations[ep.episode], "intervals", ())) for ep in annotated
+    )
+    flagged = [
+        int(corpus.takeover[ep.first_row : ep.first_row + ep.n_rows].sum()) for ep in annotated
+    ]
+    frames, episodes = sum(flagged), sum(f > 0 for f in flagged)
+    if lab.vbin_route == "intervals":
+        route = (
+            f"V_bin from mistake intervals ({with_intervals} episodes have some; the others "
+            "by their single point), V_mc dipped by the intervals' severity"
+        )
+    else:
+        route = "V_bin from the single-point t_fail" + (
+            f" (the mistake intervals of {with_intervals} episodes are not used: "
+            "labels.vbin_route=intervals uses them)"
+            if with_intervals
+            else ""
+        )
+    if lab.use_takeovers:
+        took = (
+            f"takeovers used: {frames} flagged frames in {episodes} episodes (lead "
+            f"{lab.lead_s:g} s, run-up {lab.ambiguous_s:g} s masked, V_mc weight "
+            f"{lab.takeover_weight:g}, sampling mass capped at {cfg.train.takeover_share:.0%})"
+        )
+    elif frames:
+        took = (
+            f"takeovers not used: the data flags {frames} frames in {episodes} episodes "
+            "(labels.use_takeovers=true or --config paper-hil learns from them)"
+        )
+    else:
+        took = "takeovers not used (the data flags none)"
+    return f"supervision: V_mc {lab.shape}; {route}; {took}"
+
+
 def describe(split: Split) -> str:
     return f"{len(split.train)} training episodes, {len(split.val)} validation episodes" + (
         f", {len(split.left_out)} left out (outcome unknown)" if split.left_out else ""

@@ -10,6 +10,7 @@ critic (docs/evaluation.md says what each one means):
 - detection on `p_fail = 1 - V_bin`, mistake frames positive and ignore-masked frames left out:
   AUROC, average precision, the threshold of a matched per-frame false-positive rate (5 %), and
   at it the onsets detected before they begin, the median lead of the first sustained alert,
+  the same against takeover starts, counted both the project's way and the paper's (Table IV),
   false alarms per minute; episode-level detection as SAFE reports it; a split-conformal
   threshold and its coverage on held-out episodes.
 - bootstrap confidence intervals over validation episodes for every headline figure.
@@ -125,6 +126,12 @@ class DetectionMetrics(_Record):
     false_alarms_per_minute: float | None
     sustain_samples: int
     window_s: float
+    # The takeovers counted as the paper's Table IV counts them (`M.takeover_detection_paper`):
+    # a sustained alert on at any sample of the window before the takeover (one raised earlier
+    # and still on counts), the median lead over the detected takeovers only (positive). Last
+    # and defaulted so that a metrics.json written before them still loads.
+    paper_detected_before_takeover_share: float | None = None
+    paper_median_takeover_lead_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -371,6 +378,18 @@ def _onsets(
     return out
 
 
+def _paper_takeovers(eps, cols, p_fail, threshold, sustain, window_s) -> list[M.PaperTakeoverMatch]:
+    """The takeover starts of every episode, counted as the paper counts them."""
+    out = []
+    for ep in eps:
+        if ep.takeover_starts:
+            out += M.takeover_detection_paper(
+                cols["timestamp"][ep.rows], p_fail[ep.rows], ep.takeover_starts, threshold,
+                min_samples=sustain, window_s=window_s,
+            )  # fmt: skip
+    return out
+
+
 def _false_alarms(eps, cols, p_fail, threshold, sustain, matched):
     """Sustained alerts beginning on good frames, over the good frames' time; alerts matched to
     an onset or a takeover (`matched`: episode -> sample indices) are early warnings, not false."""
@@ -428,8 +447,12 @@ def evaluate(
     onsets = _onsets(eps, cols, p_fail, threshold, sustain, window_s)
     leads = [o.lead_s for _, o in onsets if np.isfinite(o.lead_s)]
     # The paper's Table IV: was the takeover itself (the operator's reaction) preceded by an alert?
+    # Counted twice: the project's way (the first alert that begins within the window, late ones
+    # with a negative lead) and the paper's (an alert on in the window before; leads positive).
     takeovers = _onsets(eps, cols, p_fail, threshold, sustain, window_s, takeovers=True)
     t_leads = [o.lead_s for _, o in takeovers if np.isfinite(o.lead_s)]
+    paper = _paper_takeovers(eps, cols, p_fail, threshold, sustain, window_s)
+    p_leads = [o.lead_s for o in paper if o.detected]
     matched: dict[int, set[int]] = {}
     for episode, o in onsets + takeovers:
         if o.alert_index >= 0:
@@ -460,6 +483,10 @@ def evaluate(
         false_alarms_per_minute=alarms / minutes if minutes > 0 else math.nan,
         sustain_samples=sustain,
         window_s=window_s,
+        paper_detected_before_takeover_share=(
+            float(np.mean([o.detected for o in paper])) if paper else math.nan
+        ),
+        paper_median_takeover_lead_s=float(np.median(p_leads)) if p_leads else math.nan,
     )
 
     # Episode level, as SAFE reports failure detection: is a failed rollout flagged at all, and

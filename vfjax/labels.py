@@ -6,11 +6,12 @@ ones; `episode_labels` turns its annotations into the four per-frame training ta
 - `v_mc`: the smooth value target. Successes follow the rising Monte Carlo curve
   `gamma^(N-1-k)` (paper Eq. label_success); failures follow one of the registered failure
   shapes (`SHAPES`), chosen by a *traced* index so that one compiled program holds them all.
-  Severity-weighted mistake intervals and takeover segments dip it multiplicatively with a
-  trapezoid (`trapezoid`).
+  Severity-weighted mistake intervals (on the interval route only) and takeover segments (when
+  the labels use takeovers) dip it multiplicatively with a trapezoid (`trapezoid`).
 - `v_bin`: the sharp good-state target (1 = good, 0 = mistake). Single-point route:
   `1{t < t_fail}`; interval route: 0 inside any annotated interval (Eq. label_vbin). Takeover
-  segments are 0 from `lead_s` before their onset to their end.
+  segments (`use_takeovers`, off by default: the paper's manual + intervention recipe only)
+  are 0 from `lead_s` before their onset to their end.
 - `bin_mask`: 1 where the binary loss counts; the ambiguous run-up
   `[t_start - ambiguous_s, t_start - lead_s)` before each takeover is left out.
 - `weight`: the per-frame `V_mc` regression weight (`takeover_weight` on takeover frames).
@@ -140,7 +141,8 @@ class LabelParams:
     takeover_weight: Array  # V_mc regression weight on takeover frames (paper: 0.5)
     takeover_severity: Array  # depth of the V_mc dip over a takeover segment
     dip_ramp_s: Array  # ramp of the trapezoid dip at each end of an interval
-    use_intervals: Array  # bool: V_bin from mistake intervals (True) or the single point (False)
+    use_intervals: Array  # bool: V_bin (and the severity dips) from mistake intervals, or the
+    # single point (False: the intervals are not read)
     use_takeovers: Array  # bool: add takeover-derived segments (False ignores the flag)
 
     @classmethod
@@ -256,8 +258,10 @@ def episode_labels(ep: EpisodeInputs, p: LabelParams) -> Labels:
     by_interval = ~jnp.any(in_interval, axis=0)
     v_bin = jnp.where(p.use_intervals & has_intervals, by_interval, single)
 
-    # Severity dip: V_mc * prod_j (1 - severity_j * trapezoid_j).
-    sev = jnp.nan_to_num(ep.severity)[:, None]
+    # Severity dip: V_mc * prod_j (1 - severity_j * trapezoid_j), on the interval route only:
+    # the single-point route (the paper's headline recipe) takes neither V_bin nor V_mc from
+    # the interval table.
+    sev = jnp.where(p.use_intervals, jnp.nan_to_num(ep.severity), 0.0)[:, None]
     dips = 1.0 - sev * trapezoid(ep.t[None], starts, ends, p.dip_ramp_s)
     v_mc = v_mc * jnp.prod(jnp.where(jnp.isnan(starts), 1.0, dips), axis=0)
 

@@ -5,8 +5,9 @@ on failed episodes and their separation `Delta V`. Detection on the binary head,
 frames as positives (`p_fail = 1 - V_bin` the score) and ignore-masked frames left out: AUROC,
 average precision, the threshold of a matched per-frame false-positive rate, and, at that
 threshold, onsets detected before they begin, the lead of the first sustained alert, and false
-alarms per minute. Beyond the paper: value-order correlation on successes (GVL's VOC), a
-split-conformal alert threshold, and bootstrap confidence intervals over episodes.
+alarms per minute; takeovers are also counted the way the paper's Table IV counts them.
+Beyond the paper: value-order correlation on successes (GVL's VOC), a split-conformal alert
+threshold, and bootstrap confidence intervals over episodes.
 """
 
 from __future__ import annotations
@@ -171,6 +172,40 @@ def onset_detection(
                 alert_index=int(hits[0]) if len(hits) else -1,
             )
         )
+    return out
+
+
+@dataclass(frozen=True)
+class PaperTakeoverMatch:
+    """One takeover start counted as the paper's Table IV counts it."""
+
+    onset: float  # s
+    detected: bool  # a sustained alert was on at some sample of `[onset - window_s, onset)`
+    lead_s: float  # onset minus the first such sample's time, in (0, window_s]; NaN if none
+
+
+def takeover_detection_paper(
+    t: np.ndarray,
+    p_fail: np.ndarray,
+    onsets: Sequence[float],
+    threshold: float,
+    *,
+    min_samples: int = 2,
+    window_s: float = 10.0,
+) -> list[PaperTakeoverMatch]:
+    """For each takeover start of one episode, the paper's "detected before takeover": was a
+    sustained alert (`sustained_alerts`, the same rule) on at any sample in `[onset - window_s,
+    onset)`? An alert raised earlier and still on when the window opens counts (unlike
+    `onset_detection`, which matches only alerts that *begin* in its window). The lead is the
+    onset minus the first sample in that window where the alert is on, so it is positive by
+    construction, at most `window_s`; NaN when not detected."""
+    t = np.asarray(t, float)
+    on = sustained_alerts(np.asarray(p_fail) >= threshold, min_samples)
+    out = []
+    for onset in onsets:
+        hits = np.flatnonzero(on & (t >= onset - window_s) & (t < onset))
+        lead = float(onset - t[hits[0]]) if len(hits) else float("nan")
+        out.append(PaperTakeoverMatch(onset=float(onset), detected=bool(len(hits)), lead_s=lead))
     return out
 
 

@@ -266,9 +266,19 @@ def write_report(
         "either side |",
         f"| median lead | {fmt(d.median_lead_s)} s | onset time minus the first sustained "
         "alert that began within the window (positive: the alert came first) |",
-        f"| flagged before takeover | {fmt(d.detected_before_takeover_share)} | the paper's "
-        f"Table IV row: share of the {d.takeovers} operator takeovers with a sustained alert "
-        f"before them; median lead {fmt(d.median_takeover_lead_s)} s |",
+        f"| flagged before takeover | {fmt(d.detected_before_takeover_share)} | Table IV's "
+        f"question, counted as above: share of the {d.takeovers} operator takeovers whose "
+        f"first sustained alert beginning within {d.window_s:.0f} s either side came before "
+        f"them; median lead {fmt(d.median_takeover_lead_s)} s over every takeover flagged in "
+        "the window, late alerts negative |",
+        f"| flagged before takeover, the paper's way | "
+        f"{fmt(d.paper_detected_before_takeover_share)} | Table IV as the paper counts it: "
+        f"share of the {d.takeovers} takeovers with a sustained alert on at any point in the "
+        f"{d.window_s:.0f} s before them (one raised earlier and still on counts) |",
+        f"| median lead before takeover, the paper's way | "
+        f"{fmt(d.paper_median_takeover_lead_s)} s | takeover time minus the first moment in "
+        f"those {d.window_s:.0f} s with the alert on, over the detected takeovers only: "
+        "positive by construction |",
         f"| false alarms per minute | {fmt(d.false_alarms_per_minute)} | sustained alerts "
         f"starting on good frames ({d.false_alarms} in {fmt(d.negative_minutes)} min); "
         "an alert matched to an onset or takeover is its early warning, not a false alarm |",

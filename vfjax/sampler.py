@@ -3,7 +3,8 @@
 Each non-empty group of {expert-success, expert-fail, rollout-success, rollout-fail} gets the
 same share of the sampling mass, spread uniformly over its training rows; empty groups drop out.
 Takeover rows are then capped at `takeover_share` of the mass (the paper: about 20 %), the rest
-rescaled to fill it. Drawing a batch is a pure function of a key: a binary search of uniforms in
+rescaled to fill it; the training program passes the takeover flag only where the labels use
+takeovers (`labels.use_takeovers`), so elsewhere the cap never applies. Drawing a batch is a pure function of a key: a binary search of uniforms in
 the cumulative distribution, so a step samples with no host round trip.
 """
 

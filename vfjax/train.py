@@ -120,6 +120,14 @@ class Trainer:
     n_val: int
 
 
+def sampling_probabilities(data: TrainData, hp: HParams) -> jax.Array:
+    """The grouped balanced sampler's row probabilities for one member (`row_probabilities`).
+    The takeover cap applies only where the labels use takeovers (paper-hil); elsewhere a
+    takeover frame is sampled as any other frame of its group."""
+    takeover = data.takeover & hp.labels.use_takeovers
+    return row_probabilities(data.group, data.is_train, takeover, hp.takeover_share)
+
+
 def _schedule(cfg: Config, steps_per_epoch: int):
     """Linear warm-up over `warmup_epochs`, then cosine to zero at `max_epochs` (unit peak)."""
     t = cfg.train
@@ -198,7 +206,7 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
 
     def epoch(state: TrainState, hp: HParams, data: TrainData):
         labels = row_labels(data, hp.labels)
-        p = row_probabilities(data.group, data.is_train, data.takeover, hp.takeover_share)
+        p = sampling_probabilities(data, hp)
         cdf = jnp.cumsum(p)
         tx = _optimizer(cfg, hp, steps_per_epoch)
 
