@@ -345,15 +345,16 @@ class ViewEncoder:
         resolution: int,
         device: torch.device | str = "cpu",
         bf16: bool = False,
-        tf32: bool = True,
+        tf32: bool = False,
     ):
         check_resolution(resolution, model.config.patch_size)
         self.device = torch.device(device)
         self.model = model.to(self.device)
         self.views, self.resolution, self.bf16 = views, resolution, bf16
         if self.device.type == "cuda":
-            # TF32 for the float32 matmuls and convolutions (the paper's zero-risk 2.7x); a
-            # process-wide switch, which is what torch offers.
+            # TF32 for the float32 matmuls and convolutions (the paper's zero-risk 2.7x, which
+            # the server takes by default); off by default here, since the paper's offline
+            # feature build is float32. A process-wide switch, which is what torch offers.
             torch.backends.cuda.matmul.allow_tf32 = tf32
             torch.backends.cudnn.allow_tf32 = tf32
         compute = (

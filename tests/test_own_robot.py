@@ -190,6 +190,12 @@ def test_the_whole_job_on_a_robot_of_its_own(shared_dir, tmp_path, vf_exe):
     res = run("train", store, "--out", run_dir, "--config", "paper-live", *common, *small)
     ok(res)
     assert "task 'pick-bottle': reach, grasp, lift" in res.stdout
+    # paper-live's labels: the single point, and it says what of the data it leaves unused.
+    assert (
+        "supervision: V_mc mc-smooth; V_bin from the single-point t_fail (the mistake intervals "
+        "of 2 episodes are not used: labels.vbin_route=intervals uses them); takeovers not used "
+        "(the data flags none)"
+    ) in res.stdout
     assets = json.loads((run_dir / "assets.json").read_text())
     assert assets["task_stages"]["stages"] == ["reach", "grasp", "lift"]
     assert sorted(assets["split"]["val"]) == [1, 3]

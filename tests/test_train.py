@@ -8,7 +8,7 @@ from toy import toy_corpus
 
 from vfjax import losses
 from vfjax.config import get_config, override
-from vfjax.data import GROUPS, build_train_data
+from vfjax.data import GROUPS, build_train_data, describe_supervision
 from vfjax.run import RunExistsError, fit, load_best_params, members_epoch, traced
 from vfjax.sampler import row_probabilities, sample_rows
 from vfjax.train import HParams, make_train, sampling_probabilities, stack_members
@@ -181,6 +181,15 @@ def test_takeover_frames_are_ordinary_frames_unless_the_labels_use_takeovers(toy
         assert same != uses
         if not uses:
             assert np.all(np.asarray(a.weight)[np.asarray(a.valid)] == 1.0)
+    corpus, anns = toy_corpus()
+    n_flag = int(corpus.takeover.sum())
+    n_eps = sum(
+        bool(corpus.takeover[e.first_row : e.first_row + e.n_rows].any()) for e in corpus.episodes
+    )
+    said = describe_supervision(CFG, corpus, anns)
+    assert f"takeovers not used: the data flags {n_flag} frames in {n_eps} episodes" in said
+    said = describe_supervision(override(CFG, ["labels.use_takeovers=true"]), corpus, anns)
+    assert f"takeovers used: {n_flag} flagged frames in {n_eps} episodes" in said
     free = row_probabilities(data.group, data.is_train, jnp.zeros_like(flag), jnp.float32(1.0))
     assert float(free[flag].sum()) > 0.02  # what the toy's takeover frames get uncapped
     for cfg, uses in ((CFG, False), (override(CFG, ["labels.use_takeovers=true"]), True)):
@@ -189,6 +198,38 @@ def test_takeover_frames_are_ordinary_frames_unless_the_labels_use_takeovers(toy
             np.testing.assert_allclose(float(p[flag].sum()), 0.01, rtol=1e-4)  # capped
         else:
             np.testing.assert_allclose(np.asarray(p), np.asarray(free), rtol=1e-6)
+
+
+def test_the_hil_episode_share_sets_the_takeover_episodes_mass(toy):
+    # train.takeover_share_of=hil-episodes (paper-hil's): every row of an episode with a
+    # takeover, flagged or not, together gets exactly takeover_share of the mass, up or down;
+    # the frame cap of the default reading never binds on the toy's takeovers at 0.3.
+    data, _ = toy
+    first, flag = np.asarray(data.first_row), np.asarray(data.takeover)
+    hil_rows = np.isin(first, first[flag])
+    train = np.asarray(data.is_train)
+    assert (hil_rows & ~flag & train).any()  # the episodes' unflagged rows count too
+    on = override(CFG, ["labels.use_takeovers=true"])
+    for share in (0.1, 0.3, 0.6):
+        hp = HParams.from_config(on, takeover_share=share)
+        p = np.asarray(sampling_probabilities(data, hp, "hil-episodes"))
+        np.testing.assert_allclose(p[hil_rows].sum(), share, rtol=1e-4)
+        np.testing.assert_allclose(p.sum(), 1.0, rtol=1e-5)
+        assert np.all(p[~train] == 0)
+    free = np.asarray(sampling_probabilities(data, HParams.from_config(on, takeover_share=1.0)))
+    capped = np.asarray(sampling_probabilities(data, HParams.from_config(on, takeover_share=0.3)))
+    np.testing.assert_allclose(capped, free, rtol=1e-6)  # the frame cap: 0.3 does not bind
+    # Without takeover labels neither reading moves the sampler.
+    off = HParams.from_config(CFG, takeover_share=0.3)
+    np.testing.assert_allclose(
+        np.asarray(sampling_probabilities(data, off, "hil-episodes")), free_of(data), rtol=1e-6
+    )
+
+
+def free_of(data):
+    return np.asarray(
+        row_probabilities(data.group, data.is_train, jnp.zeros_like(data.takeover), 1.0)
+    )
 
 
 def test_losses_match_hand_computed_values():

@@ -87,6 +87,7 @@ class LabelConfig:
 
 
 MATMULS = ("auto", "float32", "bfloat16")  # model.matmul's values
+TAKEOVER_SHARES_OF = ("takeover-frames", "hil-episodes")  # train.takeover_share_of's values
 # What `model.matmul=auto` picks on this machine, when set (float32 or bfloat16): for a user who
 # wants one precision on every machine, and for the tests, whose tolerances must not depend on
 # which CPU runs them (`vfjax.ops.machine_matmul`).
@@ -167,7 +168,12 @@ class TrainConfig:
     w_fail: float = 1.0  # BCE up-weight of frames whose V_mc target is 0
     beta: float = 1.0  # weight of the V_bin loss
     pos_weight_clip: tuple[float, float] = (0.1, 10.0)  # alpha_+ = clip(n_0 / n_1, lo, hi)
-    takeover_share: float = 0.2  # cap on takeover frames' share of the sampler's mass
+    takeover_share: float = 0.2  # the sampler's mass for takeovers, read per takeover_share_of
+    # What takeover_share measures (only where labels.use_takeovers is on):
+    # "takeover-frames" caps the flagged frames' share of the mass (below the cap they keep what
+    # the groups give them); "hil-episodes" gives the rows of every episode with a takeover (a
+    # human-in-the-loop episode) exactly that share, the paper's intervention share.
+    takeover_share_of: str = "takeover-frames"
     val_fraction: float = 0.15  # share of episodes held out for validation (by episode)
     seed: int = 0
     # How one program steps the members of a sweep: "vmap" (all at once; fills a GPU), "map"
@@ -201,6 +207,11 @@ class TrainConfig:
         lo, hi = self.pos_weight_clip
         _check(0.0 < lo <= hi, "train.pos_weight_clip must be 0 < lo <= hi")
         _check(0.0 <= self.takeover_share <= 1.0, "train.takeover_share must be in [0, 1]")
+        _check(
+            self.takeover_share_of in TAKEOVER_SHARES_OF,
+            f"train.takeover_share_of must be one of {', '.join(TAKEOVER_SHARES_OF)}, "
+            f"got {self.takeover_share_of!r}",
+        )
         _check(0.0 < self.val_fraction < 1.0, "train.val_fraction must be in (0, 1)")
 
 
@@ -379,9 +390,11 @@ register(
         name="paper-hil",
         description=(
             "Manual + intervention supervision (Table IV): V_bin from mistake intervals plus "
-            "takeover segments, takeovers capped at 20 % of the sampler's mass."
+            "takeover segments; the episodes with takeovers get 20 % of the sampler's mass "
+            "(the paper's intervention share)."
         ),
         labels=LabelConfig(vbin_route="intervals", use_takeovers=True),
+        train=TrainConfig(takeover_share_of="hil-episodes"),
     )
 )
 register(

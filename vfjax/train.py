@@ -120,12 +120,29 @@ class Trainer:
     n_val: int
 
 
-def sampling_probabilities(data: TrainData, hp: HParams) -> jax.Array:
+def sampling_probabilities(
+    data: TrainData, hp: HParams, share_of: str = "takeover-frames"
+) -> jax.Array:
     """The grouped balanced sampler's row probabilities for one member (`row_probabilities`).
-    The takeover cap applies only where the labels use takeovers (paper-hil); elsewhere a
-    takeover frame is sampled as any other frame of its group."""
-    takeover = data.takeover & hp.labels.use_takeovers
-    return row_probabilities(data.group, data.is_train, takeover, hp.takeover_share)
+
+    The takeover share applies only where the labels use takeovers (paper-hil); elsewhere a
+    takeover frame is sampled as any other frame of its group. `share_of`
+    (`train.takeover_share_of`): "takeover-frames" caps the flagged rows' mass at
+    `hp.takeover_share`; "hil-episodes" gives every row of an episode with a takeover exactly
+    that share."""
+    takeover = data.takeover
+    if share_of == "hil-episodes":  # an episode's rows share first_row: a segment maximum
+        n = takeover.shape[0]
+        any_flag = jax.ops.segment_max(takeover.astype(jnp.int32), data.first_row, num_segments=n)
+        takeover = any_flag[data.first_row] > 0
+    takeover = takeover & hp.labels.use_takeovers
+    return row_probabilities(
+        data.group,
+        data.is_train,
+        takeover,
+        hp.takeover_share,
+        exact=share_of == "hil-episodes",
+    )
 
 
 def _schedule(cfg: Config, steps_per_epoch: int):
@@ -206,7 +223,7 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
 
     def epoch(state: TrainState, hp: HParams, data: TrainData):
         labels = row_labels(data, hp.labels)
-        p = sampling_probabilities(data, hp)
+        p = sampling_probabilities(data, hp, cfg.train.takeover_share_of)
         cdf = jnp.cumsum(p)
         tx = _optimizer(cfg, hp, steps_per_epoch)
 

@@ -64,7 +64,7 @@ def extract(
         int, typer.Option(help="Samples per forward pass; each contributes one image per view.")
     ] = 16,
     bf16: Bf16 = False,
-    tf32: Tf32 = True,
+    tf32: Tf32 = False,
     device: Device = None,
     features_dtype: Annotated[
         str, typer.Option(help="Storage dtype of the features: float16 or float32.")
