@@ -1,16 +1,24 @@
-"""Manual annotations alone vs manual + takeover-derived labels (the paper's Table IV).
+"""Manual annotations alone vs manual + takeover-derived labels (the paper's Table IV), under
+the paper's protocol.
 
-"Manual" is what an annotator would have labelled without the takeover data: the annotation
-tables with the human-in-the-loop episodes' mistake intervals removed (their takeovers are the
-only record of those mistakes). "Manual + intervention" adds the takeover segments to the binary
-target (`labels.use_takeovers`), with the takeovers capped at a share of the sampler's mass.
-Every member is evaluated on the same held-out episodes against the same full truth (every
-interval and every takeover), at a matched 5 % per-frame false-positive rate.
+The paper's protocol (Section results:hil): the HIL episodes (rollouts with an operator's
+takeovers; vf sim's `hil` source, else the episodes whose takeover flag is set anywhere) are
+split into a held-out set (`--heldout-fraction`, the paper's 24 of 129) used only to measure
+detection, and training episodes. Model selection (early stopping, the best checkpoint) uses a
+validation set of manual episodes alone. "Manual only" trains on the manual episodes alone and
+never sees a HIL episode; "manual + intervention" trains on the manual episodes plus the HIL
+training episodes, whose only labels are their outcome and their takeover flag (an annotator's
+intervals on them are removed: the flag is their only record of those mistakes), the takeover
+segments added to the binary target (`labels.use_takeovers`) and the HIL episodes given a share
+of the sampler's mass (`train.takeover_share_of=hil-episodes`, the paper's intervention share).
+Every member is evaluated on the held-out HIL episodes against the full truth (every interval
+and every takeover), at a matched 5 % per-frame false-positive rate; manual-val MSE on the
+manual validation set.
 
-The grid (one program per window length): manual-only x 2 seeds, and manual + intervention at
-takeover share {0.1, 0.2, 0.3} (beta 1, seed 0), at binary-head weight beta 0.5 (share 0.2),
-and at seed 1 (share 0.2, beta 1; with seed 0 the paper's deployed detector: a 2-seed ensemble
-of seq_len 16, share 0.2), for each seq_len in --seq-lens.
+The grid (one program per window length and arm): manual-only x 2 seeds; manual + intervention
+at intervention share {0.1, 0.2, 0.3} (beta 1, seed 0), at binary-head weight beta 0.5 (share
+0.2), and at seed 1 (share 0.2, beta 1; with seed 0 the paper's deployed detector: a 2-seed
+ensemble of seq_len 16, share 0.2), for each seq_len in --seq-lens.
 
     python experiments/exp_hil.py --store STORE --out OUT [--epochs 20] [--seq-lens 16 8]
 """
@@ -18,12 +26,13 @@ of seq_len 16, share 0.2), for each seq_len in --seq-lens.
 from __future__ import annotations
 
 import csv
-import shutil
+import dataclasses
 import sys
 from pathlib import Path
 
-from vfjax.data import load_corpus, store_annotations
-from vfjax.eval_run import evaluate_sweep, run_inputs
+from vfjax.config import override
+from vfjax.data import load_corpus
+from vfjax.eval_run import run_inputs
 from vfjax.evaluate import evaluate
 from vfjax.pipeline import (
     Clock,
@@ -49,119 +58,314 @@ PAPER = {  # Table IV: manual only, manual + intervention single, ensemble
 }
 
 
-def manual_only(src: Path, dst: Path) -> Path:
-    """A copy of an annotation directory without the hil episodes' interval and severity rows."""
-    dst.mkdir(parents=True, exist_ok=True)
-    for f in src.iterdir():
-        if f.is_file():
-            shutil.copy(f, dst / f.name)
-    episodes = src / "episodes.csv"
-    if not episodes.is_file():
-        raise SystemExit(f"{episodes}: need the episode table of vf sim to know the hil episodes")
-    with episodes.open() as f:
-        hil = {row["episode"] for row in csv.DictReader(f) if row["source"] == "hil"}
-    for name in ("intervals.csv", "severity.csv"):
-        if (src / name).is_file():
-            with (src / name).open() as f:
-                reader = csv.DictReader(f)
-                kept = [r for r in reader if r["episode"] not in hil]
-                fields = reader.fieldnames
-            with (dst / name).open("w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=fields, lineterminator="\n")
-                w.writeheader()
-                w.writerows(kept)
-    return dst
+def without_hil_intervals(annotations: dict, hil: set[int]) -> dict:
+    """The annotations a manual annotator would have made without the takeover data: the HIL
+    episodes' mistake intervals (and their severities) removed, their outcome kept; the
+    takeover flag is then their only record of those mistakes."""
+    return {
+        e: dataclasses.replace(a, intervals=()) if e in hil else a for e, a in annotations.items()
+    }
 
 
-MEMBERS = (
-    tuple({"use_takeovers": False, "seed": s} for s in (0, 1))
-    + tuple(
-        {"use_takeovers": True, "takeover_share": share, "beta": 1.0, "seed": 0}
-        for share in (0.1, 0.2, 0.3)
-    )
-    + ({"use_takeovers": True, "takeover_share": 0.2, "beta": 0.5, "seed": 0},)
-    + ({"use_takeovers": True, "takeover_share": 0.2, "beta": 1.0, "seed": 1},)
+MANUAL_MEMBERS = tuple({"use_takeovers": False, "seed": s} for s in (0, 1))
+HIL_MEMBERS = (
+    *(
+        {"use_takeovers": True, "takeover_share": x, "beta": 1.0, "seed": 0}
+        for x in (0.1, 0.2, 0.3)
+    ),
+    {"use_takeovers": True, "takeover_share": 0.2, "beta": 0.5, "seed": 0},
+    {"use_takeovers": True, "takeover_share": 0.2, "beta": 1.0, "seed": 1},
 )
-DEPLOYED = (3, 6)  # share 0.2, beta 1, seeds 0 and 1
+DEPLOYED = (1, 4)  # of HIL_MEMBERS: share 0.2, beta 1, seeds 0 and 1
+
+# The paper's 54-run sweep (Table IV's caption, Figure hil_sweep): label shape x intervention
+# share x context length x detection-head weight, 48 manual + intervention runs and 6
+# manual-only ones. The paper does not list the levels; these are ours: shapes {MC-smooth,
+# C-late}, shares {0.1, 0.2, 0.3, 0.5}, seq_len {8, 16} (--seq-lens), beta {0.5, 1, 2}; the
+# manual-only runs at each beta (shape and share do not apply to them: MC-smooth). One more
+# member, seed 1 of share 0.2 and beta 1, makes the deployed 2-seed ensemble; it is not in the
+# strip figure's 48.
+PAPER_MANUAL = tuple({"use_takeovers": False, "beta": b, "seed": 0} for b in (0.5, 1.0, 2.0))
+PAPER_HIL = (
+    *(
+        {"use_takeovers": True, "shape": shape, "takeover_share": x, "beta": b, "seed": 0}
+        for shape in ("mc-smooth", "c-late")
+        for x in (0.1, 0.2, 0.3, 0.5)
+        for b in (0.5, 1.0, 2.0)
+    ),
+    {"use_takeovers": True, "shape": "mc-smooth", "takeover_share": 0.2, "beta": 1.0, "seed": 1},
+)
+PAPER_DEPLOYED = (4, 24)  # of PAPER_HIL: mc-smooth, share 0.2, beta 1, seeds 0 and 1
+GRIDS = {
+    "small": (MANUAL_MEMBERS, HIL_MEMBERS, DEPLOYED),
+    "paper": (PAPER_MANUAL, PAPER_HIL, PAPER_DEPLOYED),
+}
+PAPER_HELDOUT = 24 / 129  # the paper's held-out share of its HIL episodes
+
+
+def hil_episodes(fs, corpus) -> set[int]:
+    """Store episode ids of the human-in-the-loop episodes: vf sim's `hil` source where a
+    dataset has its episodes.csv, else the episodes whose takeover flag is set anywhere."""
+    ep = fs.episodes
+    tables: dict[int, dict[int, str]] = {}
+    for d, src in enumerate(fs.meta["sources"]):
+        table_path = Path(src["root"]) / "annotations" / "episodes.csv"
+        if table_path.is_file():
+            with table_path.open() as f:
+                tables[d] = {int(r["episode"]): r["source"] for r in csv.DictReader(f)}
+    flagged = {
+        rec.episode
+        for rec in corpus.episodes
+        if corpus.takeover[rec.first_row : rec.first_row + rec.n_rows].any()
+    }
+    out = set()
+    for i in range(fs.n_episodes):
+        e, d = int(ep["episode"][i]), int(ep["dataset"][i])
+        if d in tables:
+            if tables[d].get(int(ep["episode_index"][i])) == "hil":
+                out.add(e)
+        elif e in flagged:
+            out.add(e)
+    return out
+
+
+def protocol(manual: dict, hil: set[int], val: list[int], heldout_fraction: float, seed: int = 0):
+    """The paper's protocol over the annotated episodes `manual` (episode -> annotation, the HIL
+    episodes' intervals already removed): (held-out HIL episodes, the manual-only arm's
+    annotations, the manual + intervention arm's annotations). The held-out episodes are
+    `heldout_fraction` of the HIL episodes (at least one, seeded), in neither arm; the
+    manual-only arm has no HIL episode at all; `val` (manual episodes) selects the models."""
+    import numpy as np
+
+    hil_ids = sorted(e for e in hil if e in manual)
+    if len(hil_ids) < 2:
+        raise SystemExit(f"the store has {len(hil_ids)} annotated HIL episodes; need at least 2")
+    bad = sorted(set(val) & set(hil_ids))
+    if bad:
+        raise SystemExit(f"validation episodes {bad} are HIL episodes; model selection is manual")
+    k = min(len(hil_ids) - 1, max(1, round(heldout_fraction * len(hil_ids))))
+    heldout = sorted(int(e) for e in np.random.default_rng(seed).permutation(hil_ids)[:k])
+    manual_arm = {e: a for e, a in manual.items() if e not in hil}
+    hil_arm = {e: a for e, a in manual.items() if e not in set(heldout)}
+    return heldout, manual_arm, hil_arm
+
+
+def on_heldout(pred, heldout: list[int]):
+    """The predictions with the held-out episodes' split named "heldout" (a run counts them as
+    training or left-out episodes, by the annotations it is evaluated against)."""
+    from vfjax.predict import Predictions
+
+    keep = set(heldout)
+    eps = [
+        dataclasses.replace(e, split="heldout") if e.episode in keep else e for e in pred.episodes
+    ]
+    return Predictions(
+        pred.columns, pred.member_v_mc, pred.member_p_fail, eps, pred.encoder, pred.sample_dt
+    )
+
+
+def frames(pred, split: str):
+    """(p_fail, positive) of the scored frames of `split`'s episodes: the frames the detection
+    figures rank (mistake frames positive, ignore-masked frames out; `vfjax.evaluate`)."""
+    import numpy as np
+
+    cols = pred.columns
+    rows = np.zeros(len(cols["p_fail"]), bool)
+    for e in pred.episodes:
+        if e.split == split and e.outcome is not None:
+            rows[e.rows] = True
+    scored = rows & (cols["mask_bin"] > 0)
+    return cols["p_fail"][scored], cols["label_bin"][scored] < 0.5
+
+
+def figures(out: Path, detail: list, curves: dict, n0: int) -> list[str]:
+    """The paper's two Table IV figures: every member's held-out AP, manual-only (gray) against
+    manual + intervention (blue) (its Figure hil_sweep), and the PR and ROC curves of the
+    deployed ensemble against the best manual-only member at the first window length (its
+    Figure hil_prroc). Returns the report's lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from vfjax.metrics import average_precision, roc_curve
+
+    rng = np.random.default_rng(0)
+    fig, ax = plt.subplots(figsize=(4.5, 3.5))
+    for x, (kind, color) in enumerate((("manual only", "0.5"), ("manual + intervention", "C0"))):
+        ap = [r[6] for r in detail if r[1] == kind and r[6] is not None]
+        ax.scatter(x + rng.uniform(-0.15, 0.15, len(ap)), ap, s=14, color=color, alpha=0.8)
+    ax.set_xticks(
+        [0, 1],
+        [
+            f"manual only ({sum(r[1] == 'manual only' for r in detail)})",
+            f"+ intervention ({sum(r[1] != 'manual only' for r in detail)})",
+        ],
+    )
+    ax.set_ylabel("held-out average precision")
+    fig.tight_layout()
+    fig.savefig(out / "hil_sweep.png", dpi=120)
+    plt.close(fig)
+
+    manual = [k for k in curves if k[0] == "manual"]
+    best = max(manual, key=lambda k: average_precision(*curves[k]))
+    fig, (pr, roc) = plt.subplots(1, 2, figsize=(8, 3.5))
+    for key, label, color in (
+        (best, "manual only (best)", "0.5"),
+        (("hil", "ensemble"), "+ intervention (ensemble)", "C0"),
+    ):
+        score, pos = curves[key]
+        fpr, tpr, _ = roc_curve(score, pos)
+        tp, fp = tpr * pos.sum(), fpr * (~pos).sum()
+        with np.errstate(invalid="ignore"):
+            precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1e-12), 1.0)
+        ap = average_precision(score, pos)
+        pr.plot(tpr, precision, color=color, label=f"{label}, AP {ap:.3f}")
+        roc.plot(fpr, tpr, color=color, label=label)
+    pr.set(xlabel="recall", ylabel="precision", title=f"held-out frames, seq_len {n0}")
+    roc.set(xlabel="false-positive rate", ylabel="true-positive rate")
+    roc.plot([0, 1], [0, 1], ":", color="0.7")
+    pr.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "hil_prroc.png", dpi=120)
+    plt.close(fig)
+    return [
+        "## Figures", "",
+        "Every member's held-out AP, manual only (gray) and manual + intervention (blue):", "",
+        "![every member](hil_sweep.png)", "",
+        f"PR and ROC on the held-out frames (seq_len {n0}): the deployed ensemble against the "
+        "best manual-only member:", "", "![PR and ROC](hil_prroc.png)", "",
+    ]  # fmt: skip
 
 
 def main(argv=None):
     p = parser(__doc__, default_config="sim-aloha")
-    p.add_argument("--seq-lens", nargs="+", type=int, default=[16])
+    p.add_argument(
+        "--seq-lens",
+        nargs="+",
+        type=int,
+        default=None,
+        help="window lengths (default: 16; with --grid paper: 16 8)",
+    )
+    p.add_argument(
+        "--grid", default="small", choices=sorted(GRIDS),
+        help="small: 2 manual-only + 5 manual + intervention members per window length; "
+        "paper: the paper's 54-run sweep (6 + 48, and the ensemble's second seed)",
+    )  # fmt: skip
+    p.add_argument(
+        "--heldout-fraction", type=float, default=PAPER_HELDOUT,
+        help="share of the HIL episodes held out for detection only (the paper: 24 of 129)",
+    )  # fmt: skip
+    p.add_argument(
+        "--share-of", default="hil-episodes", choices=("hil-episodes", "takeover-frames"),
+        help="train.takeover_share_of of the manual + intervention arm (the paper's reading: "
+        "the HIL episodes' share of the sampler's mass)",
+    )  # fmt: skip
     args = p.parse_args(argv)
+    if args.seq_lens is None:
+        args.seq_lens = [16, 8] if args.grid == "paper" else [16]
+    manual_members, hil_members, deployed = GRIDS[args.grid]
     clock = Clock()
     out = fresh(args.out)
-    fs, cfg, stages, _ = inputs(args)
+    fs, cfg, stages, full = inputs(args)  # the full truth: every interval, every takeover
+    cfg = override(cfg, [f"train.takeover_share_of={args.share_of}"])
     if cfg.labels.vbin_route != "intervals":
         raise SystemExit("this experiment needs labels.vbin_route=intervals (mistake segments)")
     sources = fs.meta["sources"]
     full_dirs = args.annotations or [Path(s["root"]) / "annotations" for s in sources]
-    manual_dirs = [
-        manual_only(Path(d), out / f"manual-annotations-{i}") for i, d in enumerate(full_dirs)
-    ]
-    manual, _ = store_annotations(fs, stages, manual_dirs)
-    spec = Sweep(
-        name="hil",
-        description="Manual vs manual + intervention (Table IV), see experiments/exp_hil.py.",
-        groups=tuple(
-            Group(f"seq_len-{n}", overrides=(f"model.seq_len={n}",), members=MEMBERS)
-            for n in args.seq_lens
-        ),
-    )
-    val = stratified_val(fs, manual, args.val_fraction)
-    run_sweep(
-        spec, cfg, load_corpus(fs), manual, stages.n_stages, out / "sweep", val_episodes=val,
-        assets=run_assets(args, fs, stages, annotations=full_dirs),
-    )  # fmt: skip
-    # Evaluation against the full truth (the assets name the full annotation directories).
-    _, sweep_report = evaluate_sweep(out / "sweep", n_boot=0)
+    corpus = load_corpus(fs)
+    hil = hil_episodes(fs, corpus)
+    manual = without_hil_intervals(full, hil)
+    manual_eps = {e: a for e, a in manual.items() if e not in hil}
+    val = stratified_val(fs, manual_eps, args.val_fraction)
+    heldout, manual_arm, hil_arm = protocol(manual, hil, val, args.heldout_fraction)
+    assets = run_assets(args, fs, stages, annotations=full_dirs)
+    arms = {"manual": (manual_members, manual_arm), "hil": (hil_members, hil_arm)}
+    for arm, (members, anns) in arms.items():
+        spec = Sweep(
+            name=f"hil-{arm}",
+            description="Manual vs manual + intervention (Table IV), see experiments/exp_hil.py.",
+            groups=tuple(
+                Group(f"seq_len-{n}", overrides=(f"model.seq_len={n}",), members=members)
+                for n in args.seq_lens
+            ),
+        )
+        run_sweep(
+            spec, cfg, corpus, anns, stages.n_stages, out / f"sweep-{arm}", val_episodes=val,
+            assets=assets,
+        )  # fmt: skip
 
-    detail, headline = [], {}
+    detail, headline, held, curves = [], {}, {}, {}
     for n in args.seq_lens:
-        run = load_run(out / "sweep" / f"seq_len-{n}" / "chunk-0")
-        store, st, anns = run_inputs(run)
-        pred = predict(run, store, anns, st.n_stages)
-        # Manual-val MSE: the smooth head on the manually annotated validation episodes.
-        for i, m in enumerate(MEMBERS):
-            one = evaluate(members_subset(pred, [i]), n_boot=0)
-            kind = "manual + intervention" if m["use_takeovers"] else "manual only"
-            od = one.detection
-            detail.append([
-                n, kind, m.get("takeover_share", "-"), m.get("beta", 1.0), m["seed"],
-                od.average_precision, od.auroc, od.detected_before_takeover_share,
-                od.median_takeover_lead_s, one.value.mse,
-                od.paper_detected_before_takeover_share, od.paper_median_takeover_lead_s,
-            ])  # fmt: skip
-        ens = evaluate(members_subset(pred, DEPLOYED), n_boot=args.n_boot)
-        headline[n] = ens
+        for arm, (members, _) in arms.items():
+            run = load_run(out / f"sweep-{arm}" / f"seq_len-{n}" / "chunk-0")
+            trained = set(run.assets["split"]["train"]) | set(run.assets["split"]["val"])
+            # The protocol, checked on what the run recorded: no held-out episode trained or
+            # selected a model, and the manual-only arm saw no HIL episode.
+            assert not trained & set(heldout), f"{run.run_dir}: a held-out episode trained"
+            assert arm != "manual" or not trained & hil, f"{run.run_dir}: a HIL episode trained"
+            assert set(run.assets["split"]["val"]) == set(val)
+            store, st, anns = run_inputs(run)  # the full truth: every interval and takeover
+            pred = on_heldout(predict(run, store, anns, st.n_stages), heldout)
+            for i, m in enumerate(members):
+                one = members_subset(pred, [i])
+                od = evaluate(one, n_boot=0, split="heldout").detection
+                kind = "manual + intervention" if m["use_takeovers"] else "manual only"
+                if n == args.seq_lens[0]:
+                    curves[(arm, i)] = frames(one, "heldout")
+                detail.append([
+                    n, kind, m.get("shape", cfg.labels.shape), m.get("takeover_share", "-"),
+                    m.get("beta", 1.0), m["seed"],
+                    od.average_precision, od.auroc, od.detected_before_takeover_share,
+                    od.median_takeover_lead_s, evaluate(one, n_boot=0, split="val").value.mse,
+                    od.paper_detected_before_takeover_share, od.paper_median_takeover_lead_s,
+                ])  # fmt: skip
+            if arm == "hil":
+                ens = members_subset(pred, deployed)
+                if n == args.seq_lens[0]:
+                    curves[("hil", "ensemble")] = frames(ens, "heldout")
+                headline[n] = evaluate(ens, n_boot=args.n_boot, split="heldout")
+                held[n] = evaluate(ens, n_boot=0, split="val").value.mse
     n0 = args.seq_lens[0]  # the side-by-side table is for the first window length
     manual_rows = [r for r in detail if r[1] == "manual only" and r[0] == n0]
     hil_rows = [r for r in detail if r[1] != "manual only" and r[0] == n0]
-    best_manual = max(manual_rows, key=lambda r: r[5] or 0)
-    best_hil = max(hil_rows, key=lambda r: r[5] or 0)
-    worst_hil = min(hil_rows, key=lambda r: r[5] or 0)
+    best_manual = max(manual_rows, key=lambda r: r[6] or 0)
+    best_hil = max(hil_rows, key=lambda r: r[6] or 0)
+    worst_hil = min(hil_rows, key=lambda r: r[6] or 0)
+    all_manual = [r for r in detail if r[1] == "manual only"]
+    all_hil = [r for r in detail if r[1] != "manual only"]
     e = headline[n0]
     ed, ci = e.detection, e.ci
+    n_hil_train = len(set(hil_arm) & hil)
     body = [
         f"Store: `{args.store}` ({fs.n_episodes} episodes); encoder: {fs.provenance()}.",
-        f"Configuration `{cfg.name}`, at most {cfg.train.max_epochs} epochs; wall time {clock}.",
-        f"Held-out set: {e.episodes.evaluated} validation episodes, "
-        f"{ed.takeovers} takeovers, {ed.onsets} mistake onsets.",
+        f"Configuration `{cfg.name}` (`train.takeover_share_of={args.share_of}`), at most "
+        f"{cfg.train.max_epochs} epochs; wall time {clock}.",
+        f"Protocol (the paper's): {len(hil)} HIL episodes, {len(heldout)} held out for "
+        f"detection only ({ed.takeovers} takeovers, {ed.onsets} mistake onsets there), "
+        f"{n_hil_train} in the manual + intervention arm's training; {len(manual_eps)} manual "
+        f"episodes, {len(val)} of them the validation set that selects every model; the "
+        f"manual-only arm trains on {len(manual_arm) - len(val)} manual episodes and no HIL "
+        "episode.",
+        f"Held-out HIL episodes: {heldout}.",
         "",
-        "## Every member",
+        "## Every member (detection on the held-out HIL episodes, val MSE on the manual "
+        "validation set)",
         "",
         *table(
-            ["seq_len", "labels", "takeover share", "beta", "seed", "AP", "AUROC",
+            ["seq_len", "labels", "label shape", "intervention share", "beta", "seed", "AP",
+             "AUROC",
              "before takeover", "median lead (s)", "val MSE",
              "before takeover (paper's count)", "median lead (paper's, s)"],
             detail,
         ),
         "",
-        f"Best manual-only AP {best_manual[5]:.3f}; manual + intervention AP from "
-        f"{worst_hil[5]:.3f} to {best_hil[5]:.3f}: "
-        + ("every manual + intervention member beats every manual-only one."
-           if worst_hil[5] > best_manual[5] else
-           "the two clusters overlap (the paper found a clean gap)."),
+        f"Best manual-only AP {max(r[6] or 0 for r in all_manual):.3f}; manual + intervention "
+        f"AP from {min(r[6] or 0 for r in all_hil):.3f} to {max(r[6] or 0 for r in all_hil):.3f}"
+        ": " + ("every manual + intervention member beats every manual-only one."
+                if min(r[6] or 0 for r in all_hil) > max(r[6] or 0 for r in all_manual) else
+                "the two clusters overlap (the paper found a clean gap)."),
         "",
         f"## Table IV, side by side (seq_len {n0})",
         "",
@@ -170,31 +374,33 @@ def main(argv=None):
              "+ intervention (2-seed ensemble, share 0.2)", "paper: manual", "paper: single",
              "paper: ensemble"],
             [
-                ["average precision", best_manual[5], best_hil[5], ed.average_precision,
+                ["average precision", best_manual[6], best_hil[6], ed.average_precision,
                  *PAPER["average_precision"]],
-                ["AUROC", best_manual[6], best_hil[6], ed.auroc, *PAPER["auroc"]],
-                ["detected before takeover (the paper's count)", best_manual[10], best_hil[10],
+                ["AUROC", best_manual[7], best_hil[7], ed.auroc, *PAPER["auroc"]],
+                ["detected before takeover (the paper's count)", best_manual[11], best_hil[11],
                  ed.paper_detected_before_takeover_share,
                  *PAPER["detected_before_takeover_share"]],
-                ["median lead over detected takeovers (s)", best_manual[11], best_hil[11],
+                ["median lead over detected takeovers (s)", best_manual[12], best_hil[12],
                  ed.paper_median_takeover_lead_s, *PAPER["median_takeover_lead_s"]],
-                ["detected before takeover (the project's count)", best_manual[7],
-                 best_hil[7], ed.detected_before_takeover_share, "", "", ""],
-                ["median lead, every matched alert (s)", best_manual[8], best_hil[8],
+                ["detected before takeover (the project's count)", best_manual[8],
+                 best_hil[8], ed.detected_before_takeover_share, "", "", ""],
+                ["median lead, every matched alert (s)", best_manual[9], best_hil[9],
                  ed.median_takeover_lead_s, "", "", ""],
-                ["val MSE", best_manual[9], best_hil[9], e.value.mse,
+                ["manual-val MSE", best_manual[10], best_hil[10], held[n0],
                  *PAPER["manual_val_mse"]],
             ],
         ),
         "",
-        f"Ensemble 95 % bootstrap intervals over episodes: AP "
+        f"Ensemble 95 % bootstrap intervals over the held-out episodes: AP "
         f"[{ci.average_precision.low:.3f}, {ci.average_precision.high:.3f}], "
         f"AUROC [{ci.auroc.low:.3f}, {ci.auroc.high:.3f}]." if ci.auroc else "",
+        f"(worst manual + intervention member at seq_len {n0}: AP {worst_hil[6]:.3f})",
         "",
-        f"Per-member evaluation with the sweep scatter: `{sweep_report.relative_to(out)}`.",
+        *figures(out, detail, curves, n0),
     ]  # fmt: skip
     meta = {
-        "detail": detail, "paper": PAPER,
+        "detail": detail, "paper": PAPER, "heldout": heldout, "val": val,
+        "hil": sorted(hil), "share_of": args.share_of,
         "ensemble": {str(k): v.to_dict() for k, v in headline.items()},
     }  # fmt: skip
     cmd = "python experiments/exp_hil.py " + " ".join(sys.argv[1:] if argv is None else argv)

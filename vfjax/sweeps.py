@@ -57,9 +57,12 @@ SWEEPS = {
         Sweep(
             name="hil-grid",
             description=(
-                "Manual vs manual + intervention labels (Table IV) across the takeover share and "
-                "two seeds: use_takeovers off, or on with shares 0.1, 0.2, 0.3."
+                "Manual vs manual + intervention labels (Table IV) across the intervention "
+                "share and two seeds, on paper-hil: use_takeovers off, or on with shares 0.1, "
+                "0.2, 0.3 (one program, so one split: experiments/exp_hil.py runs the paper's "
+                "protocol, with a held-out HIL set and a baseline that never sees it)."
             ),
+            base="paper-hil",
             groups=(
                 Group(
                     "hil",

@@ -1,0 +1,84 @@
+"""Table IV's protocol (experiments/exp_hil.py): a held-out HIL set used only for detection,
+model selection on manual episodes alone, a manual-only arm that never sees a HIL episode."""
+
+import json
+
+import numpy as np
+import pytest
+from toy import toy_corpus, toy_store
+
+from experiments import exp_hil as X
+from vfjax.formats.annotations import EpisodeAnnotation, EpisodeInfo, Interval, write_annotations
+from vfjax.formats.stages import get_task
+
+
+def test_the_protocol_holds_out_hil_episodes_and_keeps_them_from_the_manual_arm():
+    anns = {e: EpisodeAnnotation(e, "success") for e in range(20)}
+    hil = {2, 5, 8, 11, 14, 17}
+    val = [0, 3]
+    heldout, manual_arm, hil_arm = X.protocol(anns, hil, val, heldout_fraction=0.34, seed=0)
+    assert len(heldout) == 2 and set(heldout) <= hil
+    assert not set(manual_arm) & hil  # the baseline never sees a HIL episode
+    assert set(manual_arm) == set(range(20)) - hil
+    assert set(hil_arm) == set(range(20)) - set(heldout)  # every other HIL episode trains
+    assert heldout == X.protocol(anns, hil, val, 0.34, seed=0)[0]  # seeded
+    with pytest.raises(SystemExit, match=r"validation episodes \[2\] are HIL episodes"):
+        X.protocol(anns, hil, [2], 0.34)
+    # At least one held out and at least one left to train on.
+    assert len(X.protocol(anns, hil, val, 0.0)[0]) == 1
+    assert len(X.protocol(anns, hil, val, 1.0)[0]) == len(hil) - 1
+
+
+def test_manual_annotations_lose_only_the_hil_episodes_intervals():
+    a = EpisodeAnnotation(1, "success", intervals=(Interval(1.0, 2.0, 0.3),))
+    b = EpisodeAnnotation(2, "success", intervals=(Interval(4.0, 5.0),))
+    out = X.without_hil_intervals({1: a, 2: b}, hil={2})
+    assert out[1] == a and out[2].intervals == () and out[2].outcome == "success"
+
+
+@pytest.mark.slow
+def test_table_iv_under_the_papers_protocol_end_to_end(tmp_path):
+    corpus, anns = toy_corpus()
+    fs = toy_store(tmp_path / "store", corpus)
+    # The toy's takeover episodes (every fourth) are its HIL set: give each an annotator's
+    # interval over its takeover, and one manual success a recovered mistake.
+    hil = {e.episode for e in corpus.episodes if e.episode % 4 == 3}
+    for e in hil:
+        anns[e] = EpisodeAnnotation(e, "success", intervals=(Interval(5.0, 7.0, 0.3),))
+    anns[1] = EpisodeAnnotation(1, "success", intervals=(Interval(2.0, 3.0),))
+    infos = {
+        r.episode: EpisodeInfo(r.episode, r.duration_s, None, r.source) for r in corpus.episodes
+    }
+    ann_dir = tmp_path / "annotations"
+    write_annotations(ann_dir, anns, infos, get_task("sandwich"))
+    out = tmp_path / "exp"
+    X.main([
+        "--store", str(tmp_path / "store"), "--out", str(out), "--config", "tiny",
+        "--annotations", str(ann_dir), "--epochs", "2", "--seq-lens", "8", "--n-boot", "0",
+        "--heldout-fraction", "0.34", "--set", "labels.vbin_route=intervals",
+    ])  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    heldout, val = set(summary["heldout"]), set(summary["val"])
+    assert set(summary["hil"]) == hil and len(heldout) == 2 and heldout <= hil
+    assert not val & hil and summary["share_of"] == "hil-episodes"
+    for arm in ("manual", "hil"):
+        assets = json.loads((out / f"sweep-{arm}/seq_len-8/chunk-0/assets.json").read_text())
+        trained = set(assets["split"]["train"])
+        assert set(assets["split"]["val"]) == val
+        assert not trained & heldout  # detection only
+        if arm == "manual":
+            assert not trained & hil  # the baseline's training rows: no HIL episode
+        else:
+            assert hil - heldout <= trained
+        cfg = json.loads((out / f"sweep-{arm}/seq_len-8/chunk-0/config.json").read_text())
+        assert cfg["train"]["takeover_share_of"] == "hil-episodes"
+    # 2 manual-only + 5 manual + intervention members, each scored on the held-out episodes.
+    detail = summary["detail"]
+    assert [r[1] for r in detail] == ["manual only"] * 2 + ["manual + intervention"] * 5
+    assert all(np.isfinite(r[6]) and np.isfinite(r[10]) for r in detail)  # AP, val MSE
+    ens = summary["ensemble"]["8"]
+    assert ens["episodes"]["evaluated"] == 2 and ens["split"] == "heldout"
+    assert ens["detection"]["takeovers"] == 2  # one per held-out toy HIL episode
+    report = (out / "report.md").read_text()
+    assert "Table IV, side by side" in report and "paper's count" in report
+    assert (out / "hil_sweep.png").stat().st_size > 0 and (out / "hil_prroc.png").stat().st_size
