@@ -42,6 +42,7 @@ from vfjax.pipeline import (
     run_assets,
     stratified_val,
     table,
+    with_split,
     write_report,
 )
 from vfjax.predict import members_subset, predict
@@ -148,20 +149,6 @@ def protocol(manual: dict, hil: set[int], val: list[int], heldout_fraction: floa
     manual_arm = {e: a for e, a in manual.items() if e not in hil}
     hil_arm = {e: a for e, a in manual.items() if e not in set(heldout)}
     return heldout, manual_arm, hil_arm
-
-
-def on_heldout(pred, heldout: list[int]):
-    """The predictions with the held-out episodes' split named "heldout" (a run counts them as
-    training or left-out episodes, by the annotations it is evaluated against)."""
-    from vfjax.predict import Predictions
-
-    keep = set(heldout)
-    eps = [
-        dataclasses.replace(e, split="heldout") if e.episode in keep else e for e in pred.episodes
-    ]
-    return Predictions(
-        pred.columns, pred.member_v_mc, pred.member_p_fail, eps, pred.encoder, pred.sample_dt
-    )
 
 
 def frames(pred, split: str):
@@ -307,7 +294,7 @@ def main(argv=None):
             assert arm != "manual" or not trained & hil, f"{run.run_dir}: a HIL episode trained"
             assert set(run.assets["split"]["val"]) == set(val)
             store, st, anns = run_inputs(run)  # the full truth: every interval and takeover
-            pred = on_heldout(predict(run, store, anns, st.n_stages), heldout)
+            pred = with_split(predict(run, store, anns, st.n_stages), heldout, "heldout")
             for i, m in enumerate(members):
                 one = members_subset(pred, [i])
                 od = evaluate(one, n_boot=0, split="heldout").detection

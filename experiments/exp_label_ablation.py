@@ -2,19 +2,32 @@
 
 The five failure shapes (MC-smooth, A outcome-scaled, B cliff, C-linear, C-late) train as one
 vmapped program from the same initialisation (seed 0); every member keeps its checkpoint of
-best validation MSE on its own target; all are then evaluated on the same held-out episodes
-against the MC-smooth target, as the paper does. Writes OUT/report.md beside the paper's
-numbers.
+best validation MSE on its own target; all are then evaluated against the MC-smooth target on a
+held-out rollout set that neither trains nor selects a model (the paper's 12 successes and 9
+failures; here `--heldout-fraction` of each rollout kind), as the paper does.
 
-    python experiments/exp_label_ablation.py --store STORE --out OUT [--epochs 20]
+Two recipes (`--recipe`, default both):
+- `paper`: the paper's legacy single-head recipe (the `paper-label-ablation` configuration's
+  label and training settings): the second head learns the episode's success / failure flag at
+  every frame (`labels.bin_target=episode`) as a regulariser at beta 0.1, a 32-sample window.
+  The paper also used four views (3 cameras + the cam_high ROI); the store's views are used
+  here (a four-view store: `vf extract --views` with those four).
+- `dual`: the project's dual-head recipe of every other experiment (the per-frame `V_bin` at
+  beta 1, the configuration's window).
+
+Writes OUT/report.md beside the paper's numbers.
+
+    python experiments/exp_label_ablation.py --store STORE --out OUT [--epochs 20] [--recipe both]
 """
 
 from __future__ import annotations
 
 import sys
 
+from vfjax.config import get_config, override
 from vfjax.data import load_corpus
-from vfjax.eval_run import evaluate_sweep
+from vfjax.eval_run import run_inputs
+from vfjax.evaluate import evaluate
 from vfjax.pipeline import (
     Clock,
     fmt,
@@ -24,8 +37,11 @@ from vfjax.pipeline import (
     run_assets,
     stratified_val,
     table,
+    with_split,
     write_report,
 )
+from vfjax.predict import members_subset, predict
+from vfjax.rundir import load_run
 from vfjax.sweep import run_sweep
 from vfjax.sweeps import SWEEPS
 
@@ -39,72 +55,118 @@ PAPER = {
 }
 
 
+def recipe_overrides(recipe: str) -> list[str]:
+    """The settings a recipe puts over the experiment's configuration: the paper's legacy
+    recipe is `paper-label-ablation`'s labels, beta and window; the dual head changes nothing."""
+    if recipe == "dual":
+        return []
+    legacy = get_config("paper-label-ablation")
+    return [
+        f"labels.bin_target={legacy.labels.bin_target}",
+        f"train.beta={legacy.train.beta}",
+        f"model.seq_len={legacy.model.seq_len}",
+    ]
+
+
 def main(argv=None):
-    args = parser(__doc__).parse_args(argv)
+    p = parser(__doc__)
+    p.add_argument("--recipe", default="both", choices=("both", "paper", "dual"))
+    p.add_argument(
+        "--heldout-fraction", type=float, default=0.25,
+        help="share of each rollout kind held out for the rollout metrics (neither trains nor "
+        "selects a model), seeded",
+    )  # fmt: skip
+    args = p.parse_args(argv)
     clock = Clock()
     out = fresh(args.out)
     fs, cfg, stages, anns = inputs(args)
+    heldout = stratified_val(fs, anns, args.heldout_fraction, seed=1, sources=("rollout",))
+    if not heldout:
+        raise SystemExit(f"{args.store}: no rollout episodes to hold out")
+    train_anns = {e: a for e, a in anns.items() if e not in set(heldout)}
+    val = stratified_val(fs, train_anns, args.val_fraction)
     spec = SWEEPS["label-ablation"]
-    val = stratified_val(fs, anns, args.val_fraction)
-    trained = run_sweep(
-        spec, cfg, load_corpus(fs), anns, stages.n_stages, out / "sweep", val_episodes=val,
-        assets=run_assets(args, fs, stages),
-    )  # fmt: skip
-    rows, sweep_report = evaluate_sweep(out / "sweep", n_boot=0)
-    by_shape = {r.shape: r for r in rows if not r.ensemble_of_run}
-    own = {r["shape"]: r for r in trained}
-    body_rows, paper_rows = [], []
-    for shape, paper in PAPER.items():
-        r, t = by_shape[shape], own[shape]
-        body_rows.append([
-            shape, t["best_val_mse"], t["val_loss_mc"], r.rollout_mae, r.mean_v_success,
-            r.mean_v_fail, r.delta_v, t["best_epoch"],
-        ])  # fmt: skip
-        paper_rows.append([shape, *paper])
-    body = [
-        f"Store: `{args.store}` ({fs.n_episodes} episodes, {fs.n_rows} samples); encoder: "
-        f"{fs.provenance()}.",
-        f"Configuration `{cfg.name}` (d_model {cfg.model.d_model}, seq_len {cfg.model.seq_len}, "
-        f"{cfg.model.n_views} views), at most {cfg.train.max_epochs} epochs, patience "
-        f"{cfg.train.patience}; wall time {clock}.",
-        "",
-        "## Measured here",
-        "",
-        "Validation MSE and BCE are on each scheme's own target (the checkpoint criterion); "
-        "the other columns are on the held-out (validation) rollouts against the MC-smooth "
-        "target.",
-        "",
-        *table(
-            [
-                "scheme",
-                "val MSE (own)",
-                "val BCE (own)",
-                "rollout MAE",
-                "mean V succ",
-                "mean V fail",
-                "Delta V",
-                "best epoch",
-            ],
-            body_rows,
-        ),
-        "",
+    corpus = load_corpus(fs)
+    recipes = ["paper", "dual"] if args.recipe == "both" else [args.recipe]
+    n_success = sum(anns[e].outcome == "success" for e in heldout)
+    body = []
+    meta = {"paper": PAPER, "heldout": heldout, "val": val, "recipes": {}}
+    for recipe in recipes:
+        rcfg = override(cfg, recipe_overrides(recipe))
+        sweep_dir = out / f"sweep-{recipe}"
+        trained = run_sweep(
+            spec, rcfg, corpus, train_anns, stages.n_stages, sweep_dir, val_episodes=val,
+            assets=run_assets(args, fs, stages),
+        )  # fmt: skip
+        run = load_run(sweep_dir / spec.groups[0].name / "chunk-0")
+        assert not set(run.assets["split"]["train"]) & set(heldout)
+        store, st, truth = run_inputs(run)
+        pred = with_split(predict(run, store, truth, st.n_stages), heldout, "heldout")
+        own = {r["shape"]: r for r in trained}
+        rows = []
+        for shape in PAPER:
+            t = own[shape]
+            v = evaluate(members_subset(pred, [t["member"]]), n_boot=0, split="heldout").value
+            rows.append([
+                shape, t["best_val_mse"], t["val_loss_mc"], v.mae, v.mean_v_success,
+                v.mean_v_fail, v.delta_v, t["best_epoch"],
+            ])  # fmt: skip
+        meta["recipes"][recipe] = {"overrides": recipe_overrides(recipe), "measured": rows}
+        what = (
+            "the paper's legacy single-head recipe (episode-level auxiliary classifier, beta 0.1)"
+            if recipe == "paper"
+            else "the project's dual-head recipe (per-frame V_bin, beta 1)"
+        )
+        body += [
+            f"## Measured here: {what}",
+            "",
+            f"Configuration `{cfg.name}` with {' '.join(recipe_overrides(recipe)) or 'nothing'} "
+            f"over it (d_model {rcfg.model.d_model}, seq_len {rcfg.model.seq_len}, "
+            f"{rcfg.model.n_views} views), at most {rcfg.train.max_epochs} epochs, patience "
+            f"{rcfg.train.patience}. Validation MSE and BCE are on each scheme's own target "
+            "(the checkpoint criterion); the other columns are on the held-out rollouts "
+            "against the MC-smooth target.",
+            "",
+            *table(
+                [
+                    "scheme",
+                    "val MSE (own)",
+                    "val BCE (own)",
+                    "rollout MAE",
+                    "mean V succ",
+                    "mean V fail",
+                    "Delta V",
+                    "best epoch",
+                ],
+                rows,
+            ),
+            "",
+        ]
+        for row in rows:
+            print(recipe, "  ".join(fmt(c) for c in row))
+    body += [
         "## The paper (Table III)",
         "",
         *table(
             ["scheme", "val loss", "rollout MAE", "mean V succ", "mean V fail", "Delta V"],
-            paper_rows,
+            [[shape, *paper] for shape, paper in PAPER.items()],
         ),
-        "",
-        f"Per-member evaluation: `{sweep_report.relative_to(out)}`.",
     ]
-    meta = {"measured": body_rows, "paper": PAPER, "wall_s": str(clock)}
+    body = [
+        f"Store: `{args.store}` ({fs.n_episodes} episodes, {fs.n_rows} samples); encoder: "
+        f"{fs.provenance()}.",
+        f"Held-out rollout set: {len(heldout)} episodes ({n_success} successes, "
+        f"{len(heldout) - n_success} failures), in neither training nor model selection; "
+        f"validation (model selection): {len(val)} episodes; wall time {clock}.",
+        "",
+        *body,
+    ]
+    meta["wall_s"] = str(clock)
     cmd = "python experiments/exp_label_ablation.py " + " ".join(
         sys.argv[1:] if argv is None else argv
     )
     path = write_report(out, "Label-shape ablation (Table III)", cmd, body, meta)
     print(f"report: {path}")
-    for row in body_rows:
-        print("  ".join(fmt(c) for c in row))
 
 
 if __name__ == "__main__":

@@ -27,8 +27,14 @@ def test_paper_main_holds_the_papers_defaults():
     )
     assert (lab.lead_s, lab.ambiguous_s, lab.takeover_weight) == (1.5, 5.0, 0.5)
     assert d.stride_s == 0.5
-    ablation = get_config("paper-label-ablation").model
-    assert (ablation.n_views, ablation.seq_len) == (4, 32)
+    ablation = get_config("paper-label-ablation")
+    assert (ablation.model.n_views, ablation.model.seq_len) == (4, 32)
+    # Table III's legacy recipe: the episode-level auxiliary classifier at beta 0.1; the
+    # dual-head form of the same comparison is a named configuration of its own.
+    assert (ablation.labels.bin_target, ablation.train.beta) == ("episode", 0.1)
+    dual = get_config("label-ablation-dual")
+    assert (dual.labels.bin_target, dual.train.beta) == ("frames", 1.0)
+    assert dual.model == ablation.model and get_config("paper-main").labels.bin_target == "frames"
 
 
 def test_every_registered_configuration_is_valid_and_serialises():

@@ -39,7 +39,7 @@ def test_manual_annotations_lose_only_the_hil_episodes_intervals():
 @pytest.mark.slow
 def test_table_iv_under_the_papers_protocol_end_to_end(tmp_path):
     corpus, anns = toy_corpus()
-    fs = toy_store(tmp_path / "store", corpus)
+    toy_store(tmp_path / "store", corpus)
     # The toy's takeover episodes (every fourth) are its HIL set: give each an annotator's
     # interval over its takeover, and one manual success a recovered mistake.
     hil = {e.episode for e in corpus.episodes if e.episode % 4 == 3}

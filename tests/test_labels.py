@@ -315,6 +315,26 @@ def test_the_default_labels_read_neither_takeovers_nor_severity():
     np.testing.assert_allclose(dip, 1 - 0.8, rtol=1e-5)
 
 
+def test_the_episode_level_target_is_the_outcome_at_every_real_frame():
+    # labels.bin_target=episode (the single-head recipe's auxiliary classifier, Table III):
+    # the second head learns the episode's flag, whatever intervals and takeovers say; V_mc,
+    # the weights and padding are untouched.
+    t = np.arange(40) * 0.5
+    flag = (t >= 6.0) & (t < 8.0)
+    kw = dict(n_stages=4, intervals=((3.0, 5.0, 0.0),), takeover=flag, length=48)
+    fail = L.pack_episode(40, t, success=False, stages_done=2, t_fail=12.0, **kw)
+    ok = L.pack_episode(40, t, success=True, **kw)
+    for ep, want in ((fail, 0.0), (ok, 1.0)):
+        frames = L.LabelParams.create(use_intervals=True, use_takeovers=True)
+        episode = L.LabelParams.create(use_intervals=True, use_takeovers=True, episode_bin=True)
+        a, b = L.episode_labels(ep, frames), L.episode_labels(ep, episode)
+        np.testing.assert_array_equal(np.asarray(b.v_bin), np.r_[np.full(40, want), np.zeros(8)])
+        np.testing.assert_array_equal(np.asarray(b.bin_mask), np.r_[np.ones(40), np.zeros(8)])
+        np.testing.assert_array_equal(np.asarray(b.v_mc), np.asarray(a.v_mc))
+        np.testing.assert_array_equal(np.asarray(b.weight), np.asarray(a.weight))
+        assert np.any(np.asarray(a.v_bin)[:40] != want)  # the per-frame target differs
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     flags=st.lists(st.booleans(), min_size=1, max_size=PAD),

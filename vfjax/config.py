@@ -59,6 +59,10 @@ class LabelConfig:
     gamma: float = 0.99  # horizon discount per sample (paper: 0.99 in all experiments)
     rho: float = 0.25  # C-late: share of the pre-failure window that diverges (paper: 0.25)
     vbin_route: str = "single-point"  # V_bin from "single-point" t_fail or mistake "intervals"
+    # What the second head learns: "frames", the per-frame V_bin of the dual head (the paper's
+    # reported configuration), or "episode", the episode's success / failure flag at every
+    # frame (the auxiliary classifier of the paper's earlier single-head recipe, Table III's).
+    bin_target: str = "frames"
     # Learn from the dataset's takeover flag (intervention-derived segments, their sampling
     # cap): the paper's manual + intervention recipe only (paper-hil), so off by default.
     use_takeovers: bool = False
@@ -75,6 +79,10 @@ class LabelConfig:
         _check(
             self.vbin_route in ("single-point", "intervals"),
             f"labels.vbin_route must be 'single-point' or 'intervals', got {self.vbin_route!r}",
+        )
+        _check(
+            self.bin_target in ("frames", "episode"),
+            f"labels.bin_target must be 'frames' or 'episode', got {self.bin_target!r}",
         )
         _check(self.lead_s >= 0.0, f"labels.lead_s must be >= 0, got {self.lead_s}")
         _check(
@@ -379,8 +387,23 @@ register(
     Config(
         name="paper-label-ablation",
         description=(
-            "The legacy recipe of the labeling-scheme comparison (Table III): four views "
-            "(3 cameras + cam_high ROI), a 32-sample window; sweep labels.shape over the five shapes."
+            "The legacy single-head recipe of the labeling-scheme comparison (Table III): four "
+            "views (3 cameras + cam_high ROI), a 32-sample window, the second head an "
+            "episode-level success / failure classifier (labels.bin_target=episode) at beta "
+            "0.1; sweep labels.shape over the five shapes."
+        ),
+        labels=LabelConfig(bin_target="episode"),
+        model=ModelConfig(n_views=4, seq_len=32),
+        train=TrainConfig(beta=0.1),
+    )
+)
+register(
+    Config(
+        name="label-ablation-dual",
+        description=(
+            "The labeling-scheme comparison under the dual-head recipe (not the paper's: its "
+            "follow-up): paper-label-ablation's four views and 32-sample window with the "
+            "per-frame V_bin head at beta 1."
         ),
         model=ModelConfig(n_views=4, seq_len=32),
     )

@@ -144,6 +144,9 @@ class LabelParams:
     use_intervals: Array  # bool: V_bin (and the severity dips) from mistake intervals, or the
     # single point (False: the intervals are not read)
     use_takeovers: Array  # bool: add takeover-derived segments (False ignores the flag)
+    # bool: the second head's target is the episode's outcome at every frame (the single-head
+    # recipe's auxiliary classifier) instead of the per-frame V_bin
+    episode_bin: Array
 
     @classmethod
     def from_config(cls, cfg: LabelConfig, **overrides: Any) -> LabelParams:
@@ -160,6 +163,7 @@ class LabelParams:
             dip_ramp_s=cfg.dip_ramp_s,
             use_intervals=cfg.vbin_route == "intervals",
             use_takeovers=cfg.use_takeovers,
+            episode_bin=cfg.bin_target == "episode",
         )
         unknown = set(overrides) - set(values)
         if unknown:
@@ -179,6 +183,7 @@ class LabelParams:
             dip_ramp_s=f32(values["dip_ramp_s"]),
             use_intervals=jnp.asarray(values["use_intervals"], bool),
             use_takeovers=jnp.asarray(values["use_takeovers"], bool),
+            episode_bin=jnp.asarray(values["episode_bin"], bool),
         )
 
     @classmethod
@@ -274,6 +279,9 @@ def episode_labels(ep: EpisodeInputs, p: LabelParams) -> Labels:
     # Only frames still labelled good are left out: a frame that an annotation or another
     # takeover already marks as a mistake is known, not ambiguous.
     bin_mask = valid & ~(run_up & v_bin)
+    # The single-head recipe's auxiliary target: the outcome, at every real frame.
+    v_bin = jnp.where(p.episode_bin, ep.success, v_bin)
+    bin_mask = jnp.where(p.episode_bin, valid, bin_mask)
     weight = jnp.where(flag, p.takeover_weight, 1.0)
     takeover_dip = p.takeover_severity * trapezoid(ep.t, seg_start, seg_end, p.dip_ramp_s)
     v_mc = v_mc * jnp.where(flag, 1.0 - takeover_dip, 1.0)

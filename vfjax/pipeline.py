@@ -31,29 +31,42 @@ def parser(doc: str, default_config: str = "sim-aloha") -> argparse.ArgumentPars
     return p
 
 
-def stratified_val(fs, anns, fraction: float, seed: int = 0) -> list[int]:
-    """Validation episodes: `fraction` of each episode kind (vf sim's `episodes.csv`: clean,
-    retry, collapse, stuck, takeover, expert), so the held-out set has every kind; without
-    that table, of each outcome. Store episode ids, sorted."""
+def episode_kinds(fs, anns) -> dict[int, tuple[str, str]]:
+    """(source, kind) of every annotated store episode: vf sim's `episodes.csv` (source expert,
+    rollout or hil; kind clean, retry, collapse, stuck, takeover, expert, ...) where a dataset
+    has one, else the store's source tag and the annotated outcome."""
     import csv
 
-    import numpy as np
-
     ep = fs.episodes
-    kinds = {}
+    tables = {}
     for d, src in enumerate(fs.meta["sources"]):
         table = Path(src["root"]) / "annotations" / "episodes.csv"
         if table.is_file():
             with table.open() as f:
                 for row in csv.DictReader(f):
-                    kinds[(d, int(row["episode"]))] = row["kind"]
-    by_kind: dict[str, list[int]] = {}
+                    tables[(d, int(row["episode"]))] = (row["source"], row["kind"])
+    out = {}
     for i in range(fs.n_episodes):
         e = int(ep["episode"][i])
-        if e not in anns:
-            continue
-        key = kinds.get((int(ep["dataset"][i]), int(ep["episode_index"][i])), anns[e].outcome)
-        by_kind.setdefault(key, []).append(e)
+        if e in anns:
+            key = (int(ep["dataset"][i]), int(ep["episode_index"][i]))
+            out[e] = tables.get(key, (str(ep["source"][i]), anns[e].outcome))
+    return out
+
+
+def stratified_val(
+    fs, anns, fraction: float, seed: int = 0, sources: tuple[str, ...] | None = None
+) -> list[int]:
+    """Validation (or held-out) episodes: `fraction` of each episode kind (vf sim's
+    `episodes.csv`: clean, retry, collapse, stuck, takeover, expert), so the set has every kind;
+    without that table, of each outcome. `sources`: only episodes of those sources (expert,
+    rollout, hil). Store episode ids, sorted."""
+    import numpy as np
+
+    by_kind: dict[str, list[int]] = {}
+    for e, (source, kind) in episode_kinds(fs, anns).items():
+        if sources is None or source in sources:
+            by_kind.setdefault(kind, []).append(e)
     rng = np.random.default_rng(seed)
     val = []
     for key in sorted(by_kind):
@@ -61,6 +74,21 @@ def stratified_val(fs, anns, fraction: float, seed: int = 0) -> list[int]:
         k = max(1, round(fraction * len(ids))) if len(ids) >= 2 else 0
         val += [int(x) for x in rng.permutation(ids)[:k]]
     return sorted(val)
+
+
+def with_split(pred, episodes, name: str):
+    """The predictions with `episodes`' split renamed `name` (an experiment's held-out set,
+    which the run counts as training or left-out episodes by the annotations it is evaluated
+    against), so that `evaluate(pred, split=name)` scores them alone."""
+    import dataclasses
+
+    from vfjax.predict import Predictions
+
+    keep = set(episodes)
+    eps = [dataclasses.replace(e, split=name) if e.episode in keep else e for e in pred.episodes]
+    return Predictions(
+        pred.columns, pred.member_v_mc, pred.member_p_fail, eps, pred.encoder, pred.sample_dt
+    )
 
 
 def inputs(args):

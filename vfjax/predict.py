@@ -249,7 +249,10 @@ def predict(
     )
     v_mc, v_bin = np.asarray(v_mc)[:, :n], np.asarray(v_bin)[:, :n]
 
-    lab: Labels = jax.device_get(jax.jit(row_labels)(data, LabelParams.from_config(cfg.labels)))
+    # The truth columns: the run's labels, with the second head's per-frame target even where the
+    # run learnt the episode's outcome there (labels.bin_target=episode): detection is per frame.
+    truth = LabelParams.from_config(cfg.labels, episode_bin=False)
+    lab: Labels = jax.device_get(jax.jit(row_labels)(data, truth))
     train_set, val_set = set(data_split.train), set(data_split.val)
     ep_table = store.episodes
     episodes, split_col = [], np.empty(n, object)

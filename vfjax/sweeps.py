@@ -41,6 +41,7 @@ SWEEPS = {
             groups=(
                 Group("shapes", members=tuple({"shape": s, "seed": 0} for s in ABLATION_SHAPES)),
             ),
+            base="paper-label-ablation",
         ),
         Sweep(
             name="seq-len",

@@ -1,0 +1,53 @@
+"""Table III's two recipes (experiments/exp_label_ablation.py) on a toy store: the paper's
+legacy single-head recipe and the dual head, scored on held-out rollouts that neither train
+nor select a model."""
+
+import json
+
+import numpy as np
+import pytest
+from toy import toy_corpus, toy_store
+
+from experiments import exp_label_ablation as X
+from vfjax.formats.annotations import EpisodeInfo, write_annotations
+from vfjax.formats.stages import get_task
+
+
+def test_the_legacy_recipe_is_paper_label_ablations_settings():
+    assert X.recipe_overrides("paper") == [
+        "labels.bin_target=episode", "train.beta=0.1", "model.seq_len=32"
+    ]  # fmt: skip
+    assert X.recipe_overrides("dual") == []
+
+
+@pytest.mark.slow
+def test_both_recipes_on_held_out_rollouts(tmp_path):
+    corpus, anns = toy_corpus()
+    toy_store(tmp_path / "store", corpus)
+    infos = {
+        r.episode: EpisodeInfo(r.episode, r.duration_s, None, r.source) for r in corpus.episodes
+    }
+    ann_dir = tmp_path / "annotations"
+    write_annotations(ann_dir, anns, infos, get_task("sandwich"))
+    out = tmp_path / "exp"
+    X.main([
+        "--store", str(tmp_path / "store"), "--out", str(out), "--config", "tiny",
+        "--annotations", str(ann_dir), "--epochs", "2", "--n-boot", "0",
+        "--set", "model.seq_len=8",
+    ])  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    heldout, val = set(summary["heldout"]), set(summary["val"])
+    rollouts = {r.episode for r in corpus.episodes if r.source == "rollout"}
+    assert heldout <= rollouts and len(heldout) == 5 and not heldout & val  # 3 + 2, by outcome
+    for recipe, beta, target in (("paper", 0.1, "episode"), ("dual", 1.0, "frames")):
+        run = out / f"sweep-{recipe}" / "shapes" / "chunk-0"
+        cfg = json.loads((run / "config.json").read_text())
+        assert (cfg["train"]["beta"], cfg["labels"]["bin_target"]) == (beta, target)
+        assert cfg["model"]["seq_len"] == (32 if recipe == "paper" else 8)
+        split = json.loads((run / "assets.json").read_text())["split"]
+        assert not set(split["train"]) & heldout and set(split["val"]) == val
+        rows = summary["recipes"][recipe]["measured"]
+        assert [r[0] for r in rows] == list(X.PAPER)
+        assert all(np.isfinite(r[3]) and 0 <= r[4] <= 1 for r in rows)  # rollout MAE, mean V
+    report = (out / "report.md").read_text()
+    assert "legacy single-head recipe" in report and "dual-head recipe" in report
