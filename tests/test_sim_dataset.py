@@ -198,6 +198,51 @@ def test_episode_table_matches_the_annotations(dataset):
     assert rep["episodes"] == 6 and sum(v["episodes"] for v in rep["per_kind"].values()) == 6
 
 
+def test_slow_takeover_episodes_are_hil_successes_whose_mistake_develops_before_the_takeover(
+    tmp_path,
+):
+    """A HIL set like the paper's: the mistake (a slow drift or hesitation, kinds no rollout kind
+    has) starts developing seconds before the operator takes over; its interval, from that onset
+    to the repair, is in sim.json and intervals.csv."""
+    task = "transfer-cube"
+    root = _make(tmp_path, task, 2, "slow-takeover=1", seed=7, workers=1)
+    sim, rows, _, got = _annotations(root, task)
+    causes = set()
+    for r in sim["episodes"]:
+        e = r["episode"]
+        assert r["kind"] == "slow-takeover" and r["source"] == rows[e]["source"] == "hil"
+        assert r["outcome"] == got.episodes[e].outcome == "success" and r["takeovers"], r
+        (m,) = [m for m in r["mistakes"] if m["cause"] in ("slow-drift", "slow-stall")]
+        causes.add(m["cause"])
+        t0, t1 = r["takeovers"][0]
+        assert m["start_s"] <= t0 - 1.5 and m["end_s"] == pytest.approx(t1), (m, t0)
+        assert [m["start_s"], m["end_s"], 0.6] in r["intervals"]
+        (i,) = got.episodes[e].intervals
+        assert (i.start_s, i.end_s, i.severity) == pytest.approx((m["start_s"], t1, 0.6))
+    assert causes == {"slow-drift", "slow-stall"}  # seed 7 draws one of each
+
+
+def test_adding_kinds_leaves_the_existing_kinds_draws_alone():
+    """Every existing dataset and seed stays the same: the plans (and what is left of each
+    episode's random stream) of the kinds there were before slow-takeover, recorded then."""
+    import hashlib
+
+    E = generate.E
+    h = hashlib.sha256()
+    for task in ("transfer-cube", "insertion"):
+        for kind in ("expert", "clean", "retry", "collapse", "stuck", "takeover"):
+            for i in range(8):
+                p, rng = E.make_plan(task, kind, 7, i), E.episode_rng(7, i)
+                E.perturbations(task, kind, rng)
+                state = (p.perturbations, p.style_seed, p.objects.round(9).tolist())
+                h.update(repr((*state, int(rng.integers(2**31)))).encode())
+    assert h.hexdigest() == "d75030c6856d2ec4d8c10cb8bda9d75a8899b617f38821cbd6062065abd74d9f"
+    assert E.assign_kinds(7, {"retry": 1, "takeover": 2, "collapse": 1}, E.kinds_rng(3)) == [
+        "collapse", "retry", "takeover", "retry", "takeover", "takeover", "collapse"
+    ]  # fmt: skip
+    assert "slow-takeover" not in E.DEFAULT_MIX
+
+
 def test_the_same_seed_gives_the_same_dataset_in_one_process_or_several(tmp_path):
     """Same, whether one process simulates every episode or two worker processes share them:
     identical parquet data, episode metadata, annotation tables and video frames;

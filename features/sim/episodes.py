@@ -22,6 +22,8 @@ from features.sim.policies import (
     Misalign,
     Plan,
     Push,
+    SlowDrift,
+    SlowStall,
     Stall,
     Takeover,
 )
@@ -43,6 +45,13 @@ KINDS: dict[str, Kind] = {
         Kind("collapse", "rollout", "early collapse: the object is dropped or knocked away"),
         Kind("stuck", "rollout", "stuck: the gripper keeps missing until the time limit"),
         Kind("takeover", "hil", "an operator takes over after a mistake and hands back"),
+        # Not in DEFAULT_MIX: a HIL set like the paper's, whose takeovers repair mistakes of kinds
+        # no rollout kind annotates, which develop over seconds before the operator acts.
+        Kind(
+            "slow-takeover",
+            "hil",
+            "an operator takes over from a slow drift or hesitation and hands back",
+        ),
     )
 }
 DEFAULT_MIX = {"expert": 2, "clean": 2, "retry": 2, "collapse": 2, "stuck": 1, "takeover": 2}
@@ -144,6 +153,17 @@ def perturbations(task: str, kind: str, rng: np.random.Generator) -> tuple:
         if task == "transfer-cube" and rng.random() < 0.4:
             return (miss, Stall(_takeover(rng), "carry"))
         return (miss,)
+    if kind == "slow-takeover":
+        # Where the plain takeover's stalls and drift are (the cube's carry, the insertion's
+        # first approach), something that develops over 2 to 4 s and is evident half way; the
+        # operator reacts 1.5 to 3.5 s after that.
+        phase = "carry" if task == "transfer-cube" else "approach"
+        onset = _u(rng, 0.2, 0.6) if phase == "carry" else _u(rng, 1.0, 2.5)
+        grow, takeover = _u(rng, 2.0, 4.0), Takeover(reaction_s=_u(rng, 1.5, 3.5))
+        if rng.random() < 0.5:
+            off = (0.0, _u(rng, 0.05, 0.08) * _sign(rng), _u(rng, -0.03, 0.0))
+            return (SlowDrift(off, grow, onset, takeover, phase),)
+        return (SlowStall(grow, onset, takeover, phase),)
     raise ValueError(f"unknown episode kind {kind!r} (known: {', '.join(KINDS)})")
 
 

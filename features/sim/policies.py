@@ -155,7 +155,44 @@ class Drift:
     phase: str = "carry"
 
 
-Perturbation = GraspMiss | EarlyRelease | Push | HandoverMiss | Misalign | Stall | Drift
+@dataclass(frozen=True)
+class SlowDrift:
+    """A mistake that develops over seconds: `onset_s` into the first approach to the objects
+    (phase "approach") or the carry ("carry"), the arm starts creeping off its path, by an offset
+    that grows smoothly from nothing to `offset` (m) over `grow_s` and then stays. It is evident
+    half way through (the offset then half its size); `takeover.reaction_s` later the operator
+    takes over, brings the arm back to the motion's target and hands back."""
+
+    offset: tuple[float, float, float]
+    grow_s: float
+    onset_s: float
+    takeover: Takeover
+    phase: str = "carry"
+
+
+@dataclass(frozen=True)
+class SlowStall:
+    """A hesitation that develops over seconds: `onset_s` into the motion (phases as SlowDrift),
+    the policy's pace dies away, linearly to a standstill over `grow_s`. It is evident half way
+    (at half pace); `takeover.reaction_s` later the operator takes over and finishes the motion."""
+
+    grow_s: float
+    onset_s: float
+    takeover: Takeover
+    phase: str = "carry"
+
+
+Perturbation = (
+    GraspMiss
+    | EarlyRelease
+    | Push
+    | HandoverMiss
+    | Misalign
+    | Stall
+    | Drift
+    | SlowDrift
+    | SlowStall
+)
 
 
 @dataclass(frozen=True)
@@ -222,6 +259,48 @@ def _align_to_frame(world: World, frame_steps: int) -> Iterator[Move]:
         yield Move(wait * 0.02, tag="hold")
 
 
+def _slow_trouble(plan: Plan, phase: str) -> SlowDrift | SlowStall | None:
+    return plan.find(SlowDrift, phase=phase) or plan.find(SlowStall, phase=phase)
+
+
+def _developing(
+    world: World,
+    trouble: SlowDrift | SlowStall,
+    targets: dict[str, Pose],
+    duration_s: float,
+    operator_s: float,
+    frame_steps: int,
+    others: dict[str, Pose] | None = None,
+) -> Iterator[Move]:
+    """A motion of the arms in `targets` (and `others`, unperturbed) over `duration_s`, in whole
+    frames, along which `trouble` develops from its onset; then the operator's takeover: it moves
+    the arms to `targets` over `operator_s` and hands back. Notes the onset ("slow-drift" or
+    "slow-stall") at the frame it starts, then "takeover" and "handback"."""
+    frame_s = frame_steps * 0.02
+    start = {a: getattr(world, a) for a in (*targets, *(others or {}))}
+    goal = {**targets, **(others or {})}
+    drift = isinstance(trouble, SlowDrift)
+    onset = max(1, round(trouble.onset_s / frame_s))  # in frames from the motion's start
+    take = onset * frame_s + trouble.grow_s / 2 + trouble.takeover.reaction_s
+    progress, t, k = 0.0, 0.0, 0  # fraction of the motion done, time, frames
+    while t < take - 1e-9:
+        if k == onset:
+            world.note("slow-drift" if drift else "slow-stall")
+        u = max(0.0, (t + frame_s / 2 - onset * frame_s) / trouble.grow_s)  # mid-frame
+        pace = 1.0 if drift or k < onset else max(0.0, 1.0 - u)
+        progress = min(1.0, progress + pace * frame_s / duration_s)
+        k, t = k + 1, (k + 1) * frame_s
+        g = min(1.0, max(0.0, (t - onset * frame_s) / trouble.grow_s)) if drift else 0.0
+        off = np.asarray(trouble.offset) * (3 * g**2 - 2 * g**3) if drift else np.zeros(3)
+        poses = {a: lerp_pose(start[a], goal[a], progress) for a in goal}
+        poses.update({a: poses[a].moved(off) for a in targets})
+        yield Move(frame_s, **poses, tag="developing")
+    yield from _align_to_frame(world, frame_steps)
+    world.note("takeover")
+    yield _operator(operator_s, frame_steps, **goal)
+    world.note("handback")
+
+
 # ACT's grasp heights are relative to the height objects are spawned at (they then settle on the
 # table), so grasps aim at this height whatever the object's current z.
 SPAWN_Z = 0.05
@@ -272,7 +351,12 @@ def _grasp(
         if first
         else None
     )
-    if trouble is None:
+    slow = _slow_trouble(plan, "approach") if first else None
+    if slow is not None:
+        yield from _developing(
+            world, slow, above, g0.approach_s, g0.approach_s * 0.5, frame_steps, others
+        )
+    elif trouble is None:
         yield style.move(g0.approach_s if first else 2.0, **above, **(others or {}))
     else:  # about 2 s of approach, heading the wrong way (drift) or not, then the operator
         start = {a: getattr(world, a) for a in above}
@@ -393,6 +477,10 @@ def _carry(
     """Carry what the arms hold to `targets`, applying the plan's perturbations of the types in
     `perturbed_by` on the way."""
     start = {a: getattr(world, a) for a in targets}
+    slow = _slow_trouble(plan, "carry")
+    if slow is not None and isinstance(slow, perturbed_by):
+        yield from _developing(world, slow, targets, duration_s, duration_s, frame_steps)
+        return
     stall = plan.find(Stall, phase="carry") if Stall in perturbed_by else None
     if stall is not None:
         world.note("stall")
@@ -460,7 +548,7 @@ def transfer_cube(world: World, plan: Plan, frame_steps: int = 5) -> Iterator[Mo
         3.0,
         {"right": 0},
         frame_steps,
-        (Stall, Drift, EarlyRelease, Push),
+        (Stall, Drift, EarlyRelease, Push, SlowDrift, SlowStall),
     )
     yield style.move(1.5, right=right_meet, tag="meet")
     miss = plan.find(HandoverMiss)
@@ -519,7 +607,7 @@ def insertion(world: World, plan: Plan, frame_steps: int = 5) -> Iterator[Move]:
         1.3,
         {"left": 1, "right": 0},
         frame_steps,
-        (Stall, Drift, EarlyRelease, Push),
+        (Stall, Drift, EarlyRelease, Push, SlowDrift, SlowStall),
     )
     world.note("aligned")
     # Each arm goes 5.5 cm in, where ACT's goes 5: at 5 the peg's tip ends about 1 mm from the

@@ -75,7 +75,8 @@ def stage_times(stage: np.ndarray) -> list[float | None]:
 
 @dataclass
 class Mistake:
-    cause: str  # miss, drop, push, push-held, release-held, misalign, stall, drift
+    cause: str  # miss, drop, push, push-held, release-held, misalign, stall, drift, slow-stall,
+    # slow-drift (the last two start when they start developing, not when they are evident)
     start: int  # control step at which it is evident
     arm: str | None = None
     obj: int | None = None
@@ -154,7 +155,7 @@ def find_mistakes(plan: Plan, ee: EEPass, rp: Replay) -> list[Mistake]:
                     start, obj = closes[arm]
                     open_[arm] = Mistake("miss", start, arm, obj)
                     out.append(open_[arm])
-        elif event in ("stall", "drift"):
+        elif event in ("stall", "drift", "slow-stall", "slow-drift"):
             pending = Mistake(event, step)
             out.append(pending)
         elif event == "takeover":
@@ -240,6 +241,10 @@ def _success_reason(task: str, repaired: list[Mistake]) -> str:
             parts.append("operator took over after the policy stalled")
         elif m.cause == "drift":
             parts.append("operator took over after the arm drifted off course")
+        elif m.cause == "slow-stall":
+            parts.append("operator took over after the policy slowed to a halt")
+        elif m.cause == "slow-drift":
+            parts.append("operator took over after the arm crept off course")
     return "; ".join(parts)
 
 

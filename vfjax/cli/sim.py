@@ -33,7 +33,8 @@ def sim(
         str,
         typer.Option(
             help="Weights of the episode kinds, kind=weight,... over expert, clean, retry, "
-            "collapse, stuck and takeover (left out: 0)."
+            "collapse, stuck, takeover and slow-takeover (left out: 0; slow-takeover=1 makes a "
+            "HIL set like the paper's, docs/sim.md)."
         ),
     ] = DEFAULT_MIX,
     fps: Annotated[
