@@ -24,6 +24,7 @@ reused; the comparison is redone).
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -81,6 +82,16 @@ def parse(argv):
     p.add_argument(
         "--episodes", choices=("val", "all"), default="val",
         help="val: the run's validation episodes; all: every labelled episode",
+    )  # fmt: skip
+    p.add_argument(
+        "--members", type=int, nargs="+", default=None,
+        help="score these members of the run as one ensemble (default: all); for exp_hil.py's "
+        "deployed 2-seed detector: --members 1 4 of sweep-hil/seq_len-16/chunk-0",
+    )  # fmt: skip
+    p.add_argument(
+        "--heldout-from", type=Path, default=None,
+        help="an experiment's summary.json (exp_hil.py, exp_label_ablation.py): score its "
+        "'heldout' episodes instead of --episodes (the paper's 24 held-out HIL episodes)",
     )  # fmt: skip
     p.add_argument("--n-boot", type=int, default=0, help="bootstrap resamples in evaluation")
     p.add_argument("--fpr", type=float, default=0.05, help="matched false-positive rate")
@@ -183,10 +194,17 @@ def evaluated(run, fs, stages, anns, all_episodes: bool, args, out: Path):
     from vfjax.eval_run import write_metrics
     from vfjax.evaluate import METRICS_FILE, evaluate
     from vfjax.formats.predictions import PREDICTIONS_FILE
-    from vfjax.predict import predict
+    from vfjax.pipeline import with_split
+    from vfjax.predict import members_subset, predict
 
     pred = predict(run, fs, anns, stages.n_stages, other_store=all_episodes)
-    metrics = evaluate(pred, fpr=args.fpr, n_boot=args.n_boot)
+    if args.members:
+        pred = members_subset(pred, args.members)
+    split = "val"
+    if args.heldout_from is not None:
+        heldout = json.loads(Path(args.heldout_from).read_text())["heldout"]
+        pred, split = with_split(pred, heldout, "heldout"), "heldout"
+    metrics = evaluate(pred, fpr=args.fpr, n_boot=args.n_boot, split=split)
     out.mkdir(parents=True, exist_ok=True)
     pred.write(out / PREDICTIONS_FILE)
     write_metrics(out / METRICS_FILE, metrics)
@@ -237,6 +255,9 @@ def compare(args, argv):
     all_episodes = args.episodes == "all"
     same_eps = same_episodes(fs32, fs16)
     if not same_eps:
+        if args.heldout_from is not None:
+            raise Refused(f"{store}: other episodes than {fs32.url}'s, so --heldout-from's ids "
+                          "would name other episodes there")  # fmt: skip
         all_episodes = True  # the run's validation ids would name other episodes there
     _, _, anns16 = run_inputs(run, store_url=str(store))
     m32 = evaluated(run, fs32, stages, anns, all_episodes, args, out / "eval-float32")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -165,11 +166,15 @@ def frames(pred, split: str):
     return cols["p_fail"][scored], cols["label_bin"][scored] < 0.5
 
 
-def figures(out: Path, detail: list, curves: dict, n0: int) -> list[str]:
+def _finite(x, default: float) -> float:
+    return float(x) if x is not None and math.isfinite(x) else default
+
+
+def figures(out: Path, detail: list, curves: dict, n0: int, manual: int) -> list[str]:
     """The paper's two Table IV figures: every member's held-out AP, manual-only (gray) against
     manual + intervention (blue) (its Figure hil_sweep), and the PR and ROC curves of the
-    deployed ensemble against the best manual-only member at the first window length (its
-    Figure hil_prroc). Returns the report's lines."""
+    deployed ensemble against the manual-only member `manual` (chosen on manual-val MSE) at the
+    first window length (its Figure hil_prroc). Returns the report's lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -181,7 +186,7 @@ def figures(out: Path, detail: list, curves: dict, n0: int) -> list[str]:
     rng = np.random.default_rng(0)
     fig, ax = plt.subplots(figsize=(4.5, 3.5))
     for x, (kind, color) in enumerate((("manual only", "0.5"), ("manual + intervention", "C0"))):
-        ap = [r[6] for r in detail if r[1] == kind and r[6] is not None]
+        ap = [r[6] for r in detail if r[1] == kind and r[6] is not None and math.isfinite(r[6])]
         ax.scatter(x + rng.uniform(-0.15, 0.15, len(ap)), ap, s=14, color=color, alpha=0.8)
     ax.set_xticks(
         [0, 1],
@@ -195,11 +200,10 @@ def figures(out: Path, detail: list, curves: dict, n0: int) -> list[str]:
     fig.savefig(out / "hil_sweep.png", dpi=120)
     plt.close(fig)
 
-    manual = [k for k in curves if k[0] == "manual"]
-    best = max(manual, key=lambda k: average_precision(*curves[k]))
+    best = ("manual", manual)
     fig, (pr, roc) = plt.subplots(1, 2, figsize=(8, 3.5))
     for key, label, color in (
-        (best, "manual only (best)", "0.5"),
+        (best, "manual only", "0.5"),
         (("hil", "ensemble"), "+ intervention (ensemble)", "C0"),
     ):
         score, pos = curves[key]
@@ -222,7 +226,7 @@ def figures(out: Path, detail: list, curves: dict, n0: int) -> list[str]:
         "Every member's held-out AP, manual only (gray) and manual + intervention (blue):", "",
         "![every member](hil_sweep.png)", "",
         f"PR and ROC on the held-out frames (seq_len {n0}): the deployed ensemble against the "
-        "best manual-only member:", "", "![PR and ROC](hil_prroc.png)", "",
+        "manual-only member of lowest manual-val MSE:", "", "![PR and ROC](hil_prroc.png)", "",
     ]  # fmt: skip
 
 
@@ -280,10 +284,10 @@ def main(argv=None):
         )
         run_sweep(
             spec, cfg, corpus, anns, stages.n_stages, out / f"sweep-{arm}", val_episodes=val,
-            assets=assets,
+            assets=assets, chunk=len(members),  # one run per group: members index its slots
         )  # fmt: skip
 
-    detail, headline, held, curves = [], {}, {}, {}
+    detail, grid, headline, held, curves = [], [], {}, {}, {}
     for n in args.seq_lens:
         for arm, (members, _) in arms.items():
             run = load_run(out / f"sweep-{arm}" / f"seq_len-{n}" / "chunk-0")
@@ -297,13 +301,15 @@ def main(argv=None):
             pred = with_split(predict(run, store, anns, st.n_stages), heldout, "heldout")
             for i, m in enumerate(members):
                 one = members_subset(pred, [i])
+                # The paper grid's last member only completes the deployed ensemble.
+                grid.append(not (args.grid == "paper" and arm == "hil" and i == len(members) - 1))
                 od = evaluate(one, n_boot=0, split="heldout").detection
                 kind = "manual + intervention" if m["use_takeovers"] else "manual only"
                 if n == args.seq_lens[0]:
                     curves[(arm, i)] = frames(one, "heldout")
                 detail.append([
                     n, kind, m.get("shape", cfg.labels.shape), m.get("takeover_share", "-"),
-                    m.get("beta", 1.0), m["seed"],
+                    m.get("beta", cfg.train.beta), m["seed"],
                     od.average_precision, od.auroc, od.detected_before_takeover_share,
                     od.median_takeover_lead_s, evaluate(one, n_boot=0, split="val").value.mse,
                     od.paper_detected_before_takeover_share, od.paper_median_takeover_lead_s,
@@ -315,13 +321,16 @@ def main(argv=None):
                 headline[n] = evaluate(ens, n_boot=args.n_boot, split="heldout")
                 held[n] = evaluate(ens, n_boot=0, split="val").value.mse
     n0 = args.seq_lens[0]  # the side-by-side table is for the first window length
+    # Table IV's single models, chosen without the held-out set: the manual-only member of
+    # lowest manual-val MSE (the paper selects on the manual set), and the deployed
+    # configuration's seed-0 member (share 0.2, beta 1, fixed before any result).
     manual_rows = [r for r in detail if r[1] == "manual only" and r[0] == n0]
     hil_rows = [r for r in detail if r[1] != "manual only" and r[0] == n0]
-    best_manual = max(manual_rows, key=lambda r: r[6] or 0)
-    best_hil = max(hil_rows, key=lambda r: r[6] or 0)
-    worst_hil = min(hil_rows, key=lambda r: r[6] or 0)
-    all_manual = [r for r in detail if r[1] == "manual only"]
-    all_hil = [r for r in detail if r[1] != "manual only"]
+    best_manual = min(manual_rows, key=lambda r: _finite(r[10], math.inf))
+    best_hil = hil_rows[deployed[0]]
+    in_grid = [r for r, g in zip(detail, grid, strict=True) if g]
+    all_manual = [_finite(r[6], -math.inf) for r in in_grid if r[1] == "manual only"]
+    all_hil = [_finite(r[6], math.inf) for r in in_grid if r[1] != "manual only"]
     e = headline[n0]
     ed, ci = e.detection, e.ci
     n_hil_train = len(set(hil_arm) & hil)
@@ -348,16 +357,18 @@ def main(argv=None):
             detail,
         ),
         "",
-        f"Best manual-only AP {max(r[6] or 0 for r in all_manual):.3f}; manual + intervention "
-        f"AP from {min(r[6] or 0 for r in all_hil):.3f} to {max(r[6] or 0 for r in all_hil):.3f}"
-        ": " + ("every manual + intervention member beats every manual-only one."
-                if min(r[6] or 0 for r in all_hil) > max(r[6] or 0 for r in all_manual) else
-                "the two clusters overlap (the paper found a clean gap)."),
+        f"Over the grid ({len(all_manual)} manual-only, {len(all_hil)} manual + intervention "
+        f"members): best manual-only AP {max(all_manual):.3f}; manual + intervention AP from "
+        f"{min(all_hil):.3f} to {max(all_hil):.3f}: "
+        + ("every manual + intervention member beats every manual-only one."
+           if min(all_hil) > max(all_manual) else
+           "the two clusters overlap (the paper found a clean gap)."),
         "",
         f"## Table IV, side by side (seq_len {n0})",
         "",
         *table(
-            ["metric", "manual only (best)", "+ intervention (best single)",
+            ["metric", "manual only (lowest manual-val MSE)",
+             "+ intervention (single: share 0.2, beta 1, seed 0)",
              "+ intervention (2-seed ensemble, share 0.2)", "paper: manual", "paper: single",
              "paper: ensemble"],
             [
@@ -381,9 +392,8 @@ def main(argv=None):
         f"Ensemble 95 % bootstrap intervals over the held-out episodes: AP "
         f"[{ci.average_precision.low:.3f}, {ci.average_precision.high:.3f}], "
         f"AUROC [{ci.auroc.low:.3f}, {ci.auroc.high:.3f}]." if ci.auroc else "",
-        f"(worst manual + intervention member at seq_len {n0}: AP {worst_hil[6]:.3f})",
         "",
-        *figures(out, detail, curves, n0),
+        *figures(out, in_grid, curves, n0, manual_rows.index(best_manual)),
     ]  # fmt: skip
     meta = {
         "detail": detail, "paper": PAPER, "heldout": heldout, "val": val,

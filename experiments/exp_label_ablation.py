@@ -57,12 +57,16 @@ PAPER = {
 
 def recipe_overrides(recipe: str) -> list[str]:
     """The settings a recipe puts over the experiment's configuration: the paper's legacy
-    recipe is `paper-label-ablation`'s labels, beta and window; the dual head changes nothing."""
+    recipe is `paper-label-ablation`'s labels (the episode-level target, the single point, no
+    takeovers: nothing but the label shape and the outcome), beta and window; the dual head
+    changes nothing."""
     if recipe == "dual":
         return []
     legacy = get_config("paper-label-ablation")
     return [
         f"labels.bin_target={legacy.labels.bin_target}",
+        f"labels.vbin_route={legacy.labels.vbin_route}",
+        f"labels.use_takeovers={str(legacy.labels.use_takeovers).lower()}",
         f"train.beta={legacy.train.beta}",
         f"model.seq_len={legacy.model.seq_len}",
     ]
@@ -99,7 +103,8 @@ def main(argv=None):
             assets=run_assets(args, fs, stages),
         )  # fmt: skip
         run = load_run(sweep_dir / spec.groups[0].name / "chunk-0")
-        assert not set(run.assets["split"]["train"]) & set(heldout)
+        split = run.assets["split"]
+        assert not (set(split["train"]) | set(split["val"])) & set(heldout)
         store, st, truth = run_inputs(run)
         pred = with_split(predict(run, store, truth, st.n_stages), heldout, "heldout")
         own = {r["shape"]: r for r in trained}

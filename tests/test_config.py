@@ -37,6 +37,18 @@ def test_paper_main_holds_the_papers_defaults():
     assert dual.model == ablation.model and get_config("paper-main").labels.bin_target == "frames"
 
 
+def test_a_run_from_before_the_recipe_settings_reads_as_it_trained():
+    # config.json of a run written before labels.bin_target and train.takeover_share_of: the
+    # per-frame head and the frame cap, what it trained with.
+    from vfjax.config import config_from_dict
+
+    d = get_config("paper-hil").to_dict()
+    del d["labels"]["bin_target"], d["train"]["takeover_share_of"]
+    old = config_from_dict(d)
+    assert (old.labels.bin_target, old.train.takeover_share_of) == ("frames", "takeover-frames")
+    assert old.labels.use_takeovers  # recorded in every config.json, so kept as it was
+
+
 def test_every_registered_configuration_is_valid_and_serialises():
     for name, cfg in CONFIGS.items():
         assert cfg.name == name and cfg.description

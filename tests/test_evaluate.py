@@ -383,6 +383,53 @@ def test_predictions_and_report_are_written_and_name_the_encoder(trained):
     assert "random-initialised" not in report and "Encoder: dinov3-vit-l16 weights" in report
 
 
+def test_the_report_sets_the_model_at_initialisation_beside_the_trained_one(trained):
+    # `vf eval --at-init`: the members' epoch-0 parameters are exactly what training started
+    # from, and the report puts their figures and curves beside the trained ones, with the
+    # clean-success reference curve on every episode panel.
+    import jax
+
+    from vfjax.eval_run import initial_params
+    from vfjax.report import Extras
+    from vfjax.train import make_train
+
+    run, fs, anns, _, tmp = trained
+    params0 = initial_params(run)
+    corpus, _ = toy_corpus()
+    data, _ = build_train_data(corpus, anns, CFG, n_stages=4)
+    trainer = make_train(CFG, data)
+    for m, seed in enumerate((0, 1)):
+        want = trainer.init(HParams.from_config(CFG, seed=seed)).params
+        got = jax.tree.map(lambda x, m=m: x[m], params0)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    pred, pred0 = predict(run, fs, anns, 4), predict(run, fs, anns, 4, params=params0)
+    m, m0 = evaluate(pred, n_boot=0), evaluate(pred0, n_boot=0)
+    assert m.value.mse < m0.value.mse  # three epochs of training did something
+    extras = Extras(gamma=0.99, at_init=pred0, at_init_metrics=m0)
+    report = write_report(tmp / "init", pred, m, run_dir=run.run_dir, extras=extras).read_text()
+    assert "## At initialisation and trained" in report
+    from vfjax.report import fmt
+
+    assert f"| MSE of V_mc | {fmt(m0.value.mse)} | {fmt(m.value.mse)} |" in report
+    assert "clean-success curve for the same length" in report
+    assert matplotlib.image.imread(tmp / "init" / "overlays.png").ndim == 3
+
+
+def test_the_truth_is_per_frame_even_for_a_run_that_learnt_the_outcome(trained):
+    # labels.bin_target=episode trains the second head on the outcome; its detection is still
+    # scored against the per-frame mistake labels, the same as any run's.
+    run, fs, anns, _, _ = trained
+    episode = replace(run, cfg=override(run.cfg, ["labels.bin_target=episode"]))
+    a, b = predict(run, fs, anns, 4), predict(episode, fs, anns, 4)
+    for col in ("label_bin", "mask_bin", "label_mc"):
+        np.testing.assert_array_equal(a.columns[col], b.columns[col])
+    failed = np.zeros(len(a.columns["label_bin"]), bool)
+    for e in a.episodes:
+        failed[e.rows] = e.outcome == "failure"
+    assert np.any(a.columns["label_bin"][failed] == 1.0)  # not the outcome: good frames first
+
+
 def test_the_run_split_is_kept_or_the_missing_episodes_named(trained):
     run, fs, anns, _, _ = trained
     val = run.assets["split"]["val"]

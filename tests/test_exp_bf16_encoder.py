@@ -102,10 +102,19 @@ def test_bf16_revalidation_of_a_run(shared_dir, tmp_path, capsys):
         assert (out / f"eval-{name}" / "metrics.json").is_file()
     assert "0.99994" in report and "0.943 -> 0.942" in report
 
-    # Run again: the complete bf16 store is kept, `vf extract` says so.
-    summary = exp_bf16_encoder.main(["--run", str(run_dir), "--out", str(out)])
+    # Run again: the complete bf16 store is kept, `vf extract` says so. Here on an
+    # experiment's held-out episodes (its summary.json), as the paper's check is run on
+    # exp_hil.py's held-out HIL set.
+    (tmp_path / "summary.json").write_text(json.dumps({"heldout": [0]}))
+    summary = exp_bf16_encoder.main([
+        "--run", str(run_dir), "--out", str(out), "--members", "0",
+        "--heldout-from", str(tmp_path / "summary.json"),
+    ])  # fmt: skip
     assert "already complete" in capsys.readouterr().out and summary["bf16_store_reused"]
     assert "(already complete, reused)" in (out / "report.md").read_text()
+    for name in ("float32", "bf16"):
+        m = summary["metrics"][name]
+        assert m["split"] == "heldout" and m["episodes"]["evaluated"] == 1
 
     # A run whose store is bf16 already is refused: one line naming the store, exit code 2.
     bf16_run = tmp_path / "run-bf16"

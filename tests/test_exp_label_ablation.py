@@ -15,7 +15,8 @@ from vfjax.formats.stages import get_task
 
 def test_the_legacy_recipe_is_paper_label_ablations_settings():
     assert X.recipe_overrides("paper") == [
-        "labels.bin_target=episode", "train.beta=0.1", "model.seq_len=32"
+        "labels.bin_target=episode", "labels.vbin_route=single-point",
+        "labels.use_takeovers=false", "train.beta=0.1", "model.seq_len=32",
     ]  # fmt: skip
     assert X.recipe_overrides("dual") == []
 

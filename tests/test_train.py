@@ -108,12 +108,27 @@ def test_resume_reaches_the_same_result_as_an_uninterrupted_run(toy, tmp_path):
     cfg = override(CFG, ["train.max_epochs=4"])
     full = fit(cfg, data, split, members(3), tmp_path / "full", log=lambda s: None)
     fit(cfg, data, split, members(3), tmp_path / "cut", max_epochs=2, log=lambda s: None)
-    resumed = fit(cfg, data, split, members(3), tmp_path / "cut", resume=True, log=lambda s: None)
+    lines = []
+    resumed = fit(cfg, data, split, members(3), tmp_path / "cut", resume=True, log=lines.append)
+    assert not any("warning" in line for line in lines)  # the same settings: nothing to say
     assert resumed.epochs_run == 4
     assert [h["val_mse"] for h in resumed.history] == [h["val_mse"] for h in full.history]
     a, b = load_best_params(tmp_path / "full", cfg), load_best_params(tmp_path / "cut", cfg)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_resuming_with_other_label_settings_says_which(toy, tmp_path):
+    # A default that changed between the start and the resume (labels.use_takeovers, issue 20)
+    # is named; more epochs or patience are not worth a word.
+    data, split = toy
+    fit(CFG, data, split, members(0), tmp_path / "r", max_epochs=1, log=lambda s: None)
+    other = override(CFG, ["labels.use_takeovers=true", "train.max_epochs=9"])
+    lines = []
+    fit(other, data, split, members(0), tmp_path / "r", resume=True, max_epochs=2,
+        log=lines.append)  # fmt: skip
+    warned = [line for line in lines if line.startswith("warning: resumed with settings")]
+    assert len(warned) == 1 and warned[0].endswith("labels.use_takeovers: False -> True")
 
 
 def test_the_trace_counter_counts_the_programs_jit_compiles():

@@ -241,11 +241,24 @@ def describe_supervision(cfg: Config, corpus: Corpus, annotations: Mapping[int, 
             if with_intervals
             else ""
         )
+    if lab.bin_target == "episode":
+        route = (
+            "the second head learns each episode's outcome at every frame (labels.bin_target="
+            "episode, the single-head recipe's auxiliary classifier)"
+            + ("; V_mc dipped by the mistake intervals' severity"
+               if lab.vbin_route == "intervals" else "")
+        )  # fmt: skip
+    share = cfg.train.takeover_share
     if lab.use_takeovers:
+        mass = (
+            f"their episodes given {share:.0%} of the sampling mass"
+            if cfg.train.takeover_share_of == "hil-episodes"
+            else f"takeover frames' sampling mass capped at {share:.0%}"
+        )
         took = (
             f"takeovers used: {frames} flagged frames in {episodes} episodes (lead "
             f"{lab.lead_s:g} s, run-up {lab.ambiguous_s:g} s masked, V_mc weight "
-            f"{lab.takeover_weight:g}, sampling mass capped at {cfg.train.takeover_share:.0%})"
+            f"{lab.takeover_weight:g}, {mass})"
         )
     elif frames:
         took = (

@@ -20,7 +20,13 @@ from vfjax.evaluate import METRICS_FILE, EvaluatedRun, Metrics, SweepRow, evalua
 from vfjax.formats import atomic
 from vfjax.formats.predictions import PREDICTIONS_FILE
 from vfjax.predict import members_subset, pred_member, predict
-from vfjax.report import member_title, write_members_index, write_report, write_sweep_report
+from vfjax.report import (
+    Extras,
+    member_title,
+    write_members_index,
+    write_report,
+    write_sweep_report,
+)
 from vfjax.rundir import RunDirError, RunInfo, load_run
 
 SWEEP_MARKER = "sweep.json"  # what `vf sweep` writes in a sweep directory
@@ -81,13 +87,24 @@ def evaluate_run(
     sustain: int = 2,
     window_s: float = 10.0,
     n_boot: int = 1000,
+    at_init: bool = False,
 ) -> tuple[Metrics, Path]:
     """`vf eval` on one run: `out` (default RUN/eval) gets metrics.json, predictions.parquet,
-    report.md and its PNGs. Returns (metrics, report path)."""
+    report.md and its PNGs. Returns (metrics, report path).
+
+    `at_init`: also score the members at initialisation (epoch 0) and put them beside the
+    trained ones in the report (its figures and a table)."""
     run = load_run(run_dir)
     fs, stages, anns = run_inputs(run, store_url, annotation_dirs, task_file)
     other = store_url is not None and not same_store(store_url, run.store_url)
     pred = predict(run, fs, anns, stages.n_stages, other_store=other)
+    extras = Extras(gamma=run.cfg.labels.gamma)
+    if at_init:
+        init = predict(
+            run, fs, anns, stages.n_stages, other_store=other, params=initial_params(run)
+        )
+        init_metrics = evaluate(init, fpr=fpr, sustain=sustain, window_s=window_s, n_boot=0)
+        extras = dataclasses.replace(extras, at_init=init, at_init_metrics=init_metrics)
     hparams = run.members
     split_source = (
         "every labelled episode of a store the run was not trained on" if other
@@ -119,10 +136,31 @@ def evaluate_run(
             mm = dataclasses.replace(mm, members_hparams=[hparams[m]])
             write_metrics(sub / METRICS_FILE, mm)
             title = member_title(m, hparams[m], varied)
+            sub_extras = extras
+            if extras.at_init is not None:
+                one = pred_member(extras.at_init, m)
+                sub_extras = dataclasses.replace(
+                    extras, at_init=one, at_init_metrics=evaluate(
+                        one, fpr=fpr, sustain=sustain, window_s=window_s, n_boot=0
+                    ),
+                )  # fmt: skip
             reports.append(write_report(sub, pred_member(pred, m), mm, run_dir=run.run_dir,
-                                        title=title))  # fmt: skip
+                                        title=title, extras=sub_extras))  # fmt: skip
         return metrics, write_members_index(out, metrics, varied, reports)
-    return metrics, write_report(out, pred, metrics, run_dir=run.run_dir)
+    return metrics, write_report(out, pred, metrics, run_dir=run.run_dir, extras=extras)
+
+
+def initial_params(run: RunInfo):
+    """The stacked parameters every member of `run` started from (epoch 0): drawn from each
+    member's seed exactly as the training program's `init` draws them."""
+    import jax
+
+    from vfjax.model import init_params
+
+    seeds = [int(m.get("seed", run.cfg.train.seed)) for m in run.members]
+    keys = [jax.random.split(jax.random.key(s))[0] for s in seeds]
+    params = [init_params(run.cfg.model, k) for k in keys]
+    return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *params)
 
 
 def is_sweep(path: Path) -> bool:

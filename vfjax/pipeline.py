@@ -82,13 +82,16 @@ def with_split(pred, episodes, name: str):
     against), so that `evaluate(pred, split=name)` scores them alone."""
     import dataclasses
 
-    from vfjax.predict import Predictions
+    import numpy as np
 
     keep = set(episodes)
     eps = [dataclasses.replace(e, split=name) if e.episode in keep else e for e in pred.episodes]
-    return Predictions(
-        pred.columns, pred.member_v_mc, pred.member_p_fail, eps, pred.encoder, pred.sample_dt
-    )
+    split = np.asarray(pred.columns["split"]).astype(object)
+    for e in eps:
+        if e.episode in keep:
+            split[e.rows] = name
+    columns = dict(pred.columns, split=split.astype(str))
+    return dataclasses.replace(pred, columns=columns, episodes=eps)
 
 
 def inputs(args):

@@ -14,6 +14,7 @@ import csv
 import io
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -65,10 +66,31 @@ def member_title(member: int, hparams: dict[str, Any], varied: list[str]) -> str
         f"{k} {hparam_text(k, hparams[k])}" for k in varied) + ")"  # fmt: skip
 
 
-def _episode_panel(ax, pred: Predictions, ep: EpisodeInfo, threshold: float | None, title=None):
+@dataclass(frozen=True)
+class Extras:
+    """What a report can draw beyond the run's predictions (the paper's per-episode figure):
+    `gamma`, the clean-success reference curve gamma^(N-1-k) for each episode's length; `at_init`
+    and `at_init_metrics`, the same members at initialisation (epoch 0, `vf eval --at-init`)."""
+
+    gamma: float | None = None
+    at_init: Predictions | None = None
+    at_init_metrics: Metrics | None = None
+
+
+def _episode_panel(
+    ax, pred: Predictions, ep: EpisodeInfo, threshold: float | None, title=None, extras=None
+):
     cols = pred.columns
     sl = ep.rows
     t = cols["timestamp"][sl]
+    extras = extras or Extras()
+    if extras.gamma is not None:  # what V_mc's label would be had the episode succeeded cleanly
+        n = len(t)
+        ref = extras.gamma ** (n - 1 - np.arange(n, dtype=float))
+        ax.plot(t, ref, color="0.6", ls=":", lw=1, label="clean success (same length)")
+    if extras.at_init is not None:
+        ax.plot(t, extras.at_init.columns["v_mc"][sl], color="0.45", lw=0.9,
+                label="V_mc at initialisation")  # fmt: skip
     for s, e in ep.segments:
         ax.axvspan(s, e, color="red", alpha=0.12, lw=0)
     flag = cols["takeover"][sl]
@@ -87,7 +109,9 @@ def _episode_panel(ax, pred: Predictions, ep: EpisodeInfo, threshold: float | No
     ax.tick_params(labelsize=7)
 
 
-def plot_overlays(pred: Predictions, episodes: list[EpisodeInfo], threshold, out: Path, max_n=12):
+def plot_overlays(
+    pred: Predictions, episodes: list[EpisodeInfo], threshold, out: Path, max_n=12, extras=None
+):
     eps = episodes[:max_n]
     n_cols = min(4, max(1, len(eps)))
     n_rows = -(-len(eps) // n_cols)
@@ -95,7 +119,7 @@ def plot_overlays(pred: Predictions, episodes: list[EpisodeInfo], threshold, out
     for ax in axes.flat[len(eps) :]:
         ax.axis("off")
     for ax, ep in zip(axes.flat, eps, strict=False):
-        _episode_panel(ax, pred, ep, threshold)
+        _episode_panel(ax, pred, ep, threshold, extras=extras)
     axes.flat[0].legend(fontsize=7, loc="upper left")
     fig.supxlabel("time (s)")
     fig.tight_layout()
@@ -103,7 +127,7 @@ def plot_overlays(pred: Predictions, episodes: list[EpisodeInfo], threshold, out
     plt.close(fig)
 
 
-def plot_signatures(pred: Predictions, metrics: Metrics, threshold, out: Path) -> None:
+def plot_signatures(pred: Predictions, metrics: Metrics, threshold, out: Path, extras=None):
     by_id = {e.episode: e for e in pred.episodes}
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
     for ax, name in zip(axes, SIGNATURES, strict=True):
@@ -113,7 +137,9 @@ def plot_signatures(pred: Predictions, metrics: Metrics, threshold, out: Path) -
             ax.axis("off")
             continue
         ep = by_id[sig.episode]
-        _episode_panel(ax, pred, ep, threshold, title=f"{name} (episode {ep.episode})")
+        _episode_panel(
+            ax, pred, ep, threshold, title=f"{name} (episode {ep.episode})", extras=extras
+        )
     axes[0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(out, dpi=90)
@@ -191,8 +217,10 @@ def write_report(
     *,
     run_dir: Path,
     title: str = "ValueFormer evaluation",
+    extras: Extras | None = None,
 ) -> Path:
     """`out_dir/report.md` with its PNGs; returns the report's path."""
+    extras = extras or Extras()
     out_dir.mkdir(parents=True, exist_ok=True)
     thr = metrics.alert.threshold
     split_eps = [e for e in pred.episodes if e.split == metrics.split and e.outcome is not None]
@@ -200,8 +228,8 @@ def write_report(
     ordered = sorted(
         split_eps, key=lambda e: (e.outcome == "success" and not e.has_mistakes, e.episode)
     )
-    plot_overlays(pred, ordered, thr, out_dir / "overlays.png")
-    plot_signatures(pred, metrics, thr, out_dir / "signatures.png")
+    plot_overlays(pred, ordered, thr, out_dir / "overlays.png", extras=extras)
+    plot_signatures(pred, metrics, thr, out_dir / "signatures.png", extras=extras)
     plot_pr_roc(pred, metrics, out_dir / "pr_roc.png")
     history = read_history(run_dir / "history.csv")
     if history:
@@ -305,9 +333,28 @@ def write_report(
         )
     lines += [
         "", "## Every evaluated episode", "",
-        "Failures and episodes with mistakes first (at most 12).", "", "![overlays](overlays.png)",
+        "Failures and episodes with mistakes first (at most 12)"
+        + ("; dotted gray: the clean-success curve for the same length (where V_mc's label "
+           "would be had the episode succeeded cleanly)" if extras.gamma is not None else "")
+        + ("; solid gray: V_mc of the same members at initialisation"
+           if extras.at_init is not None else "") + ".",
+        "", "![overlays](overlays.png)",
         "", "## Detection curves", "", "![pr and roc](pr_roc.png)", "",
     ]  # fmt: skip
+    if extras.at_init_metrics is not None:
+        av, ad = extras.at_init_metrics.value, extras.at_init_metrics.detection
+        lines += [
+            "## At initialisation and trained", "",
+            "The same members with their initial parameters (epoch 0: what training started "
+            "from, drawn from each member's seed), on the same episodes: what training added.",
+            "", "| figure | at initialisation | trained |", "|---|---|---|",
+            f"| MSE of V_mc | {fmt(av.mse)} | {fmt(v.mse)} |",
+            f"| MAE of V_mc | {fmt(av.mae)} | {fmt(v.mae)} |",
+            f"| Delta V | {fmt(av.delta_v)} | {fmt(v.delta_v)} |",
+            f"| AUROC of p_fail | {fmt(ad.auroc)} | {fmt(d.auroc)} |",
+            f"| average precision of p_fail | {fmt(ad.average_precision)} | "
+            f"{fmt(d.average_precision)} |", "",
+        ]  # fmt: skip
     if history:
         lines += ["## Training", "", "![training](training.png)", ""]
     if metrics.n_members > 1:

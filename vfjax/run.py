@@ -280,6 +280,30 @@ def _matmul_as_trained(out: Path) -> str | None:
     return saved if saved in ("float32", "bfloat16") else None
 
 
+# Settings a resumed run may change without changing what it learns.
+_RESUME_FREE = {"train.max_epochs", "train.patience", "train.members", "model.matmul"}
+
+
+def _settings_changed(out: Path, cfg: Config) -> list[str]:
+    """What of the label and training settings differs between the run's config.json and the
+    configuration it is resumed with ("section.field: saved -> now"), say after a default
+    changed; the run's file is kept as it is."""
+    from vfjax.config import config_from_dict
+
+    try:
+        saved = config_from_dict(json.loads((out / CONFIG_FILE).read_text()))
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    changed = []
+    for section in ("labels", "train", "model"):
+        a, b = getattr(saved, section), getattr(cfg, section)
+        for f in dataclasses.fields(a):
+            name = f"{section}.{f.name}"
+            if name not in _RESUME_FREE and getattr(a, f.name) != getattr(b, f.name):
+                changed.append(f"{name}: {getattr(a, f.name)} -> {getattr(b, f.name)}")
+    return changed
+
+
 def fit(
     cfg: Config,
     data: TrainData,
@@ -304,6 +328,7 @@ def fit(
     if not primary:  # process 0 prints and writes the run's own files
         log = lambda *_: None  # noqa: E731
     as_trained = _matmul_as_trained(out) if resume else None  # read before a restart clears it
+    changed = _settings_changed(out, cfg) if resume else []
     resuming = _agree(f"preparing {out}", lambda: prepare_run_dir(out, resume=resume, force=force))
     if resume and not resuming:
         log(f"{out}: no checkpoint yet (stopped before its first epoch ended); starting it over")
@@ -364,6 +389,11 @@ def fit(
             )
         state, best, meta = place(restored.state), place(restored.best), restored.meta
         log(f"resuming {out} after epoch {meta['epoch']}")
+        if changed:
+            log(
+                "warning: resumed with settings other than its config.json's (which stays as "
+                "written), so the epochs from here learn from them: " + "; ".join(changed)
+            )
     else:
         if primary:
             write_run_files(out, cfg, vars(split), records, assets)

@@ -38,7 +38,9 @@ def row_probabilities(
     capped = takeover_share if exact else jnp.minimum(mass, takeover_share)
     scale_to = jnp.where(mass > 0, capped / jnp.maximum(mass, 1e-12), 1.0)
     scale_rest = jnp.where(mass < 1, (1 - capped) / jnp.maximum(1 - mass, 1e-12), 1.0)
-    p = p * jnp.where(takeover, scale_to, scale_rest)
+    scaled = p * jnp.where(takeover, scale_to, scale_rest)
+    # A share of 0 with nothing but takeover rows would leave no mass: keep the groups' then.
+    p = jnp.where(jnp.sum(scaled) > 0, scaled, p)
     return p / jnp.sum(p)
 
 

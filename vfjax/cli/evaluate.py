@@ -64,6 +64,13 @@ def eval_(
             "the critic scored); the series keep every sample."
         ),
     ] = 1,
+    at_init: Annotated[
+        bool,
+        typer.Option(
+            help="Also score the members at initialisation (epoch 0, from their seeds) and put "
+            "them beside the trained ones in the report (one more pass over the store)."
+        ),
+    ] = False,
 ) -> None:
     """Evaluate a run: metrics.json, predictions.parquet and report.md with its figures.
 
@@ -93,7 +100,7 @@ def eval_(
 
     kwargs = dict(
         store_url=store, annotation_dirs=annotations, task_file=task_file, fpr=fpr,
-        sustain=sustain, window_s=window,
+        sustain=sustain, window_s=window, at_init=at_init,
     )  # fmt: skip
     if is_sweep(run):
         if out is not None:
