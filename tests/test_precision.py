@@ -132,7 +132,9 @@ def test_a_bf16_trained_run_validates_predicts_and_exports_in_float32(bf16_run, 
         as_trained = np.asarray(jax.nn.sigmoid(bf16.apply(params, *x)[0]))
         got = pred.member_v_mc[k, np.asarray(rows)]
         np.testing.assert_allclose(got, want, atol=1e-6)
-        assert np.max(np.abs(as_trained - want)) > 1e-4  # bf16 is visibly another model
+        # bf16 is visibly another model: ten times the agreement above, at the least (by how
+        # much depends on the weights: one member's largest difference was 7.5e-5 here)
+        assert np.max(np.abs(as_trained - want)) > 1e-5
 
 
 @pytest.mark.slow
