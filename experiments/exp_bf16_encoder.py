@@ -281,6 +281,8 @@ def compare(args, argv):
         if hasattr(d32, f)
     ]
     split = "every labelled episode" if all_episodes else "the run's validation episodes"
+    if args.heldout_from is not None:
+        split = f"the held-out episodes of {args.heldout_from}"
     body = [
         f"Run: `{run.run_dir}` ({run.n_members} member(s), configuration `{run.cfg.name}`).",
         f"float32 store: `{fs32.url}`; encoder: {encoder_provenance(meta['encoder'])}.",

@@ -115,6 +115,7 @@ def test_bf16_revalidation_of_a_run(shared_dir, tmp_path, capsys):
     for name in ("float32", "bf16"):
         m = summary["metrics"][name]
         assert m["split"] == "heldout" and m["episodes"]["evaluated"] == 1
+    assert "Evaluated on the held-out episodes of " in (out / "report.md").read_text()
 
     # A run whose store is bf16 already is refused: one line naming the store, exit code 2.
     bf16_run = tmp_path / "run-bf16"
