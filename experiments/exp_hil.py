@@ -25,7 +25,6 @@ ensemble of seq_len 16, share 0.2), for each seq_len in --seq-lens.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import sys
@@ -34,9 +33,10 @@ from pathlib import Path
 from vfjax.config import override
 from vfjax.data import load_corpus
 from vfjax.eval_run import run_inputs
-from vfjax.evaluate import evaluate
+from vfjax.evaluate import detection_frames, evaluate
 from vfjax.pipeline import (
     Clock,
+    episode_kinds,
     fresh,
     inputs,
     parser,
@@ -105,30 +105,17 @@ GRIDS = {
 PAPER_HELDOUT = 24 / 129  # the paper's held-out share of its HIL episodes
 
 
-def hil_episodes(fs, corpus) -> set[int]:
-    """Store episode ids of the human-in-the-loop episodes: vf sim's `hil` source where a
-    dataset has its episodes.csv, else the episodes whose takeover flag is set anywhere."""
-    ep = fs.episodes
-    tables: dict[int, dict[int, str]] = {}
-    for d, src in enumerate(fs.meta["sources"]):
-        table_path = Path(src["root"]) / "annotations" / "episodes.csv"
-        if table_path.is_file():
-            with table_path.open() as f:
-                tables[d] = {int(r["episode"]): r["source"] for r in csv.DictReader(f)}
+def hil_episodes(fs, corpus, anns) -> set[int]:
+    """Store episode ids of the human-in-the-loop episodes among `anns`: vf sim's `hil` source
+    (its episodes.csv, else the store's source tag, `vfjax.pipeline.episode_kinds`), and any
+    episode whose takeover flag is set anywhere."""
     flagged = {
         rec.episode
         for rec in corpus.episodes
         if corpus.takeover[rec.first_row : rec.first_row + rec.n_rows].any()
     }
-    out = set()
-    for i in range(fs.n_episodes):
-        e, d = int(ep["episode"][i]), int(ep["dataset"][i])
-        if d in tables:
-            if tables[d].get(int(ep["episode_index"][i])) == "hil":
-                out.add(e)
-        elif e in flagged:
-            out.add(e)
-    return out
+    kinds = episode_kinds(fs, anns)
+    return {e for e, (source, _) in kinds.items() if source == "hil" or e in flagged}
 
 
 def protocol(manual: dict, hil: set[int], val: list[int], heldout_fraction: float, seed: int = 0):
@@ -152,20 +139,6 @@ def protocol(manual: dict, hil: set[int], val: list[int], heldout_fraction: floa
     return heldout, manual_arm, hil_arm
 
 
-def frames(pred, split: str):
-    """(p_fail, positive) of the scored frames of `split`'s episodes: the frames the detection
-    figures rank (mistake frames positive, ignore-masked frames out; `vfjax.evaluate`)."""
-    import numpy as np
-
-    cols = pred.columns
-    rows = np.zeros(len(cols["p_fail"]), bool)
-    for e in pred.episodes:
-        if e.split == split and e.outcome is not None:
-            rows[e.rows] = True
-    scored = rows & (cols["mask_bin"] > 0)
-    return cols["p_fail"][scored], cols["label_bin"][scored] < 0.5
-
-
 def _finite(x, default: float) -> float:
     return float(x) if x is not None and math.isfinite(x) else default
 
@@ -182,6 +155,7 @@ def figures(out: Path, detail: list, curves: dict, n0: int, manual: int) -> list
     import numpy as np
 
     from vfjax.metrics import average_precision, roc_curve
+    from vfjax.report import pr_curve
 
     rng = np.random.default_rng(0)
     fig, ax = plt.subplots(figsize=(4.5, 3.5))
@@ -208,11 +182,9 @@ def figures(out: Path, detail: list, curves: dict, n0: int, manual: int) -> list
     ):
         score, pos = curves[key]
         fpr, tpr, _ = roc_curve(score, pos)
-        tp, fp = tpr * pos.sum(), fpr * (~pos).sum()
-        with np.errstate(invalid="ignore"):
-            precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1e-12), 1.0)
+        recall, precision = pr_curve(score, pos)
         ap = average_precision(score, pos)
-        pr.plot(tpr, precision, color=color, label=f"{label}, AP {ap:.3f}")
+        pr.plot(recall, precision, color=color, label=f"{label}, AP {ap:.3f}")
         roc.plot(fpr, tpr, color=color, label=label)
     pr.set(xlabel="recall", ylabel="precision", title=f"held-out frames, seq_len {n0}")
     roc.set(xlabel="false-positive rate", ylabel="true-positive rate")
@@ -266,7 +238,7 @@ def main(argv=None):
     sources = fs.meta["sources"]
     full_dirs = args.annotations or [Path(s["root"]) / "annotations" for s in sources]
     corpus = load_corpus(fs)
-    hil = hil_episodes(fs, corpus)
+    hil = hil_episodes(fs, corpus, full)
     manual = without_hil_intervals(full, hil)
     manual_eps = {e: a for e, a in manual.items() if e not in hil}
     val = stratified_val(fs, manual_eps, args.val_fraction)
@@ -306,7 +278,7 @@ def main(argv=None):
                 od = evaluate(one, n_boot=0, split="heldout").detection
                 kind = "manual + intervention" if m["use_takeovers"] else "manual only"
                 if n == args.seq_lens[0]:
-                    curves[(arm, i)] = frames(one, "heldout")
+                    curves[(arm, i)] = detection_frames(one, "heldout")
                 detail.append([
                     n, kind, m.get("shape", cfg.labels.shape), m.get("takeover_share", "-"),
                     m.get("beta", cfg.train.beta), m["seed"],
@@ -317,7 +289,7 @@ def main(argv=None):
             if arm == "hil":
                 ens = members_subset(pred, deployed)
                 if n == args.seq_lens[0]:
-                    curves[("hil", "ensemble")] = frames(ens, "heldout")
+                    curves[("hil", "ensemble")] = detection_frames(ens, "heldout")
                 headline[n] = evaluate(ens, n_boot=args.n_boot, split="heldout")
                 held[n] = evaluate(ens, n_boot=0, split="val").value.mse
     n0 = args.seq_lens[0]  # the side-by-side table is for the first window length

@@ -5,11 +5,10 @@ import json
 
 import numpy as np
 import pytest
-from toy import toy_corpus, toy_store
+from toy import toy_annotations, toy_corpus, toy_store
 
 from experiments import exp_hil as X
-from vfjax.formats.annotations import EpisodeAnnotation, EpisodeInfo, Interval, write_annotations
-from vfjax.formats.stages import get_task
+from vfjax.formats.annotations import EpisodeAnnotation, Interval
 
 
 def test_the_protocol_holds_out_hil_episodes_and_keeps_them_from_the_manual_arm():
@@ -46,11 +45,7 @@ def test_table_iv_under_the_papers_protocol_end_to_end(tmp_path):
     for e in hil:
         anns[e] = EpisodeAnnotation(e, "success", intervals=(Interval(5.0, 7.0, 0.3),))
     anns[1] = EpisodeAnnotation(1, "success", intervals=(Interval(2.0, 3.0),))
-    infos = {
-        r.episode: EpisodeInfo(r.episode, r.duration_s, None, r.source) for r in corpus.episodes
-    }
-    ann_dir = tmp_path / "annotations"
-    write_annotations(ann_dir, anns, infos, get_task("sandwich"))
+    ann_dir = toy_annotations(tmp_path / "annotations", corpus, anns)
     out = tmp_path / "exp"
     X.main([
         "--store", str(tmp_path / "store"), "--out", str(out), "--config", "tiny",

@@ -6,11 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from toy import toy_corpus, toy_store
+from toy import toy_annotations, toy_corpus, toy_store
 
 from experiments import exp_label_ablation as X
-from vfjax.formats.annotations import EpisodeInfo, write_annotations
-from vfjax.formats.stages import get_task
 
 
 def test_the_legacy_recipe_is_paper_label_ablations_settings():
@@ -25,11 +23,7 @@ def test_the_legacy_recipe_is_paper_label_ablations_settings():
 def test_both_recipes_on_held_out_rollouts(tmp_path):
     corpus, anns = toy_corpus()
     toy_store(tmp_path / "store", corpus)
-    infos = {
-        r.episode: EpisodeInfo(r.episode, r.duration_s, None, r.source) for r in corpus.episodes
-    }
-    ann_dir = tmp_path / "annotations"
-    write_annotations(ann_dir, anns, infos, get_task("sandwich"))
+    ann_dir = toy_annotations(tmp_path / "annotations", corpus, anns)
     out = tmp_path / "exp"
     X.main([
         "--store", str(tmp_path / "store"), "--out", str(out), "--config", "tiny",

@@ -111,3 +111,16 @@ def toy_store(url, corpus, *, fps=30.0, stride_s=0.5, encoder=None):
         index0 += int(frames[-1]) + 1
     w.finalize()
     return S.open_store(str(url))
+
+
+def toy_annotations(directory, corpus, anns, task="sandwich"):
+    """Write `anns` (episode -> EpisodeAnnotation) as the annotation tables of the toy corpus's
+    dataset (`vfjax.formats.annotations.write_annotations`, which checks them)."""
+    from vfjax.formats.annotations import EpisodeInfo, write_annotations
+    from vfjax.formats.stages import get_task
+
+    infos = {
+        r.episode: EpisodeInfo(r.episode, r.duration_s, None, r.source) for r in corpus.episodes
+    }
+    write_annotations(directory, anns, infos, get_task(task))
+    return directory

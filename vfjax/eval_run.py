@@ -155,11 +155,10 @@ def initial_params(run: RunInfo):
     member's seed exactly as the training program's `init` draws them."""
     import jax
 
-    from vfjax.model import init_params
+    from vfjax.model import init_params, seed_keys
 
     seeds = [int(m.get("seed", run.cfg.train.seed)) for m in run.members]
-    keys = [jax.random.split(jax.random.key(s))[0] for s in seeds]
-    params = [init_params(run.cfg.model, k) for k in keys]
+    params = [init_params(run.cfg.model, seed_keys(s)[0]) for s in seeds]
     return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *params)
 
 

@@ -252,6 +252,13 @@ class ValueFormer(nn.Module):
         return v_mc, v_bin
 
 
+def seed_keys(seed) -> tuple[jax.Array, jax.Array]:
+    """(init key, training key) of a member's seed: what the training program's `init` draws
+    its parameters and its step keys from, and so what epoch 0 of a run is."""
+    k_init, k_train = jax.random.split(jax.random.key(seed))
+    return k_init, k_train
+
+
 def init_params(cfg: ModelConfig, key: jax.Array):
     """Parameters of a fresh model (shape-first: nothing but the init runs)."""
     model = ValueFormer(cfg)

@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from vfjax import metrics as M
-from vfjax.evaluate import Interval, Metrics, SweepRow
+from vfjax.evaluate import Interval, Metrics, SweepRow, detection_frames
 from vfjax.formats import atomic
 from vfjax.predict import SIGNATURE_RULES, SIGNATURES, EpisodeInfo, Predictions
 
@@ -146,7 +146,8 @@ def plot_signatures(pred: Predictions, metrics: Metrics, threshold, out: Path, e
     plt.close(fig)
 
 
-def _pr_curve(score, positive):
+def pr_curve(score, positive):
+    """(recall, precision), from the highest score down."""
     order = np.argsort(-score, kind="mergesort")
     y = positive[order]
     tp = np.cumsum(y)
@@ -156,17 +157,11 @@ def _pr_curve(score, positive):
 
 
 def plot_pr_roc(pred: Predictions, metrics: Metrics, out: Path) -> None:
-    cols = pred.columns
-    rows = np.zeros(len(cols["v_mc"]), bool)
-    for e in pred.episodes:
-        if e.split == metrics.split and e.outcome is not None:
-            rows[e.rows] = True
-    scored = rows & (cols["mask_bin"] > 0)
-    s, y = cols["p_fail"][scored], cols["label_bin"][scored] < 0.5
+    s, y = detection_frames(pred, metrics.split)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.8))
     det = metrics.detection
     if y.any() and (~y).any():
-        r, p = _pr_curve(s, y)
+        r, p = pr_curve(s, y)
         a.plot(r, p, color=ORANGE)
         fpr, tpr, _ = M.roc_curve(s, y)
         b.plot(fpr, tpr, color=ORANGE)

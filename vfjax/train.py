@@ -28,7 +28,7 @@ from vfjax.config import Config
 from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
 from vfjax.data import n_train_rows as count_train_rows
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
-from vfjax.model import ValueFormer, inference_config, init_params
+from vfjax.model import ValueFormer, inference_config, init_params, seed_keys
 from vfjax.ops import full_precision, training_config
 from vfjax.sampler import row_probabilities, sample_rows
 from vfjax.windows import shared_windows, window_rows
@@ -197,7 +197,7 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
         return (feats, index, data.state[win], data.time[win]), ends
 
     def init(hp: HParams) -> TrainState:
-        k_init, k_train = jax.random.split(jax.random.key(hp.seed))
+        k_init, k_train = seed_keys(hp.seed)
         params = init_params(cfg.model, k_init)
         return TrainState(
             step=jnp.zeros((), jnp.int32),
