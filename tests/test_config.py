@@ -7,7 +7,15 @@ import numpy as np
 import pytest
 
 from vfjax import labels as L
-from vfjax.config import CONFIGS, ConfigError, LabelConfig, ModelConfig, get_config, override
+from vfjax.config import (
+    CONFIGS,
+    ConfigError,
+    LabelConfig,
+    ModelConfig,
+    TrainConfig,
+    get_config,
+    override,
+)
 
 
 def test_paper_main_holds_the_papers_defaults():
@@ -37,6 +45,18 @@ def test_paper_main_holds_the_papers_defaults():
     assert dual.model == ablation.model and get_config("paper-main").labels.bin_target == "frames"
 
 
+def test_the_binary_only_ablation_is_v_bin_alone_on_the_segment_labels():
+    # The paper's binary-only configuration: segment labels, V_bin only, no L_mc; its
+    # checkpoints chosen by the V_bin head's validation loss. Everything else is paper-main's.
+    cfg, main = get_config("paper-binary-only"), get_config("paper-main")
+    assert cfg.labels.vbin_route == "intervals" and cfg.labels.bin_target == "frames"
+    assert (cfg.train.mc_weight, cfg.train.select_on, cfg.train.beta) == (0.0, "val_loss_bin", 1.0)
+    assert (main.train.mc_weight, main.train.select_on) == (1.0, "val_mse")
+    assert cfg.model == main.model
+    assert dataclasses.replace(cfg.labels, vbin_route="single-point") == main.labels
+    assert dataclasses.replace(cfg.train, mc_weight=1.0, select_on="val_mse") == main.train
+
+
 def test_a_run_from_before_the_recipe_settings_reads_as_it_trained():
     # config.json of a run written before labels.bin_target and train.takeover_share_of: the
     # per-frame head and the frame cap, what it trained with.
@@ -44,8 +64,10 @@ def test_a_run_from_before_the_recipe_settings_reads_as_it_trained():
 
     d = get_config("paper-hil").to_dict()
     del d["labels"]["bin_target"], d["train"]["takeover_share_of"]
+    del d["train"]["mc_weight"], d["train"]["select_on"]
     old = config_from_dict(d)
     assert (old.labels.bin_target, old.train.takeover_share_of) == ("frames", "takeover-frames")
+    assert (old.train.mc_weight, old.train.select_on) == (1.0, "val_mse")
     assert old.labels.use_takeovers  # recorded in every config.json, so kept as it was
 
 
@@ -64,6 +86,11 @@ def test_every_registered_configuration_is_valid_and_serialises():
         (lambda: LabelConfig(vbin_route="both"), "vbin_route"),
         (lambda: ModelConfig(d_model=250, n_heads=4), "divisible"),
         (lambda: ModelConfig(time_features="minutes"), "time_features"),
+        (lambda: TrainConfig(select_on="val_mae"), "train.select_on"),
+        (lambda: TrainConfig(mc_weight=-1.0), "train.mc_weight must be >= 0"),
+        (lambda: TrainConfig(mc_weight=0.0, beta=0.0), "learn nothing"),
+        # an untrained V_mc cannot choose the checkpoint
+        (lambda: TrainConfig(mc_weight=0.0), "select_on=val_loss_bin"),
     ],
 )
 def test_invalid_settings_are_refused_with_the_field_named(build, message):

@@ -16,7 +16,7 @@ from vfjax.eval_run import write_metrics
 from vfjax.evaluate import EvaluatedRun, Metrics, evaluate, read_metrics
 from vfjax.formats.predictions import PREDICTION_COLUMNS
 from vfjax.predict import EpisodeInfo, Predictions, members_subset, mistake_segments, predict
-from vfjax.report import write_report
+from vfjax.report import Extras, write_report
 from vfjax.run import fit
 from vfjax.rundir import load_run
 from vfjax.train import HParams, stack_members
@@ -254,6 +254,16 @@ def test_the_papers_median_lead_is_over_the_detected_takeovers(tmp_path):
     assert "| median lead before takeover, the paper's way | 2.000 s |" in report
 
 
+def test_the_report_of_a_run_without_v_mc_says_its_v_mc_figures_mean_nothing(tmp_path):
+    pred = alerting((11.5, 14.0))
+    m = evaluate(pred, sustain=2, n_boot=0)
+    banner = "**This run did not learn V_mc** (train.mc_weight=0"
+    assert banner not in write_report(tmp_path / "a", pred, m, run_dir=tmp_path).read_text()
+    off = Extras(mc_learnt=False)
+    report = write_report(tmp_path / "b", pred, m, run_dir=tmp_path, extras=off).read_text()
+    assert banner in report
+
+
 def test_a_metrics_json_from_before_the_papers_takeover_counting_still_loads():
     d = json.loads((GOLDEN / "run.json").read_text())
     assert not set(PAPER_KEYS) & set(d["detection"])
@@ -390,7 +400,6 @@ def test_the_report_sets_the_model_at_initialisation_beside_the_trained_one(trai
     import jax
 
     from vfjax.eval_run import initial_params
-    from vfjax.report import Extras
     from vfjax.train import make_train
 
     run, fs, anns, _, tmp = trained

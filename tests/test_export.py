@@ -194,7 +194,9 @@ def test_vf_export_threshold_default_and_from_evaluation(run_dir, tmp_path):
     # Nothing of this machine: no absolute path anywhere in what is shared.
     text = (tmp_path / "a" / "config.json").read_text()
     assert str(run_dir) not in text and str(tmp_path) not in text
-    assert config["run"] == {"name": "run", "config_name": CFG.name, "task": "toy"}
+    assert config["run"] == {
+        "name": "run", "config_name": CFG.name, "task": "toy", "v_mc_learnt": True,
+    }  # fmt: skip
     # An existing export is kept unless --force.
     res = runner.invoke(app, ["export", str(run_dir), "--out", str(tmp_path / "a")])
     assert res.exit_code == 2 and "--force" in res.output

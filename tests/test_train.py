@@ -131,6 +131,55 @@ def test_resuming_with_other_label_settings_says_which(toy, tmp_path):
     assert len(warned) == 1 and warned[0].endswith("labels.use_takeovers: False -> True")
 
 
+BINARY_ONLY = [  # paper-binary-only's settings over `tiny`
+    f"{k}={v}" for k, v in (("labels.vbin_route", "intervals"), ("train.mc_weight", 0),
+                            ("train.select_on", "val_loss_bin"))
+]  # fmt: skip
+
+
+def test_the_binary_only_ablation_trains_v_bin_alone():
+    # mc_weight=0: the loss is beta L_bin exactly and V_mc's head gets no gradient (without
+    # weight decay its parameters stay as initialised); the rest of the model learns.
+    cfg = override(CFG, [*BINARY_ONLY, "train.weight_decay=0"])
+    corpus, anns = toy_corpus()
+    data, _ = build_train_data(corpus, anns, cfg, n_stages=4)
+    trainer = make_train(cfg, data)
+    hp = HParams.from_config(cfg)
+    state0 = jax.jit(trainer.init)(hp)
+    state, metrics = jax.jit(trainer.epoch)(state0, hp, data)
+    assert float(metrics["loss"]) == float(metrics["loss_bin"]) and float(metrics["loss_mc"]) > 0
+    same = jax.tree.map(np.array_equal, state.params["mc_head"], state0.params["mc_head"])
+    assert all(jax.tree.leaves(same))
+    for part in ("bin_head", "vision_proj", "layers_0"):
+        moved = jax.tree.map(np.array_equal, state.params[part], state0.params[part])
+        assert not all(jax.tree.leaves(moved)), part
+    line = describe_supervision(cfg, corpus, anns)
+    assert line.startswith("supervision: V_mc not learnt (train.mc_weight=0")
+
+
+@pytest.mark.slow
+def test_checkpoints_are_kept_by_the_figure_select_on_names(tmp_path):
+    from vfjax.formats.errors import VfError
+
+    cfg = override(CFG, [*BINARY_ONLY, "train.max_epochs=4", "train.patience=4"])
+    corpus, anns = toy_corpus()
+    data, split = build_train_data(corpus, anns, cfg, n_stages=4)
+    res = fit(cfg, data, split, members(0), tmp_path / "b", log=lambda s: None)
+    hist = res.history
+    losses_bin = [h["val_loss_bin"] for h in hist]
+    k = int(np.argmin(losses_bin))
+    assert res.select_on == "val_loss_bin" and res.best_epoch[0] == k + 1
+    assert res.best_score[0] == pytest.approx(losses_bin[k], rel=1e-6)
+    assert res.best_val_mse[0] == pytest.approx(hist[k]["val_mse"], rel=1e-6)  # at that epoch
+    one = jax.tree.map(lambda x: x[0], load_best_params(tmp_path / "b", cfg))
+    again = make_train(cfg, data).evaluate(one, HParams.from_config(cfg, seed=0), data)
+    assert float(again["val_loss_bin"]) == pytest.approx(losses_bin[k], rel=1e-5)
+    # its best so far is a V_bin loss: resuming it to keep checkpoints by V_mc's MSE is refused
+    other = override(cfg, ["train.mc_weight=1", "train.select_on=val_mse"])
+    with pytest.raises(VfError, match="another validation figure"):
+        fit(other, data, split, members(0), tmp_path / "b", resume=True, log=lambda s: None)
+
+
 def test_the_trace_counter_counts_the_programs_jit_compiles():
     f, traces = traced(lambda x: 2 * x)
     f = jax.jit(f)

@@ -96,6 +96,7 @@ class LabelConfig:
 
 MATMULS = ("auto", "float32", "bfloat16")  # model.matmul's values
 TAKEOVER_SHARES_OF = ("takeover-frames", "hil-episodes")  # train.takeover_share_of's values
+SELECT_ON = ("val_mse", "val_loss_bin")  # train.select_on's values
 # What `model.matmul=auto` picks on this machine, when set (float32 or bfloat16): for a user who
 # wants one precision on every machine, and for the tests, whose tolerances must not depend on
 # which CPU runs them (`vfjax.ops.machine_matmul`).
@@ -172,9 +173,16 @@ class TrainConfig:
     warmup_epochs: int = 5  # linear warm-up, then cosine to zero
     batch_size: int = 256
     max_epochs: int = 100
-    patience: int = 15  # early stopping on validation MSE of V_mc
+    patience: int = 15  # early stopping on the validation figure train.select_on names
     w_fail: float = 1.0  # BCE up-weight of frames whose V_mc target is 0
     beta: float = 1.0  # weight of the V_bin loss
+    # Weight of the V_mc loss: 1 is the paper's L = L_mc + beta L_bin; 0 is its binary-only
+    # ablation (V_bin alone: the V_mc head is left untrained and its output means nothing).
+    mc_weight: float = 1.0
+    # The validation figure that picks each member's kept checkpoint and drives early stopping:
+    # "val_mse" (V_mc's MSE on its own target, the paper's) or "val_loss_bin" (the V_bin head's
+    # BCE on the validation rows, for a run that does not learn V_mc).
+    select_on: str = "val_mse"
     pos_weight_clip: tuple[float, float] = (0.1, 10.0)  # alpha_+ = clip(n_0 / n_1, lo, hi)
     takeover_share: float = 0.2  # the sampler's mass for takeovers, read per takeover_share_of
     # What takeover_share measures (only where labels.use_takeovers is on):
@@ -212,6 +220,20 @@ class TrainConfig:
         _check(0 <= self.warmup_epochs < self.max_epochs, "train.warmup_epochs < max_epochs")
         _check(self.patience >= 1, "train.patience must be >= 1")
         _check(self.w_fail >= 0.0 and self.beta >= 0.0, "train.w_fail and beta must be >= 0")
+        _check(self.mc_weight >= 0.0, "train.mc_weight must be >= 0")
+        _check(
+            self.mc_weight > 0.0 or self.beta > 0.0,
+            "train.mc_weight and train.beta are both 0: the run would learn nothing",
+        )
+        _check(
+            self.select_on in SELECT_ON,
+            f"train.select_on must be one of {', '.join(SELECT_ON)}, got {self.select_on!r}",
+        )
+        _check(
+            self.mc_weight > 0.0 or self.select_on != "val_mse",
+            "train.mc_weight=0 leaves V_mc untrained, so its validation MSE cannot choose the "
+            "checkpoint: set train.select_on=val_loss_bin (or use --config paper-binary-only)",
+        )
         lo, hi = self.pos_weight_clip
         _check(0.0 < lo <= hi, "train.pos_weight_clip must be 0 < lo <= hi")
         _check(0.0 <= self.takeover_share <= 1.0, "train.takeover_share must be in [0, 1]")
@@ -406,6 +428,20 @@ register(
             "per-frame V_bin head at beta 1."
         ),
         model=ModelConfig(n_views=4, seq_len=32),
+    )
+)
+register(
+    Config(
+        name="paper-binary-only",
+        description=(
+            "The paper's binary-only ablation as we read it: V_bin alone, from the segment "
+            "labels (mistake intervals, labels.vbin_route=intervals), no L_mc (train.mc_weight"
+            "=0); checkpoints and early stopping on the V_bin head's validation loss (train."
+            "select_on=val_loss_bin: ours, V_mc's MSE being no criterion without L_mc). Its "
+            "V_mc output is untrained: read p_fail only."
+        ),
+        labels=LabelConfig(vbin_route="intervals"),
+        train=TrainConfig(mc_weight=0.0, select_on="val_loss_bin"),
     )
 )
 register(

@@ -229,10 +229,11 @@ def describe_supervision(cfg: Config, corpus: Corpus, annotations: Mapping[int, 
         int(corpus.takeover[ep.first_row : ep.first_row + ep.n_rows].sum()) for ep in annotated
     ]
     frames, episodes = sum(flagged), sum(f > 0 for f in flagged)
+    mc_learnt = cfg.train.mc_weight > 0.0
     if lab.vbin_route == "intervals":
         route = (
             f"V_bin from mistake intervals ({with_intervals} episodes have some; the others "
-            "by their single point), V_mc dipped by the intervals' severity"
+            "by their single point)" + (", V_mc dipped by the intervals' severity" * mc_learnt)
         )
     else:
         route = "V_bin from the single-point t_fail" + (
@@ -246,7 +247,7 @@ def describe_supervision(cfg: Config, corpus: Corpus, annotations: Mapping[int, 
             "the second head learns each episode's outcome at every frame (labels.bin_target="
             "episode, the single-head recipe's auxiliary classifier)"
             + ("; V_mc dipped by the mistake intervals' severity"
-               if lab.vbin_route == "intervals" else "")
+               if lab.vbin_route == "intervals" and mc_learnt else "")
         )  # fmt: skip
     share = cfg.train.takeover_share
     if lab.use_takeovers:
@@ -267,7 +268,13 @@ def describe_supervision(cfg: Config, corpus: Corpus, annotations: Mapping[int, 
         )
     else:
         took = "takeovers not used (the data flags none)"
-    return f"supervision: V_mc {lab.shape}; {route}; {took}"
+    mc = (
+        f"V_mc {lab.shape}"
+        if mc_learnt
+        else "V_mc not learnt (train.mc_weight=0, the binary-only ablation: read p_fail only; "
+        f"checkpoints kept by {cfg.train.select_on})"
+    )
+    return f"supervision: {mc}; {route}; {took}"
 
 
 def describe(split: Split) -> str:

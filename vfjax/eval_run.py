@@ -98,7 +98,7 @@ def evaluate_run(
     fs, stages, anns = run_inputs(run, store_url, annotation_dirs, task_file)
     other = store_url is not None and not same_store(store_url, run.store_url)
     pred = predict(run, fs, anns, stages.n_stages, other_store=other)
-    extras = Extras(gamma=run.cfg.labels.gamma)
+    extras = Extras(gamma=run.cfg.labels.gamma, mc_learnt=run.cfg.train.mc_weight > 0.0)
     if at_init:
         init = predict(
             run, fs, anns, stages.n_stages, other_store=other, params=initial_params(run)

@@ -312,7 +312,14 @@ def export_run(
         "members": chosen,
         "member_hparams": [hparams[m] for m in chosen],
         "n_tensors": len(tensors),
-        "run": {"name": run_dir.name, "config_name": cfg.name, "task": assets.get("task")},
+        "run": {
+            "name": run_dir.name,
+            "config_name": cfg.name,
+            "task": assets.get("task"),
+            # False for a run that did not learn V_mc (train.mc_weight=0, the binary-only
+            # ablation): its V_mc output is an untrained head's
+            "v_mc_learnt": cfg.train.mc_weight > 0.0,
+        },
     }
     card = model_card(
         config,
@@ -520,6 +527,14 @@ def model_card(
         f"- Configuration `{run['config_name']}`, task `{run['task']}`; member(s) "
         f"{config['members']}{' (an ensemble)' if config['ensemble'] else ''}. The whole "
         f"configuration is `{TRAINING_CONFIG_FILE}`.",
+        *(
+            []
+            if run.get("v_mc_learnt", True)
+            else [
+                "- **This critic did not learn `V_mc`** (`train.mc_weight=0`, the binary-only "
+                "ablation): its `V_mc` output is an untrained head's. Use `p_fail` only."
+            ]
+        ),
         "",
         "## Evaluation",
         "",

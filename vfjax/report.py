@@ -70,9 +70,11 @@ def member_title(member: int, hparams: dict[str, Any], varied: list[str]) -> str
 class Extras:
     """What a report can draw beyond the run's predictions (the paper's per-episode figure):
     `gamma`, the clean-success reference curve gamma^(N-1-k) for each episode's length; `at_init`
-    and `at_init_metrics`, the same members at initialisation (epoch 0, `vf eval --at-init`)."""
+    and `at_init_metrics`, the same members at initialisation (epoch 0, `vf eval --at-init`);
+    `mc_learnt` False for a run that did not learn V_mc (train.mc_weight=0)."""
 
     gamma: float | None = None
+    mc_learnt: bool = True
     at_init: Predictions | None = None
     at_init_metrics: Metrics | None = None
 
@@ -189,15 +191,20 @@ def read_history(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def plot_training(history: list[dict[str, float]], out: Path) -> None:
+def plot_training(history: list[dict[str, float]], out: Path, mc_learnt: bool = True) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    shown = "val_mse" if mc_learnt else "val_loss_bin"  # what a run without V_mc selects on
     for m in sorted({int(h["member"]) for h in history}):
         hs = [h for h in history if int(h["member"]) == m]
         ep = [h["epoch"] for h in hs]
         a.plot(ep, [h["loss"] for h in hs], lw=1, label=f"member {m}")
-        b.plot(ep, [h["val_mse"] for h in hs], lw=1)
-    a.set(xlabel="epoch", ylabel="training loss", title="training loss (V_mc BCE + beta V_bin)")
-    b.set(xlabel="epoch", ylabel="validation MSE", title="validation MSE of V_mc", yscale="log")
+        b.plot(ep, [h[shown] for h in hs], lw=1)
+    loss = "V_mc BCE + beta V_bin" if mc_learnt else "beta V_bin: no V_mc"
+    a.set(xlabel="epoch", ylabel="training loss", title=f"training loss ({loss})")
+    if mc_learnt:
+        b.set(xlabel="epoch", ylabel="validation MSE", title="validation MSE of V_mc", yscale="log")
+    else:
+        b.set(xlabel="epoch", ylabel="validation loss", title="validation loss of V_bin")
     if len(a.lines) <= 10:
         a.legend(fontsize=7)
     fig.tight_layout()
@@ -228,7 +235,7 @@ def write_report(
     plot_pr_roc(pred, metrics, out_dir / "pr_roc.png")
     history = read_history(run_dir / "history.csv")
     if history:
-        plot_training(history, out_dir / "training.png")
+        plot_training(history, out_dir / "training.png", extras.mc_learnt)
 
     v, d, el, cf, ci = (
         metrics.value, metrics.detection, metrics.episode_level, metrics.conformal, metrics.ci
@@ -244,6 +251,12 @@ def write_report(
             "> **The encoder was random-initialised.** Its features carry no visual meaning, so "
             "these numbers say that the pipeline works end to end, not how well ValueFormer "
             "judges real camera images. Extract with real DINOv3 weights for meaningful figures.",
+            "",
+        ]
+    if not extras.mc_learnt:
+        lines += [
+            "> **This run did not learn V_mc** (train.mc_weight=0, the binary-only ablation): "
+            "the V_mc figures below are those of an untrained head. Read p_fail only.",
             "",
         ]
     lines += [
@@ -410,8 +423,10 @@ def write_sweep_report(out_dir: Path, sweep_dir: Path, rows: list[SweepRow]) -> 
         f"# Sweep `{spec['name']}`: evaluation", "",
         "Every member evaluated on its run's validation episodes against the configuration's "
         "own labels (for a label-shape ablation: the MC-smooth target, as the paper's Table III "
-        "does); `val_mse_own_target` is the best validation MSE on the member's own target, "
-        "the checkpoint criterion. Each run's full report is in `RUN/eval/report.md`.", "",
+        "does); `val_mse_own_target` is the validation MSE on the member's own target at its "
+        "kept checkpoint, the checkpoint criterion (for a member kept by another figure, "
+        "results.csv's `selected_on`, that figure chose the epoch). Each run's full report is "
+        "in `RUN/eval/report.md`.", "",
         "![sweep](sweep.png)", "",
         "| " + " | ".join(SWEEP_SHOWN) + " |", "|" + "---|" * len(SWEEP_SHOWN),
     ]  # fmt: skip

@@ -2,8 +2,8 @@
 
 A run trains M members (M = 1 for `vf train`, more for a sweep) as one compiled program (vmapped
 over the members, or `lax.map`ped on a CPU: `train.members`). After
-every epoch it keeps each member's best parameters (by validation MSE of `V_mc`), applies early
-stopping as bookkeeping (a stopped member keeps its best; the loop ends when all have stopped or
+every epoch it keeps each member's best parameters (by validation MSE of `V_mc`, or the figure
+`train.select_on` names), applies early stopping on the same figure as bookkeeping (a stopped member keeps its best; the loop ends when all have stopped or
 `max_epochs` is reached), and checkpoints with Orbax. The run directory's files are
 `vfjax.rundir`'s. Evaluation and export restore only the `best` item; `--resume` restores all three.
 Each epoch's history rows also go to TensorBoard (and W&B when asked) through `vfjax.curves`,
@@ -70,7 +70,9 @@ RUN_FILES = {
 class RunResult:
     run_dir: Path
     best_epoch: list[int]  # per member, 1-based (0: never validated)
-    best_val_mse: list[float]
+    best_val_mse: list[float]  # V_mc's validation MSE at each member's kept checkpoint
+    select_on: str  # the validation figure that chose the checkpoint (train.select_on)
+    best_score: list[float]  # that figure at the kept checkpoint (= best_val_mse for val_mse)
     epochs_run: int
     history: list[dict[str, Any]]
     n_traces: int  # times jax traced the epoch in this call (1: one program for every epoch)
@@ -339,6 +341,13 @@ def fit(
             f"with model.matmul={cfg.model.matmul} would change its precision midway; resume "
             f"with model.matmul=auto or {as_trained}, or start over with --force"
         )
+    reselect = [c for c in changed if c.startswith("train.select_on:")]
+    if resuming and reselect:
+        raise VfError(
+            f"{out}: the run keeps checkpoints by another validation figure ({reselect[0]}); "
+            "its best so far cannot be compared with the new one: resume with its own "
+            "train.select_on, or start over with --force"
+        )
     cfg, precision = training_config(cfg, as_trained)
     cfg = _process_0s_matmul(cfg)
     log(precision)
@@ -346,6 +355,7 @@ def fit(
     n_members = int(np.asarray(members.seed).shape[0])
     max_epochs = cfg.train.max_epochs if max_epochs is None else max_epochs
     patience = cfg.train.patience
+    select_on = cfg.train.select_on  # the validation figure that keeps a checkpoint
 
     sharding = member_sharding(n_members, devices)
     place = (lambda tree: tree) if sharding is None else (lambda t: jax.device_put(t, sharding[0]))
@@ -388,6 +398,7 @@ def fit(
                 ),
             )
         state, best, meta = place(restored.state), place(restored.best), restored.meta
+        meta.setdefault("best_score", list(meta["best_val_mse"]))  # a run from before the field
         log(f"resuming {out} after epoch {meta['epoch']}")
         if changed:
             log(
@@ -402,6 +413,7 @@ def fit(
         meta = {
             "epoch": 0,
             "best_val_mse": [float("inf")] * n_members,
+            "best_score": [float("inf")] * n_members,
             "best_epoch": [0] * n_members,
             "since_best": [0] * n_members,
             "history": [],
@@ -414,7 +426,7 @@ def fit(
             manager.close()
         if primary:
             _catch_up(out, cfg, records, meta["history"], logs)
-        return _result(out, meta, traces[0])
+        return _result(out, meta, traces[0], select_on)
     try:
         curves = Curves(out, logs, cfg.to_json(), records, meta["history"]) if primary else None
     except BaseException:
@@ -435,13 +447,15 @@ def fit(
             meta["epoch"] += 1
             epoch = meta["epoch"]
             mse = np.asarray(metrics["val_mse"])
+            score = np.asarray(metrics[select_on])
             improved = np.zeros(n_members, bool)
             rows, now = [], time.time()  # the time is for TensorBoard's time axes, no column
             for m in range(n_members):
                 if meta["since_best"][m] >= patience:
                     continue  # stopped: bookkeeping only, its best is kept
-                if mse[m] < meta["best_val_mse"][m]:
+                if score[m] < meta["best_score"][m]:
                     improved[m] = True
+                    meta["best_score"][m] = float(score[m])
                     meta["best_val_mse"][m] = float(mse[m])
                     meta["best_epoch"][m] = epoch
                     meta["since_best"][m] = 0
@@ -466,15 +480,15 @@ def fit(
             if primary:
                 atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
                 curves.log(rows)  # the rows just written to history.csv, nothing recomputed
-            i = int(np.argmin(meta["best_val_mse"]))
+            i = int(np.argmin(meta["best_score"]))
             with tqdm.external_write_mode():  # the line goes above the bar, not through it
                 log(
                     f"epoch {epoch:3d}/{max_epochs}  loss {float(np.mean(metrics['loss'])):.4f}  "
-                    f"val_mse {float(np.min(mse)):.5f}  best {meta['best_val_mse'][i]:.5f} "
+                    f"{select_on} {float(np.min(score)):.5f}  best {meta['best_score'][i]:.5f} "
                     f"@{meta['best_epoch'][i]}  {rate:,.0f} windows/s"
                     + ("  (this epoch includes compiling)" if first else "")
                 )
-            bar.set_postfix(best_val_mse=f"{meta['best_val_mse'][i]:.5f}", refresh=False)
+            bar.set_postfix({f"best_{select_on}": f"{meta['best_score'][i]:.5f}"}, refresh=False)
             bar.update()
             first = False
         failed = False
@@ -484,7 +498,7 @@ def fit(
             curves.close(failed)
         with _ORBAX:
             manager.close()
-    return _result(out, meta, traces[0])
+    return _result(out, meta, traces[0], select_on)
 
 
 def _catch_up(out: Path, cfg: Config, records: list, history: list, logs: Logs) -> None:
@@ -498,11 +512,13 @@ def _catch_up(out: Path, cfg: Config, records: list, history: list, logs: Logs) 
     Curves(out, logs, cfg.to_json(), records, history).close()
 
 
-def _result(out: Path, meta: dict[str, Any], n_traces: int) -> RunResult:
+def _result(out: Path, meta: dict[str, Any], n_traces: int, select_on: str) -> RunResult:
     return RunResult(
         run_dir=out,
         best_epoch=list(meta["best_epoch"]),
         best_val_mse=list(meta["best_val_mse"]),
+        select_on=select_on,
+        best_score=list(meta["best_score"]),
         epochs_run=meta["epoch"],
         history=meta["history"],
         n_traces=n_traces,

@@ -15,6 +15,7 @@ import csv
 import dataclasses
 import io
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -116,6 +117,9 @@ def run_sweep(
                     "best_epoch": result.best_epoch[j], "epochs_run": result.epochs_run,
                     "best_val_mse": result.best_val_mse[j],
                     **{k: best.get(k) for k in ("val_mae", "val_loss_mc", "val_loss_bin")},
+                    # a run that keeps checkpoints by another figure says which, and its best
+                    **({"selected_on": result.select_on, "best_score": result.best_score[j]}
+                       if result.select_on != "val_mse" else {}),
                 })  # fmt: skip
         return rows
 
@@ -164,9 +168,16 @@ def _write_results(out: Path, sweep: Sweep, rows: list[dict[str, Any]]) -> None:
     lines = [f"# Sweep `{sweep.name}`", "", sweep.description, ""]
     lines += ["| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
     lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in shown) + " |" for r in rows]
-    best = min(rows, key=lambda r: r["best_val_mse"])
-    lines += ["", f"Lowest validation MSE: group {best['group']}, member {best['member']} "
-              f"({best['best_val_mse']:.5g} at epoch {best['best_epoch']})."]  # fmt: skip
+    # The lowest of each figure the members kept their checkpoints by (groups may differ).
+    lines.append("")
+    for on in dict.fromkeys(r.get("selected_on", "val_mse") for r in rows):
+        key, what = ("best_val_mse", "validation MSE") if on == "val_mse" else ("best_score", on)
+        mine = [r for r in rows if r.get("selected_on", "val_mse") == on
+                and math.isfinite(r[key])]  # fmt: skip
+        if mine:
+            best = min(mine, key=lambda r: r[key])
+            lines.append(f"Lowest {what}: group {best['group']}, member {best['member']} "
+                         f"({best[key]:.5g} at epoch {best['best_epoch']}).")  # fmt: skip
     spec = {"name": sweep.name, "groups": [vars(g) for g in sweep.groups]}
     atomic.write_text(out / "sweep.json", json.dumps(spec, indent=2, default=str) + "\n")
     atomic.write_text(out / "results.md", "\n".join(lines) + "\n")

@@ -176,6 +176,7 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
     steps_per_epoch = max(1, -(-n_train_rows // B))
     n_val = int(data.val_rows.shape[0])
     clip = cfg.train.pos_weight_clip
+    mc_weight = cfg.train.mc_weight
     K = cfg.train.windows_per_draw
 
     def gather(data: TrainData, rows: jax.Array, model_cfg=cfg.model):
@@ -219,7 +220,11 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
         )
         l_mc = mc_loss(v_mc, lab.v_mc, lab.weight, hp.w_fail)
         l_bin = bin_loss(v_bin, lab.v_bin, lab.bin_mask, clip)
-        return l_mc + hp.beta * l_bin, (l_mc, l_bin)
+        # train.mc_weight is static: at its default (1) the program is the paper's L_mc +
+        # beta L_bin exactly; at 0 (the binary-only ablation) L_mc is left out of the loss
+        # (computed for the record only), so V_mc's head gets no gradient.
+        weighted = l_mc if mc_weight == 1.0 else 0.0 if mc_weight == 0.0 else mc_weight * l_mc
+        return weighted + hp.beta * l_bin, (l_mc, l_bin)
 
     def epoch(state: TrainState, hp: HParams, data: TrainData):
         labels = row_labels(data, hp.labels)

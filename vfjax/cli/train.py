@@ -154,9 +154,13 @@ def train(
         assets=run_assets(fs, stages, store, annotations),
         logs=logs,
     )
+    kept = (
+        f"best val MSE {result.best_val_mse[0]:.5f}"
+        if result.select_on == "val_mse"
+        else f"best {result.select_on} {result.best_score[0]:.5f} (checkpoints kept by it)"
+    )
     typer.echo(
-        f"best val MSE {result.best_val_mse[0]:.5f} at epoch {result.best_epoch[0]} of "
-        f"{result.epochs_run}; run in {result.run_dir}"
+        f"{kept} at epoch {result.best_epoch[0]} of {result.epochs_run}; run in {result.run_dir}"
     )
     _where_logs(result.run_dir, logs, "")
 
