@@ -35,12 +35,13 @@ from vfjax.eval_run import run_inputs
 from vfjax.evaluate import evaluate
 from vfjax.pipeline import (
     Clock,
+    add_heldout_fraction,
     fmt,
     fresh,
+    heldout_rollouts,
     inputs,
     parser,
     run_assets,
-    stratified_val,
     table,
     with_split,
     write_report,
@@ -97,20 +98,12 @@ def paired_difference(a, b, episodes, score, n_boot: int, seed: int = 0):
 def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--seeds", type=int, default=3, help="members per arm (seeds 0..n-1)")
-    p.add_argument(
-        "--heldout-fraction", type=float, default=0.25,
-        help="share of each rollout kind held out for detection (neither trains nor selects "
-        "a model), seeded",
-    )  # fmt: skip
+    add_heldout_fraction(p, "detection")
     args = p.parse_args(argv)
     clock = Clock()
     out = fresh(args.out)
     fs, cfg, stages, anns = inputs(args)
-    heldout = stratified_val(fs, anns, args.heldout_fraction, seed=1, sources=("rollout",))
-    if not heldout:
-        raise SystemExit(f"{args.store}: no rollout episodes to hold out")
-    train_anns = {e: a for e, a in anns.items() if e not in set(heldout)}
-    val = stratified_val(fs, train_anns, args.val_fraction)
+    heldout, train_anns, val = heldout_rollouts(fs, anns, args)
     corpus = load_corpus(fs)
     seeds = [{"seed": s} for s in range(args.seeds)]
     preds, member_rows, ensembles, meta = {}, [], {}, {"heldout": heldout, "val": val}

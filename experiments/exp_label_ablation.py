@@ -30,12 +30,13 @@ from vfjax.eval_run import run_inputs
 from vfjax.evaluate import evaluate
 from vfjax.pipeline import (
     Clock,
+    add_heldout_fraction,
     fmt,
     fresh,
+    heldout_rollouts,
     inputs,
     parser,
     run_assets,
-    stratified_val,
     table,
     with_split,
     write_report,
@@ -75,20 +76,12 @@ def recipe_overrides(recipe: str) -> list[str]:
 def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--recipe", default="both", choices=("both", "paper", "dual"))
-    p.add_argument(
-        "--heldout-fraction", type=float, default=0.25,
-        help="share of each rollout kind held out for the rollout metrics (neither trains nor "
-        "selects a model), seeded",
-    )  # fmt: skip
+    add_heldout_fraction(p, "the rollout metrics")
     args = p.parse_args(argv)
     clock = Clock()
     out = fresh(args.out)
     fs, cfg, stages, anns = inputs(args)
-    heldout = stratified_val(fs, anns, args.heldout_fraction, seed=1, sources=("rollout",))
-    if not heldout:
-        raise SystemExit(f"{args.store}: no rollout episodes to hold out")
-    train_anns = {e: a for e, a in anns.items() if e not in set(heldout)}
-    val = stratified_val(fs, train_anns, args.val_fraction)
+    heldout, train_anns, val = heldout_rollouts(fs, anns, args)
     spec = SWEEPS["label-ablation"]
     corpus = load_corpus(fs)
     recipes = ["paper", "dual"] if args.recipe == "both" else [args.recipe]

@@ -76,6 +76,27 @@ def stratified_val(
     return sorted(val)
 
 
+def add_heldout_fraction(p: argparse.ArgumentParser, what: str) -> None:
+    """`--heldout-fraction` (default 0.25) of the experiments that hold out rollouts for `what`."""
+    p.add_argument(
+        "--heldout-fraction", type=float, default=0.25,
+        help=f"share of each rollout kind held out for {what} (neither trains nor selects a "
+        "model), seeded",
+    )  # fmt: skip
+
+
+def heldout_rollouts(fs, anns, args) -> tuple[list[int], dict, list[int]]:
+    """(held-out rollout episodes, the annotations without them, validation episodes): the
+    held-out set is `args.heldout_fraction` of each rollout kind (seed 1, apart from
+    validation's seed 0), scoring only; validation, `args.val_fraction` of the rest, selects
+    the models."""
+    heldout = stratified_val(fs, anns, args.heldout_fraction, seed=1, sources=("rollout",))
+    if not heldout:
+        raise SystemExit(f"{args.store}: no rollout episodes to hold out")
+    rest = {e: a for e, a in anns.items() if e not in set(heldout)}
+    return heldout, rest, stratified_val(fs, rest, args.val_fraction)
+
+
 def with_split(pred, episodes, name: str):
     """The predictions with `episodes`' split renamed `name` (an experiment's held-out set,
     which the run counts as training or left-out episodes by the annotations it is evaluated
