@@ -1,10 +1,10 @@
 """The host loop around the jitted epoch: checkpoints, early stopping, history, resume.
 
 A run trains M members (M = 1 for `vf train`, more for a sweep) as one compiled program (vmapped
-over the members, or `lax.map`ped on a CPU: `train.members`). After
-every epoch it keeps each member's best parameters (by validation MSE of `V_mc`, or the figure
-`train.select_on` names), applies early stopping on the same figure as bookkeeping (a stopped member keeps its best; the loop ends when all have stopped or
-`max_epochs` is reached), and checkpoints with Orbax. The run directory's files are
+over the members, or `lax.map`ped on a CPU: `train.members`). After every epoch it keeps each
+member's best parameters (by validation MSE of `V_mc`, or the figure `train.select_on` names),
+applies early stopping on the same figure as bookkeeping (a stopped member keeps its best; the
+loop ends when all have stopped or `max_epochs` is reached), and checkpoints with Orbax. The run directory's files are
 `vfjax.rundir`'s. Evaluation and export restore only the `best` item; `--resume` restores all three.
 Each epoch's history rows also go to TensorBoard (and W&B when asked) through `vfjax.curves`,
 from the place they are appended; a progress bar over the epochs shows on a terminal only.
