@@ -32,7 +32,7 @@ from vfjax import metrics as M
 from vfjax.config import get_config, override
 from vfjax.data import load_corpus
 from vfjax.eval_run import run_inputs
-from vfjax.evaluate import evaluate
+from vfjax.evaluate import detection_frames, evaluate
 from vfjax.pipeline import (
     Clock,
     add_heldout_fraction,
@@ -67,15 +67,8 @@ def arm_overrides(arm: str) -> list[str]:
 
 
 def _episode_frames(pred, episodes) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(p_fail, positive) of each held-out episode's scored frames (ignore-masked frames out)."""
-    cols = pred.columns
-    by_id = {e.episode: e for e in pred.episodes}
-    out = []
-    for e in episodes:
-        rows = by_id[e].rows
-        scored = cols["mask_bin"][rows] > 0
-        out.append((cols["p_fail"][rows][scored], cols["label_bin"][rows][scored] < 0.5))
-    return out
+    """(p_fail, positive) of each held-out episode's scored frames, as evaluation ranks them."""
+    return [detection_frames(pred, "heldout", episode=e) for e in episodes]
 
 
 def paired_difference(a, b, episodes, score, n_boot: int, seed: int = 0):

@@ -354,13 +354,16 @@ def _detection_sets(cols, rows: np.ndarray):
     return scored, cols["label_bin"] < 0.5
 
 
-def detection_frames(pred: Predictions, split: str) -> tuple[np.ndarray, np.ndarray]:
-    """(p_fail, positive) of the scored frames of `split`'s labelled episodes: what AUROC, AP
-    and the PR and ROC curves rank (mistake frames positive, ignore-masked frames out)."""
+def detection_frames(
+    pred: Predictions, split: str, episode: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(p_fail, positive) of the scored frames of `split`'s labelled episodes (of `episode`
+    alone, when given): what AUROC, AP and the PR and ROC curves rank (mistake frames positive,
+    ignore-masked frames out)."""
     cols = pred.columns
     rows = np.zeros(len(cols["p_fail"]), bool)
     for e in pred.episodes:
-        if e.split == split and e.outcome is not None:
+        if e.split == split and e.outcome is not None and episode in (None, e.episode):
             rows[e.rows] = True
     scored, positive = _detection_sets(cols, rows)
     return cols["p_fail"][scored], positive[scored]
