@@ -18,6 +18,7 @@ features are equal (they must be, to the encoder's own float noise across thread
 
     python experiments/bench_extract_overlap.py [--dataset ../shared/datasets/g1_pick_bottle_v21]
         [--size vit-s16] [--resolution 224] [--batch-size 4] [--repeats 2]
+        [--aloha-views] [--no-fewer-threads]
 """
 
 from __future__ import annotations
@@ -56,6 +57,17 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=224)
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument(
+        "--aloha-views",
+        action="store_true",
+        help="the six ALOHA views `vf extract` uses by default (three cameras and an ROI of "
+        "each; a simulated ALOHA dataset, as `vf demo` extracts) instead of two views of --camera",
+    )
+    ap.add_argument(
+        "--no-fewer-threads",
+        action="store_true",
+        help="leave out the variant with torch at one thread fewer",
+    )
     args = ap.parse_args()
 
     cores = len(os.sched_getaffinity(0))
@@ -63,8 +75,13 @@ def main() -> None:
         ("in line, torch at every core", 0, cores),
         ("decode 1 episode ahead, torch at every core", 1, cores),
         ("decode 1 episode ahead, torch at one thread fewer", 1, max(1, cores - 1)),
-    ]
-    view_set = views(args.camera)
+    ][: 2 if args.no_fewer_threads else 3]
+    if args.aloha_views:
+        from features.views import load_views
+
+        view_set = load_views(None)
+    else:
+        view_set = views(args.camera)
     specs = [DatasetSpec.parse(str(args.dataset))]
     device = pick_device("cpu")
     model, info = load_model(None, size=args.size, random_init=True)
@@ -93,7 +110,8 @@ def main() -> None:
     base_name = variants[0][0]
     base = statistics.median(times[base_name])
     print(
-        f"\n{args.dataset.name}: {n_rows} samples, 2 views of {args.camera}, {args.size} at "
+        f"\n{args.dataset.name}: {n_rows} samples, "
+        f"{'the six ALOHA views' if args.aloha_views else f'2 views of {args.camera}'}, {args.size} at "
         f"{args.resolution} px, batch {args.batch_size}, {cores} cores, median of {args.repeats}"
     )
     print("| variant | wall time | samples/s | vs in line | features vs in line (max abs) |")

@@ -68,7 +68,9 @@ def corpus(cfg, rows: int | None = None):
     return c, anns
 
 
-def bench_jax(cfg, steps, repeats=3, rows=None):
+def jax_epochs(cfg, steps, rows=None):
+    """(a function that runs one epoch of `steps` steps and returns its seconds without the
+    validation pass the epoch ends with, the first call's seconds, data, trainer, hp)."""
     c, anns = corpus(cfg, rows)
     # Train on just enough rows for `steps` steps; validate on one chunk (timed apart).
     val = list(range(0, len(c.episodes), len(c.episodes) // 2))[:1]
@@ -79,23 +81,43 @@ def bench_jax(cfg, steps, repeats=3, rows=None):
     init = jax.jit(jax.vmap(trainer.init))
     epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
     evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, 0, None)))
-    state = init(hp)
+    box = [init(hp)]
     t0 = time.perf_counter()
-    state, m = epoch(state, hp, data)
+    box[0], m = epoch(box[0], hp, data)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(evaluate(state.params, hp, data))
-    times = []
-    for _ in range(repeats):
+    jax.block_until_ready(evaluate(box[0].params, hp, data))
+
+    def run() -> float:
         t0 = time.perf_counter()
-        state, m = epoch(state, hp, data)
+        box[0], m = epoch(box[0], hp, data)
         jax.block_until_ready(m)
         t1 = time.perf_counter()
-        jax.block_until_ready(evaluate(state.params, hp, data))
+        jax.block_until_ready(evaluate(box[0].params, hp, data))
         validation_s = time.perf_counter() - t1
-        times.append(t1 - t0 - validation_s)  # the epoch includes one validation pass
-    step_s = float(np.median(times)) / steps
+        return t1 - t0 - validation_s  # the epoch includes one validation pass
+
+    return run, compile_s, data, trainer, hp
+
+
+def bench_jax(cfg, steps, repeats=3, rows=None):
+    run, compile_s, data, trainer, hp = jax_epochs(cfg, steps, rows)
+    step_s = float(np.median([run() for _ in range(repeats)])) / steps
     return step_s, compile_s, data, trainer, hp
+
+
+def interleaved(cfg, steps, rounds, torch_mode="bf16-last"):
+    """Per-round ratios of the PyTorch twin's step time (`torch_mode`) to the JAX step's (cfg),
+    the two timed one after the other in each round so that the machine's drift hits both
+    alike: (JAX windows/s per round, PyTorch windows/s per round)."""
+    run, *_ = jax_epochs(cfg, steps)
+    torch_steps, _ = torch_stepper(cfg, torch_mode)
+    B = cfg.train.batch_size
+    jax_rate, torch_rate = [], []
+    for _ in range(rounds):
+        jax_rate.append(B * steps / run())
+        torch_rate.append(B * steps / torch_steps(steps))
+    return jax_rate, torch_rate
 
 
 def sampling_share(cfg, data, trainer, hp, steps):
@@ -259,6 +281,15 @@ def bench_torch(cfg, steps, mode, device=None, tf32=False, rows=None):
 
 
 def _bench_torch(cfg, steps, mode, device, rows):
+    run, compile_s = torch_stepper(cfg, mode, device, rows)
+    return run(steps) / steps, compile_s
+
+
+def torch_stepper(cfg, mode, device=None, rows=None):
+    """(a function that runs n training steps of the PyTorch twin and returns their seconds,
+    the first step's seconds), after one warm step more."""
+    device = torch.device("cpu" if device is None else device)
+    rows = ROWS if rows is None else rows
     torch.manual_seed(0)
     m = cfg.model
     model = ValueFormerTorch(vars(m) | {}).to(device)
@@ -299,11 +330,15 @@ def _bench_torch(cfg, steps, mode, device, rows):
     compile_s = time.perf_counter() - t0
     step()
     sync()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
-    sync()
-    return (time.perf_counter() - t0) / steps, compile_s
+
+    def run(n: int) -> float:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            step()
+        sync()
+        return time.perf_counter() - t0
+
+    return run, compile_s
 
 
 def main():
@@ -325,8 +360,21 @@ def main():
         default=[4, 16],
         help="also time train.windows_per_draw=K (windows sharing frames), float32 and bf16",
     )
+    ap.add_argument(
+        "--interleave",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="also: ROUNDS rounds of the JAX step in auto's precision and the PyTorch twin with "
+        "the same last-token lever in the same precision, one after the other in each round; "
+        "prints each round's ratio and their median",
+    )
+    ap.add_argument("--only-interleave", action="store_true", help="skip the table")
     args = ap.parse_args()
     FEATURES_DTYPE[0] = args.features_dtype
+    if args.only_interleave:
+        print_interleaved(args.interleave or 5, args.steps)
+        return
     torch.set_num_threads(max(1, torch.get_num_threads()))
     base = get_config("paper-main")
     B = base.train.batch_size
@@ -397,12 +445,33 @@ def main():
     print(
         f"fastest JAX / fastest PyTorch, last-token variants included: {jax_paper / any_torch:.2f}x"
     )
+    if args.interleave:
+        print_interleaved(args.interleave, args.steps)
     shared = [v for k, v in results.items() if "win/draw" in k]
     if shared:
         print(
             f"fastest JAX with windows sharing frames / the same two: "
             f"{max(shared) / paper_torch:.2f}x, {max(shared) / any_torch:.2f}x"
         )
+
+
+def print_interleaved(rounds: int, steps: int) -> None:
+    from vfjax.ops import matmul_of
+
+    base = override(get_config("paper-main"), ["model.matmul=auto"])
+    pick = matmul_of("auto")
+    mode = "bf16-last" if pick == "bfloat16" else "eager-last"
+    cfg = override(base, [f"model.matmul={pick}"])
+    jax_rate, torch_rate = interleaved(cfg, steps, rounds, mode)
+    ratios = [j / t for j, t in zip(jax_rate, torch_rate, strict=True)]
+    print(f"interleaved, {rounds} rounds of {steps} steps: JAX {pick} vs PyTorch {mode}")
+    for r, (j, t, q) in enumerate(zip(jax_rate, torch_rate, ratios, strict=True)):
+        print(f"  round {r}: JAX {j:6.0f}  PyTorch {t:6.0f} windows/s  ratio {q:.2f}x")
+    print(
+        f"  median ratio {np.median(ratios):.2f}x (range {min(ratios):.2f}x to "
+        f"{max(ratios):.2f}x); JAX median {np.median(jax_rate):.0f}, PyTorch "
+        f"{np.median(torch_rate):.0f} windows/s"
+    )
 
 
 if __name__ == "__main__":
