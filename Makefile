@@ -87,7 +87,8 @@ demo: setup
 bench: setup
 	$(BIN)/python experiments/bench_labels.py
 	$(BIN)/python experiments/bench_extract.py
-	$(BIN)/python experiments/bench_train.py --steps 4
+	$(BIN)/python experiments/bench_train.py --steps 4 --interleave 5
+	$(BIN)/python experiments/profile_train.py --steps 4 --top 14 --torch
 	$(BIN)/python experiments/bench_sweep.py --members 5 --steps 3
 	$(BIN)/python experiments/bench_serve.py --ticks 20 --warmup 3 --sessions 1,2,4
 

@@ -14,7 +14,7 @@ operation's wall time on the thread that ran it, added over the pool's threads: 
 that splits its work over the pool counts once; two independent ones run at the same time both
 count, so the total can pass the step's wall time). With `--torch`, the PyTorch twin's step in
 the same precision under `torch.profiler` (self CPU time per aten operator, the matmuls' share).
-Run: `python experiments/profile_train.py [--matmul bfloat16] [--steps 4] [--top 30] [--torch]`.
+Run: `python experiments/profile_train.py [--matmul auto] [--steps 4] [--top 30] [--torch]`.
 """
 
 from __future__ import annotations
@@ -324,7 +324,12 @@ def _close(stack, hlo, body, per_op):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--matmul", default="bfloat16", choices=("bfloat16", "float32", "auto"))
+    ap.add_argument(
+        "--matmul",
+        default="auto",
+        choices=("bfloat16", "float32", "auto"),
+        help="the training matmul (default: what model.matmul=auto picks on this machine)",
+    )
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--top", type=int, default=30)
     ap.add_argument("--set", nargs="*", default=[], help="more config overrides, key=value")
@@ -334,7 +339,10 @@ def main():
         help="also profile the PyTorch twin's step in the same precision (torch.profiler)",
     )
     args = ap.parse_args()
-    cfg = override(get_config("paper-main"), [f"model.matmul={args.matmul}", *args.set])
+    from vfjax.ops import matmul_of
+
+    matmul = matmul_of(args.matmul)
+    cfg = override(get_config("paper-main"), [f"model.matmul={matmul}", *args.set])
     print_profile(cfg, profile(cfg, args.steps), args.top)
     if args.torch:
         profile_torch(cfg, args.steps, args.top)
