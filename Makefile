@@ -59,7 +59,7 @@ setup-client:
 	$(UV) sync --frozen
 
 test: setup
-	$(BIN)/pytest -q -m "not long"
+	$(BIN)/pytest -q -m "not long" --durations=30
 
 test-fast: setup
 	$(BIN)/pytest -q -m "not slow and not long"
