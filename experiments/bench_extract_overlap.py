@@ -36,7 +36,7 @@ import torch
 
 from features.dinov3 import ViewEncoder, load_model, pick_device
 from features.extract import DatasetSpec, Options, extract, plan
-from features.views import View, ViewSet
+from features.views import View, ViewSet, load_views
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("VFJAX_SHARED", ROOT.parent / "shared"))
@@ -77,8 +77,6 @@ def main() -> None:
         ("decode 1 episode ahead, torch at one thread fewer", 1, max(1, cores - 1)),
     ][: 2 if args.no_fewer_threads else 3]
     if args.aloha_views:
-        from features.views import load_views
-
         view_set = load_views(None)
     else:
         view_set = views(args.camera)

@@ -107,16 +107,20 @@ def bench_jax(cfg, steps, repeats=3, rows=None):
 
 
 def interleaved(cfg, steps, rounds, torch_mode="bf16-last"):
-    """Per-round ratios of the PyTorch twin's step time (`torch_mode`) to the JAX step's (cfg),
-    the two timed one after the other in each round so that the machine's drift hits both
-    alike: (JAX windows/s per round, PyTorch windows/s per round)."""
+    """The JAX step (cfg) and the PyTorch twin's (`torch_mode`), `steps` steps of each timed one
+    after the other in each round (JAX first in even rounds, PyTorch first in odd ones), so that
+    the machine's drift hits both alike: (JAX windows/s per round, PyTorch windows/s per round)."""
     run, *_ = jax_epochs(cfg, steps)
     torch_steps, _ = torch_stepper(cfg, torch_mode)
     B = cfg.train.batch_size
     jax_rate, torch_rate = [], []
-    for _ in range(rounds):
-        jax_rate.append(B * steps / run())
-        torch_rate.append(B * steps / torch_steps(steps))
+    for r in range(rounds):
+        if r % 2:
+            torch_rate.append(B * steps / torch_steps(steps))
+            jax_rate.append(B * steps / run())
+        else:
+            jax_rate.append(B * steps / run())
+            torch_rate.append(B * steps / torch_steps(steps))
     return jax_rate, torch_rate
 
 
@@ -458,10 +462,9 @@ def main():
 def print_interleaved(rounds: int, steps: int) -> None:
     from vfjax.ops import matmul_of
 
-    base = override(get_config("paper-main"), ["model.matmul=auto"])
     pick = matmul_of("auto")
     mode = "bf16-last" if pick == "bfloat16" else "eager-last"
-    cfg = override(base, [f"model.matmul={pick}"])
+    cfg = override(get_config("paper-main"), [f"model.matmul={pick}"])
     jax_rate, torch_rate = interleaved(cfg, steps, rounds, mode)
     ratios = [j / t for j, t in zip(jax_rate, torch_rate, strict=True)]
     print(f"interleaved, {rounds} rounds of {steps} steps: JAX {pick} vs PyTorch {mode}")

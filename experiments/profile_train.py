@@ -3,17 +3,20 @@
 Traces one epoch of the vfjax training program at the paper's main shapes (the corpus and
 shapes of `bench_train.py`) with `jax.profiler`, reads the trace XLA's CPU runtime wrote (one
 event per executed HLO thunk, on each thread of its pool) with `jax.profiler.ProfileData`, and
-attributes each event's exclusive time to the operation of the training step it ran for (an
+charges each event's exclusive time to the operation of the training step it ran for (an
 operation inside a fusion, a loop or a call is charged to the step-level operation that holds
-it; validation, which the epoch runs after its steps, is left out). Each step-level operation
+it; validation, which the epoch runs after its steps, is kept apart). Each step-level operation
 is named by the source its HLO metadata records (`ValueFormer/layers_0/linear1`, forward or
-backward) or, where the metadata is gone (XLA's YNNPACK dot fusions), by its shapes.
+backward) or, where the metadata is gone (XLA's YNNPACK dot fusions), by the sources of the
+values it reads and by its shapes.
 
-Prints the time per step by part of the model and the costliest operations, in thread-ms (each
-operation's wall time on the thread that ran it, added over the pool's threads: an operation
-that splits its work over the pool counts once; two independent ones run at the same time both
-count, so the total can pass the step's wall time). With `--torch`, the PyTorch twin's step in
-the same precision under `torch.profiler` (self CPU time per aten operator, the matmuls' share).
+Prints, per step: the training loop's wall time (its while loop's own event), the thread-ms of
+each part of the step and of its costliest operations (each operation's wall time on the thread
+that ran it, added over the pool's threads: independent operations that run at the same time on
+two threads both count, so the total can pass the wall time), and the wall time during which at
+least one matmul ran (the union of the matmuls' intervals over the threads). With `--torch`, the
+PyTorch twin's step in the same precision under `torch.profiler` (self CPU time per aten
+operator, the matmuls' share).
 Run: `python experiments/profile_train.py [--matmul auto] [--steps 4] [--top 30] [--torch]`.
 """
 
@@ -24,7 +27,6 @@ import collections
 import glob
 import re
 import tempfile
-import time
 from dataclasses import dataclass
 
 import jax
@@ -34,9 +36,16 @@ from vfjax.config import get_config, override
 from vfjax.data import build_train_data
 from vfjax.train import HParams, make_train
 
+# The PyTorch operators that are matmuls (torch.profiler's names).
+MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_addmm_activation")
+
+_MODULE = re.compile(r"^HloModule ([\w.\-]+)")
 _INSTR = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (.*)$")
 _COMP = re.compile(r"^(?:ENTRY )?%([\w.\-]+) .*\{$")
-_CALLS = re.compile(r"(?:calls|body|condition|to_apply|branch_computations)=\{?%?([\w.\-, %]+)\}?")
+# A called computation, or a braced list of them (`branch_computations={%a, %b}`).
+_CALLS = re.compile(
+    r"\b(?:calls|body|condition|to_apply|branch_computations)=(\{[^}]*\}|%[\w.\-]+)"
+)
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
 
 
@@ -44,21 +53,27 @@ _OP_NAME = re.compile(r'op_name="([^"]*)"')
 class Hlo:
     """The optimized module's instructions: where each one is, what it calls, its metadata."""
 
+    module: str  # the module's name, as the trace's events record it (`jit_epoch`)
     comp_of: dict[str, str]  # instruction -> the computation holding it
     caller: dict[str, str]  # computation -> the instruction that calls it
     calls: dict[str, list[str]]  # instruction -> the computations it calls
-    body: dict[str, list[str]]  # computation -> its instructions
+    instrs: dict[str, list[str]]  # computation -> its instructions
     text: dict[str, str]  # instruction -> its line (after "name = ")
     entry: str
 
 
 def parse_hlo(txt: str) -> Hlo:
-    comp_of, caller, calls, body, text, entry, comp = {}, {}, {}, {}, {}, "", None
+    """An optimized HLO module's text (`compiled.as_text()`) read into `Hlo`."""
+    module, entry, comp = "", "", None
+    comp_of, caller, calls, instrs, text = {}, {}, {}, {}, {}
     for line in txt.splitlines():
+        if m := _MODULE.match(line):
+            module = m.group(1)
+            continue
         m = _COMP.match(line)
         if m and not line.startswith(" "):
             comp = m.group(1)
-            body[comp] = []
+            instrs[comp] = []
             if line.startswith("ENTRY"):
                 entry = comp
             continue
@@ -66,23 +81,23 @@ def parse_hlo(txt: str) -> Hlo:
         if m and comp is not None:
             name, rest = m.groups()
             comp_of[name], text[name] = comp, rest
-            body[comp].append(name)
+            instrs[comp].append(name)
             called = []
             for group in _CALLS.findall(rest):
-                called += [c.strip().lstrip("%") for c in group.split(",") if c.strip()]
+                called += [c.strip(" %") for c in group.strip("{}").split(",") if c.strip(" %")]
             calls[name] = called
             for c in called:
                 caller[c] = name
-    return Hlo(comp_of, caller, calls, body, text, entry)
+    return Hlo(module, comp_of, caller, calls, instrs, text, entry)
 
 
-def training_body(hlo: Hlo) -> str:
-    """The body of the epoch's training loop: of the entry's while loops, the one holding the most
-    instructions (validation's scan holds the forward alone)."""
+def training_loop(hlo: Hlo) -> tuple[str, str]:
+    """(the epoch's training while loop, its body): of the entry's while loops, the one holding
+    the most instructions (validation's scan holds the forward alone)."""
 
     def size(comp, seen):
         n = 0
-        for i in hlo.body.get(comp, []):
+        for i in hlo.instrs.get(comp, []):
             n += 1
             for c in hlo.calls[i]:
                 if c not in seen:
@@ -90,9 +105,11 @@ def training_body(hlo: Hlo) -> str:
                     n += size(c, seen)
         return n
 
-    whiles = [i for i in hlo.body[hlo.entry] if " while(" in hlo.text[i]]
+    whiles = [i for i in hlo.instrs[hlo.entry] if " while(" in hlo.text[i]]
+    if not whiles:
+        raise ValueError("the epoch program has no while loop (XLA removes one of one step)")
     best = max(whiles, key=lambda w: size(_body_of(hlo, w), set()))
-    return _body_of(hlo, best)
+    return best, _body_of(hlo, best)
 
 
 def _body_of(hlo: Hlo, instr: str) -> str:
@@ -120,33 +137,31 @@ def op_name(hlo: Hlo, instr: str, depth: int = 0) -> str:
         return m.group(1)
     if depth < 4:
         for c in hlo.calls[instr]:
-            for i in hlo.body.get(c, []):
+            for i in hlo.instrs.get(c, []):
                 name = op_name(hlo, i, depth + 1)
                 if name:
                     return name
     return ""
 
 
-def operand_name(hlo: Hlo, instr: str) -> str:
-    """For an operation without metadata (a YNNPACK dot fusion): the source its operands' metadata
-    names, a backward one first (a dot fed by the backward pass is part of it)."""
-    args = hlo.text[instr].split("fusion(", 1)[-1].split(")", 1)[0]
+def operand_names(hlo: Hlo, instr: str) -> list[str]:
+    """The model sources the metadata of an operation's operands names (for a YNNPACK dot fusion,
+    which keeps none of its own), those of the backward pass first."""
+    args = hlo.text[instr].split("(", 1)[-1].split(")", 1)[0]
     names = []
     for a in re.findall(r"%([\w.\-]+)", args):
-        if a in hlo.text:
-            name = op_name(hlo, a)
-            if "ValueFormer" in name:
-                names.append(name)
-    back = [n for n in names if "transpose(" in n]
-    return (back or names or [""])[0]
+        name = op_name(hlo, a) if a in hlo.text else ""
+        if "ValueFormer" in name and name not in names:
+            names.append(name)
+    return sorted(names, key=lambda n: "transpose(" not in n)
 
 
 def signature(hlo: Hlo, instr: str) -> str:
-    """`kind out <- operands` of an operation (a dot fusion: its dot's operand shapes)."""
+    """`kind -> out` of an operation; for a dot fusion its operand shapes."""
     rest = hlo.text[instr]
     out = rest.split(" ", 1)[0]
     for c in hlo.calls[instr]:
-        for i in hlo.body.get(c, []):
+        for i in hlo.instrs.get(c, []):
             t = hlo.text[i]
             if " dot(" in t:
                 shapes = re.findall(r"(?:bf16|f32|f16|s32)\[[\d,]*\]", _params_text(hlo, c))
@@ -157,7 +172,7 @@ def signature(hlo: Hlo, instr: str) -> str:
 
 def _params_text(hlo: Hlo, comp: str) -> str:
     return " ".join(
-        hlo.text[i].split("{", 1)[0] for i in hlo.body[comp] if "parameter(" in hlo.text[i]
+        hlo.text[i].split("{", 1)[0] for i in hlo.instrs[comp] if "parameter(" in hlo.text[i]
     )
 
 
@@ -166,13 +181,14 @@ def holds_gather(hlo: Hlo, instr: str, depth: int = 0) -> bool:
     if " gather(" in hlo.text[instr]:
         return True
     return depth < 3 and any(
-        holds_gather(hlo, i, depth + 1) for c in hlo.calls[instr] for i in hlo.body.get(c, [])
+        holds_gather(hlo, i, depth + 1) for c in hlo.calls[instr] for i in hlo.instrs.get(c, [])
     )
 
 
 def part_of(name: str, sig: str, gathers: bool = False) -> str:
-    """A coarse part of the step, from an operation's source; a matmul (whose fusion keeps no
-    source) is forward or backward by the values it reads."""
+    """A coarse part of the step, from an operation's source. A matmul (whose fusion keeps no
+    source; `name` is then its operands') is backward when it reads a value of the backward
+    pass, forward otherwise."""
     back = "transpose(" in name
     if sig.startswith("dot "):
         return f"matmuls, {'backward' if back else 'forward'}"
@@ -196,14 +212,17 @@ def part_of(name: str, sig: str, gathers: bool = False) -> str:
 
 @dataclass(frozen=True)
 class StepProfile:
-    """Thread-ns per step of the training loop: by step-level operation and by part."""
+    """One profiled epoch, per training step: thread-ns by step-level operation and by part, and
+    wall-ns of the loop and of its matmuls."""
 
     steps: int
     per_op: dict[str, float]  # step-level operation -> thread-ns per step
     parts: dict[str, float]  # part of the step -> thread-ns per step
     labels: dict[str, tuple[str, str]]  # operation -> (its source, its shapes)
-    outside_ns: float  # thread-ns of the epoch outside the training loop (validation), in all
-    wall_s: float  # the profiled epoch's wall seconds
+    loop_wall_ns: float  # the training while loop's wall ns per step
+    matmul_wall_ns: float  # wall ns per step during which at least one matmul ran
+    thread_busy_ns: tuple[float, ...]  # per thread: ns per step running the loop's operations
+    outside_ns: float  # thread-ns per step of the epoch outside the training loop (validation)
 
     @property
     def total(self) -> float:
@@ -211,64 +230,116 @@ class StepProfile:
 
 
 def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
+    """Profile one epoch of `steps` training steps (at least 2: XLA removes a loop of one) on
+    `bench_train`'s random corpus of `rows` rows."""
+    if steps < 2:
+        raise ValueError(f"--steps must be at least 2 (XLA unrolls a loop of one), got {steps}")
     c, anns = corpus(cfg, rows)
-    val = [0]
-    data, _ = build_train_data(c, anns, cfg, n_stages=6, val_episodes=val)
+    data, _ = build_train_data(c, anns, cfg, n_stages=6, val_episodes=[0])
     trainer = make_train(cfg, data, steps * cfg.train.batch_size)
     hp = jax.tree.map(lambda x: x[None], HParams.from_config(cfg))
     epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
     state = jax.jit(jax.vmap(trainer.init))(hp)
-    compiled = epoch.lower(state, hp, data).compile()
+    compiled = epoch.lower(state, hp, data).compile()  # the program profiled is this one
     hlo = parse_hlo(compiled.as_text())
-    body = training_body(hlo)
-    state, m = epoch(state, hp, data)  # warm
+    loop, body = training_loop(hlo)
+    state, m = compiled(state, hp, data)  # warm
     jax.block_until_ready(m)
     with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
         with jax.profiler.trace(d):
-            state, m = epoch(state, hp, data)
+            state, m = compiled(state, hp, data)
             jax.block_until_ready(m)
-        wall = time.perf_counter() - t0
         (path,) = glob.glob(f"{d}/plugins/profile/*/*.xplane.pb")
         trace = jax.profiler.ProfileData.from_file(path)
     cpu = trace.find_plane_with_name("/host:CPU")
     per_op = collections.Counter()
+    loop_ns, busy, dot_spans = 0.0, [], []
     for line in cpu.lines:
-        events = sorted(
-            (e for e in line.events if dict(e.stats).get("hlo_op")),
-            key=lambda e: (e.start_ns, -e.duration_ns),
-        )
-        # Exclusive time: an event's duration less that of the events nested in it on its thread.
+        events = []
+        for e in line.events:
+            stats = dict(e.stats)
+            if stats.get("hlo_module") == hlo.module and stats.get("hlo_op"):
+                events.append((e.start_ns, e.end_ns, stats["hlo_op"]))
+        events.sort(key=lambda e: (e[0], -e[1]))
+        # Exclusive time: an event's duration less the part of it that events nested in it on
+        # its thread cover.
         stack: list[list] = []
-        for e in events:
-            while stack and stack[-1][0].end_ns <= e.start_ns:
-                _close(stack, hlo, body, per_op)
+        charged = collections.Counter()
+        for start, end, op in events:
+            while stack and stack[-1][1] <= start:
+                _close(stack, charged)
             if stack:
-                stack[-1][1] -= e.duration_ns
-            stack.append([e, e.duration_ns])
+                stack[-1][3] -= min(end, stack[-1][1]) - start
+            stack.append([start, end, op, end - start])
+            if op == loop:
+                loop_ns += end - start
         while stack:
-            _close(stack, hlo, body, per_op)
+            _close(stack, charged)
+        line_busy = 0.0
+        for op, ns in charged.items():
+            top = step_op(hlo, op, body)
+            per_op[top] += ns
+            line_busy += ns if top is not None else 0.0
+        busy.append(line_busy)
+        for start, end, op in events:
+            top = step_op(hlo, op, body)
+            if top is not None and top == op and signature(hlo, op).startswith("dot "):
+                dot_spans.append((start, end))
     outside = per_op.pop(None, 0.0)
     parts = collections.Counter()
     labels = {}
-    for op, ns in per_op.items():
+    for op in per_op:
         name, sig = op_name(hlo, op), signature(hlo, op)
         if not name:
-            name = operand_name(hlo, op)
-            sig = f"{sig} (reads values of the line's source)" if name else sig
+            read = operand_names(hlo, op)
+            name = read[0] if read else ""
+            sig = f"{sig}, reads {' | '.join(_short(n) for n in read)}" if read else sig
         labels[op] = (name, sig)
-        parts[part_of(name, sig, "ValueFormer" not in name and holds_gather(hlo, op))] += ns
+        parts[part_of(name, sig, "ValueFormer" not in name and holds_gather(hlo, op))] += per_op[op]
     per_step = lambda c: {k: v / steps for k, v in c.items()}  # noqa: E731
-    return StepProfile(steps, per_step(per_op), per_step(parts), labels, outside, wall)
+    return StepProfile(
+        steps,
+        per_step(per_op),
+        per_step(parts),
+        labels,
+        loop_ns / steps,
+        _union(dot_spans) / steps,
+        tuple(b / steps for b in busy if b > 0),
+        outside / steps,
+    )
+
+
+def _close(stack, charged):
+    *_, op, excl = stack.pop()
+    charged[op] += max(excl, 0)
+
+
+def _union(spans) -> float:
+    """The length of the union of (start, end) intervals."""
+    total, reach = 0.0, None
+    for start, end in sorted(spans):
+        if reach is None or start > reach:
+            total += end - start
+            reach = end
+        elif end > reach:
+            total += end - reach
+            reach = end
+    return total
+
+
+def _short(name: str) -> str:
+    return re.sub(r"^jit\(epoch\)/(vmap\(\)/)?(while/body/)?(closed_call/)?", "", name)
 
 
 def print_profile(cfg, p: StepProfile, top: int) -> None:
     ms, total = 1e-6, p.total
+    busy = " and ".join(f"{b * ms:.0f}" for b in p.thread_busy_ns)
     print(
-        f"{cfg.model.matmul} matmuls, {p.steps} steps of batch {cfg.train.batch_size}: "
-        f"{total * ms:.1f} thread-ms per step in the training loop "
-        f"(epoch wall {p.wall_s / p.steps * 1e3:.1f} ms per step under the profiler, validation "
-        f"and the rest {p.outside_ns * ms:.1f} thread-ms apart)"
+        f"{cfg.model.matmul} matmuls, {p.steps} steps of batch {cfg.train.batch_size}: the "
+        f"training loop {p.loop_wall_ns * ms:.1f} ms wall per step; {total * ms:.1f} thread-ms "
+        f"per step (the threads busy {busy} ms); at least one matmul running "
+        f"{p.matmul_wall_ns * ms:.1f} ms of it ({p.matmul_wall_ns / p.loop_wall_ns:.0%}); "
+        f"validation apart ({p.outside_ns * ms:.1f} thread-ms per step)"
     )
     print(f"{'part of the step':44s} {'thread-ms/step':>14s} {'share':>6s}")
     for part, ns in sorted(p.parts.items(), key=lambda kv: -kv[1]):
@@ -276,17 +347,14 @@ def print_profile(cfg, p: StepProfile, top: int) -> None:
     print(f"\nthe {top} costliest operations of the step (thread-ms per step):")
     for op, ns in sorted(p.per_op.items(), key=lambda kv: -kv[1])[:top]:
         name, sig = p.labels[op]
-        where = re.sub(r"^jit\(epoch\)/(vmap\(\)/)?(while/body/)?(closed_call/)?", "", name)
-        print(f"{ns * ms:8.2f}  {op:34s} {where[:70]:70s} {sig[:80]}")
-
-
-MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_addmm_activation")
+        where = "" if sig.startswith("dot ") else _short(name)
+        print(f"{ns * ms:8.2f}  {op:30s} {where[:60]:60s} {sig[:150]}")
 
 
 def profile_torch(cfg, steps: int, top: int, rows: int | None = None) -> tuple[float, float]:
     """The PyTorch twin's step (`bench_train`'s, bf16 autocast or float32 as `cfg`'s matmul,
     with the last layer for the last token alone) under `torch.profiler`: prints the self CPU
-    time per aten operator; returns (ms per step, of which matmuls)."""
+    time per aten operator; returns (wall ms per step, of which matmuls' self CPU ms)."""
     import torch
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
@@ -297,29 +365,21 @@ def profile_torch(cfg, steps: int, top: int, rows: int | None = None) -> tuple[f
     mode = "bf16-last" if matmul_of(cfg.model.matmul) == "bfloat16" else "eager-last"
     run, _ = torch_stepper(cfg, mode, rows=rows)
     run(2)
-    t0 = time.perf_counter()
     with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
-        run(steps)
-    wall = time.perf_counter() - t0
+        wall = run(steps)
     ops = sorted(prof.key_averages(), key=lambda r: -r.self_cpu_time_total)
     total = sum(r.self_cpu_time_total for r in ops)  # microseconds
     mm = sum(r.self_cpu_time_total for r in ops if r.key in MATMUL_OPS)
     ms = 1e-3 / steps
     print(
         f"\nPyTorch twin ({mode}, {torch.get_num_threads()} threads), {steps} steps: "
-        f"{wall / steps * 1e3:.1f} ms per step under the profiler; self CPU time "
+        f"{wall / steps * 1e3:.1f} ms wall per step under the profiler; self CPU time "
         f"{total * ms:.1f} ms per step, of which matmuls ({', '.join(MATMUL_OPS)}) "
         f"{mm * ms:.1f} ms ({mm / total:.1%})"
     )
     for r in ops[:top]:
         print(f"{r.self_cpu_time_total * ms:8.2f}  {r.key:40s} x{r.count // steps}")
-    return total * ms, mm * ms
-
-
-def _close(stack, hlo, body, per_op):
-    e, excl = stack.pop()
-    op = step_op(hlo, dict(e.stats)["hlo_op"], body)
-    per_op[op] += max(excl, 0)
+    return wall / steps * 1e3, mm * ms
 
 
 def main():

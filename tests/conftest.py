@@ -31,6 +31,30 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("VFJAX_SHARED", ROOT.parent / "shared"))
 
 
+@pytest.fixture(autouse=True)
+def _normal_scheduling(request):
+    """Keep the test process's main thread under the normal scheduling policy.
+
+    Once a fresh-clone run had its main thread moved to SCHED_FIFO at priority 99 by something
+    in or around an earlier test (nothing in this code base sets a policy); every thread it
+    started after that inherited it, and in the serving tests two such threads spinning on the
+    two cores starved the critic's own thread for half an hour. A test that finds the policy
+    changed puts it back and says which test it followed, so that the run neither hangs nor
+    hides it."""
+    yield
+    with contextlib.suppress(AttributeError, OSError):  # not Linux, or not allowed
+        policy = os.sched_getscheduler(0)
+        if policy != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            import warnings
+
+            warnings.warn(
+                f"the main thread was under scheduling policy {policy} after "
+                f"{request.node.nodeid}: put back to SCHED_OTHER",
+                stacklevel=1,
+            )
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     if not (SHARED / "datasets").is_dir():
