@@ -10,7 +10,8 @@ is named by the source its HLO metadata records (`ValueFormer/layers_0/linear1`,
 backward) or, where the metadata is gone (XLA's YNNPACK dot fusions), by the sources of the
 values it reads and by its shapes.
 
-Prints, per step: the training loop's wall time (its while loop's own event), the thread-ms of
+Prints, per step: the training loop's wall time (from its first operation's event to its
+last), the thread-ms of
 each part of the step and of its costliest operations (each operation's wall time on the thread
 that ran it, added over the pool's threads: independent operations that run at the same time on
 two threads both count, so the total can pass the wall time), and the wall time during which at
@@ -219,7 +220,7 @@ class StepProfile:
     per_op: dict[str, float]  # step-level operation -> thread-ns per step
     parts: dict[str, float]  # part of the step -> thread-ns per step
     labels: dict[str, tuple[str, str]]  # operation -> (its source, its shapes)
-    loop_wall_ns: float  # the training while loop's wall ns per step
+    loop_wall_ns: float  # the training loop's wall ns per step (its first event to its last)
     matmul_wall_ns: float  # wall ns per step during which at least one matmul ran
     thread_busy_ns: tuple[float, ...]  # per thread: ns per step running the loop's operations
     outside_ns: float  # thread-ns per step of the epoch outside the training loop (validation)
@@ -242,7 +243,7 @@ def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
     state = jax.jit(jax.vmap(trainer.init))(hp)
     compiled = epoch.lower(state, hp, data).compile()  # the program profiled is this one
     hlo = parse_hlo(compiled.as_text())
-    loop, body = training_loop(hlo)
+    _, body = training_loop(hlo)
     state, m = compiled(state, hp, data)  # warm
     jax.block_until_ready(m)
     with tempfile.TemporaryDirectory() as d:
@@ -253,7 +254,7 @@ def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
         trace = jax.profiler.ProfileData.from_file(path)
     cpu = trace.find_plane_with_name("/host:CPU")
     per_op = collections.Counter()
-    loop_ns, busy, dot_spans = 0.0, [], []
+    busy, dot_spans, first, last = [], [], None, None
     for line in cpu.lines:
         events = []
         for e in line.events:
@@ -271,8 +272,6 @@ def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
             if stack:
                 stack[-1][3] -= min(end, stack[-1][1]) - start
             stack.append([start, end, op, end - start])
-            if op == loop:
-                loop_ns += end - start
         while stack:
             _close(stack, charged)
         line_busy = 0.0
@@ -283,7 +282,13 @@ def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
         busy.append(line_busy)
         for start, end, op in events:
             top = step_op(hlo, op, body)
-            if top is not None and top == op and signature(hlo, op).startswith("dot "):
+            if top is None:
+                continue
+            # The loop's wall: from the first event of its operations to the last (its while
+            # thunk's own event ends at once, the body running as a continuation).
+            first = start if first is None else min(first, start)
+            last = end if last is None else max(last, end)
+            if top == op and signature(hlo, op).startswith("dot "):
                 dot_spans.append((start, end))
     outside = per_op.pop(None, 0.0)
     parts = collections.Counter()
@@ -302,7 +307,7 @@ def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
         per_step(per_op),
         per_step(parts),
         labels,
-        loop_ns / steps,
+        (last - first) / steps if first is not None else 0.0,
         _union(dot_spans) / steps,
         tuple(b / steps for b in busy if b > 0),
         outside / steps,
