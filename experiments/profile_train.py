@@ -11,13 +11,12 @@ backward) or, where the metadata is gone (XLA's YNNPACK dot fusions), by the sou
 values it reads and by its shapes.
 
 Prints, per step: the training loop's wall time (from its first operation's event to its
-last), the thread-ms of
-each part of the step and of its costliest operations (each operation's wall time on the thread
-that ran it, added over the pool's threads: independent operations that run at the same time on
-two threads both count, so the total can pass the wall time), and the wall time during which at
-least one matmul ran (the union of the matmuls' intervals over the threads). With `--torch`, the
-PyTorch twin's step in the same precision under `torch.profiler` (self CPU time per aten
-operator, the matmuls' share).
+last), the thread-ms of each part of the step and of its costliest operations (each
+operation's wall time on the thread that ran it, added over the pool's threads: independent
+operations that run at the same time on two threads both count, so the total can pass the wall
+time), and the wall time during which at least one matmul ran (the union of the matmuls'
+intervals over the threads). With `--torch`, the PyTorch twin's step in the same precision
+under `torch.profiler` (self CPU time per aten operator, the matmuls' share).
 Run: `python experiments/profile_train.py [--matmul auto] [--steps 4] [--top 30] [--torch]`.
 """
 
