@@ -81,19 +81,20 @@ def jax_epochs(cfg, steps, rows=None):
     init = jax.jit(jax.vmap(trainer.init))
     epoch = jax.jit(jax.vmap(trainer.epoch, in_axes=(0, 0, None)), donate_argnums=0)
     evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, 0, None)))
-    box = [init(hp)]
+    state = init(hp)
     t0 = time.perf_counter()
-    box[0], m = epoch(box[0], hp, data)
+    state, m = epoch(state, hp, data)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(evaluate(box[0].params, hp, data))
+    jax.block_until_ready(evaluate(state.params, hp, data))
 
     def run() -> float:
+        nonlocal state
         t0 = time.perf_counter()
-        box[0], m = epoch(box[0], hp, data)
+        state, m = epoch(state, hp, data)
         jax.block_until_ready(m)
         t1 = time.perf_counter()
-        jax.block_until_ready(evaluate(box[0].params, hp, data))
+        jax.block_until_ready(evaluate(state.params, hp, data))
         validation_s = time.perf_counter() - t1
         return t1 - t0 - validation_s  # the epoch includes one validation pass
 
@@ -114,13 +115,10 @@ def interleaved(cfg, steps, rounds, torch_mode="bf16-last"):
     torch_steps, _ = torch_stepper(cfg, torch_mode)
     B = cfg.train.batch_size
     jax_rate, torch_rate = [], []
+    timed = [(jax_rate, run), (torch_rate, lambda: torch_steps(steps))]
     for r in range(rounds):
-        if r % 2:
-            torch_rate.append(B * steps / torch_steps(steps))
-            jax_rate.append(B * steps / run())
-        else:
-            jax_rate.append(B * steps / run())
-            torch_rate.append(B * steps / torch_steps(steps))
+        for rates, seconds in timed[:: -1 if r % 2 else 1]:
+            rates.append(B * steps / seconds())
     return jax_rate, torch_rate
 
 

@@ -254,12 +254,18 @@ def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
     cpu = trace.find_plane_with_name("/host:CPU")
     per_op = collections.Counter()
     busy, dot_spans, first, last = [], [], None, None
+    top_of: dict[str, str | None] = {}  # an event's operation -> the step's operation holding it
+    is_dot: dict[str, bool] = {}
     for line in cpu.lines:
         events = []
         for e in line.events:
             stats = dict(e.stats)
             if stats.get("hlo_module") == hlo.module and stats.get("hlo_op"):
-                events.append((e.start_ns, e.end_ns, stats["hlo_op"]))
+                op = stats["hlo_op"]
+                events.append((e.start_ns, e.end_ns, op))
+                if op not in top_of:
+                    top_of[op] = step_op(hlo, op, body)
+                    is_dot[op] = signature(hlo, op).startswith("dot ")
         events.sort(key=lambda e: (e[0], -e[1]))
         # Exclusive time: an event's duration less the part of it that events nested in it on
         # its thread cover.
@@ -275,19 +281,19 @@ def profile(cfg, steps: int, rows: int | None = None) -> StepProfile:
             _close(stack, charged)
         line_busy = 0.0
         for op, ns in charged.items():
-            top = step_op(hlo, op, body)
+            top = top_of[op]
             per_op[top] += ns
             line_busy += ns if top is not None else 0.0
         busy.append(line_busy)
         for start, end, op in events:
-            top = step_op(hlo, op, body)
+            top = top_of[op]
             if top is None:
                 continue
             # The loop's wall: from the first event of its operations to the last (its while
             # thunk's own event ends at once, the body running as a continuation).
             first = start if first is None else min(first, start)
             last = end if last is None else max(last, end)
-            if top == op and signature(hlo, op).startswith("dot "):
+            if top == op and is_dot[op]:
                 dot_spans.append((start, end))
     outside = per_op.pop(None, 0.0)
     parts = collections.Counter()

@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -48,8 +49,6 @@ def _normal_scheduling(request):
         policy = os.sched_getscheduler(0)
         if policy != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            import warnings
-
             warnings.warn(
                 f"the main thread was under scheduling policy {policy} after "
                 f"{request.node.nodeid}: put back to SCHED_OTHER",
