@@ -4,15 +4,21 @@ The whole run (and every process it starts: `vf` commands, the sharded sweep) ha
 `jax_numpy_rank_promotion="raise"`, so an implicit broadcast of arrays of different ranks in
 the JAX code is an error rather than a silent shape bug; the variable is read when jax is
 imported, so it is set before any test module imports it.
+
+At the end the run prints the XLA compile time of the pytest process and the number of
+processes it started (`pytest --durations` lists the slowest tests beside them).
 """
 
 import contextlib
+import importlib.abc
+import importlib.util
 import os
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -25,11 +31,109 @@ os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
 # float32's, so auto is pinned to float32 here, whatever CPU runs the tests (a caller may set
 # VFJAX_MATMUL=bfloat16 to run them in bf16). tests/test_precision.py moves it.
 os.environ.setdefault("VFJAX_MATMUL", "float32")
+
+
 if "jax" in sys.modules:  # imported already (by a plugin): the variable came too late
     sys.modules["jax"].config.update("jax_numpy_rank_promotion", "raise")
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("VFJAX_SHARED", ROOT.parent / "shared"))
+
+
+# ------------------------------------------------------------- what the run spent, at its end
+# XLA's compile time as JAX reports it (`/jax/core/compile/backend_compile_duration`: one event
+# per program handed to XLA, a load from the persistent cache included) and the cache's hits, in
+# this process only: a `vf` subprocess compiles in its own process, where no listener is. The
+# processes started: every subprocess.Popen (subprocess.run and check_output, asyncio's
+# subprocesses) and every os.fork (multiprocessing's default start on Linux) of this process.
+COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+SPENT = {"compile_s": 0.0, "compiles": 0, "cache_hits": 0, "popen": 0, "forks": 0, "jax": False}
+
+
+def _on_duration(event: str, duration_s: float, **_) -> None:
+    if event == COMPILE_EVENT:
+        SPENT["compile_s"] += duration_s
+        SPENT["compiles"] += 1
+
+
+def _on_event(event: str, **_) -> None:
+    if event == CACHE_HIT_EVENT:
+        SPENT["cache_hits"] += 1
+
+
+def _listen_to(jax_module) -> None:
+    if SPENT["jax"]:
+        return
+    SPENT["jax"] = True
+    import jax.monitoring
+
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+    jax.monitoring.register_event_listener(_on_event)
+
+
+class _WhenJaxImports(importlib.abc.MetaPathFinder):
+    """Registers the listeners as soon as something imports jax (importing it here would cost
+    every test run seconds, those that never touch jax included)."""
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname != "jax":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec("jax")
+        if spec is None or spec.loader is None:
+            return spec
+        exec_module = spec.loader.exec_module
+
+        def exec_then_listen(module):
+            exec_module(module)
+            _listen_to(module)
+
+        spec.loader.exec_module = exec_then_listen
+        return spec
+
+
+if "jax" in sys.modules:
+    _listen_to(sys.modules["jax"])
+else:
+    sys.meta_path.insert(0, _WhenJaxImports())
+
+_popen_init = subprocess.Popen.__init__
+_in_popen = threading.local()  # a Popen with a preexec_fn forks through os.fork's hooks too
+
+
+def _counted_popen_init(self, *args, **kwargs):
+    SPENT["popen"] += 1
+    _in_popen.now = True
+    try:
+        _popen_init(self, *args, **kwargs)
+    finally:
+        _in_popen.now = False
+
+
+def _counted_fork() -> None:
+    if not getattr(_in_popen, "now", False):
+        SPENT["forks"] += 1
+
+
+subprocess.Popen.__init__ = _counted_popen_init
+os.register_at_fork(after_in_parent=_counted_fork)
+
+
+def pytest_terminal_summary(terminalreporter):
+    s = SPENT
+    if s["jax"]:
+        terminalreporter.write_line(
+            f"XLA compile time in the pytest process: {s['compile_s']:.1f} s over "
+            f"{s['compiles']} programs, {s['cache_hits']} of them loaded from a persistent "
+            "cache; not counted: compiles inside the processes it started"
+        )
+    else:
+        terminalreporter.write_line("XLA compile time in the pytest process: jax never imported")
+    terminalreporter.write_line(
+        f"processes started by the pytest process: {s['popen'] + s['forks']} "
+        f"({s['popen']} subprocess.Popen, {s['forks']} os.fork)"
+    )
 
 
 @pytest.fixture(autouse=True)
