@@ -5,12 +5,17 @@ The whole run (and every process it starts: `vf` commands, the sharded sweep) ha
 the JAX code is an error rather than a silent shape bug; the variable is read when jax is
 imported, so it is set before any test module imports it.
 
-At the end the run prints the XLA compile time of the pytest process and the number of
-processes it started (`pytest --durations` lists the slowest tests beside them).
+The whole run also shares JAX's persistent compilation cache (`jax_cache_dir`): the same
+training programs are compiled by many tests and by the `vf` processes they start, and each
+one after the first loads the executable instead of compiling it. At the end the run prints the
+XLA compile time of the pytest process and the number of processes it started (`pytest
+--durations` lists the slowest tests beside them).
 """
 
 import contextlib
+import hashlib
 import importlib.abc
+import importlib.metadata
 import importlib.util
 import os
 import shutil
@@ -33,8 +38,52 @@ os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
 os.environ.setdefault("VFJAX_MATMUL", "float32")
 
 
-if "jax" in sys.modules:  # imported already (by a plugin): the variable came too late
-    sys.modules["jax"].config.update("jax_numpy_rank_promotion", "raise")
+def jax_cache_dir() -> Path:
+    """Where the run keeps JAX's persistent compilation cache: outside the clone (a fresh clone
+    on a warm machine finds it), in a folder per CPU kind and jax/jaxlib version. XLA compiles
+    for the instruction set of the CPU it runs on, and JAX's cache key names the platform
+    ("cpu"), the devices and the versions: an executable built on a machine with AVX-512 must
+    never be offered to one without, so the folder's name is a hash of the CPU's feature flags
+    (and of the versions)."""
+    flags = ""
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "")
+    if not flags:  # not Linux: the machine's own description
+        import platform
+
+        flags = f"{platform.machine()} {platform.processor()} {platform.node()}"
+    versions = []
+    for dist in ("jax", "jaxlib"):
+        try:
+            versions.append(f"{dist}=={importlib.metadata.version(dist)}")
+        except importlib.metadata.PackageNotFoundError:
+            versions.append(f"{dist} missing")
+    key = hashlib.sha256("\n".join([" ".join(sorted(flags.split())), *versions]).encode())
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "vfjax" / "jax-cache" / key.hexdigest()[:16]
+
+
+# JAX's persistent compilation cache for this process and every process it starts (they inherit
+# the environment); a caller's own setting wins (JAX_COMPILATION_CACHE_DIR= to a fresh folder
+# for a cold run). Every program is cached, however quick to compile or small (JAX's defaults
+# keep only those that took a second or more).
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(jax_cache_dir()))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+if "jax" in sys.modules:  # imported already (by a plugin): the variables came too late
+    _jax = sys.modules["jax"]
+    _jax.config.update("jax_numpy_rank_promotion", "raise")
+    if os.environ["JAX_COMPILATION_CACHE_DIR"]:
+        _jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    _jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
+    _jax.config.update(
+        "jax_persistent_cache_min_entry_size_bytes",
+        int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]),
+    )
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("VFJAX_SHARED", ROOT.parent / "shared"))
@@ -123,10 +172,11 @@ os.register_at_fork(after_in_parent=_counted_fork)
 def pytest_terminal_summary(terminalreporter):
     s = SPENT
     if s["jax"]:
+        cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or "off"
         terminalreporter.write_line(
             f"XLA compile time in the pytest process: {s['compile_s']:.1f} s over "
-            f"{s['compiles']} programs, {s['cache_hits']} of them loaded from a persistent "
-            "cache; not counted: compiles inside the processes it started"
+            f"{s['compiles']} programs, {s['cache_hits']} of them loaded from the persistent "
+            f"cache ({cache}); not counted: compiles inside the processes it started"
         )
     else:
         terminalreporter.write_line("XLA compile time in the pytest process: jax never imported")
