@@ -19,7 +19,8 @@ import time
 
 import torch
 
-from features.dinov3 import ViewEncoder, load_model, pick_device
+from features.dinov3 import load_model
+from features.encoders import ViewEncoder, pick_device
 from features.views import ALOHA_VIEWS
 
 

@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from features.dinov3 import ViewEncoder, load_model, pick_device
+from features.dinov3 import load_model
+from features.encoders import ViewEncoder, pick_device
 from features.extract import DatasetSpec, Options, extract, plan
 from features.views import View, ViewSet, load_views
 

@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from features.dinov3 import ViewEncoder, load_model, pick_device
+from features.dinov3 import load_model
+from features.encoders import ViewEncoder, pick_device
 from features.model_torch import ValueFormerTorch
 from features.serve import Critic, CriticServer, ServeOptions
 from features.views import ALOHA_VIEWS

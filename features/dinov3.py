@@ -1,4 +1,5 @@
-"""The frozen DINOv3 encoder: loading, the fused <-> split q/k/v conversion, batched CLS encoding.
+"""The frozen DINOv3 encoder (the `dinov3` family of features/encoders.py): loading, and the
+fused <-> split q/k/v conversion.
 
 The model is transformers' `DINOv3ViTModel` throughout. Its weights come from a local Hugging
 Face folder (`config.json` + safetensors), or from Meta's official checkpoint (the torch.hub
@@ -17,13 +18,12 @@ setting made exact, and the default.
 from __future__ import annotations
 
 import copy
-import hashlib
 import os
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
+
+from features.encoders import EncoderError, sha256_files
 
 # transformers imports jax (and TensorFlow) whenever they are installed; the JAX side shares this
 # environment, and features/ never imports jax (docs/design.md). Only effective before the first
@@ -31,14 +31,6 @@ import torch.nn.functional as F
 os.environ.setdefault("USE_FLAX", "0")
 os.environ.setdefault("USE_TF", "0")
 from transformers import DINOv3ViTConfig, DINOv3ViTModel
-
-from features.views import ViewSet
-from vfjax.formats.errors import VfError
-
-
-class EncoderError(VfError):
-    """Encoder weights or settings that cannot be used; the message names the file."""
-
 
 PATCH = 16
 DEFAULT_SIZE = "vit-l16"
@@ -68,8 +60,6 @@ _COMMON = dict(
     proj_bias=True,
     mlp_bias=True,
 )
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def dinov3_config(size: str, **overrides) -> DINOv3ViTConfig:
@@ -195,37 +185,6 @@ def hf_to_hub(hf: dict[str, torch.Tensor], config: DINOv3ViTConfig) -> dict[str,
 # ---------------------------------------------------------------------------------- loading
 
 
-@dataclass(frozen=True)
-class EncoderInfo:
-    """What the store's header records about the encoder."""
-
-    name: str  # e.g. dinov3-vit-l16
-    size: str | None  # a key of SIZES, or None for a folder whose config matches none
-    weights: str | None  # the path given, or None for a random-initialised encoder
-    weights_format: str | None  # "hf-folder", "torch-hub" or None
-    weights_sha256: str | None
-    random_init: bool
-    seed: int | None
-    resolution: int
-    patch_size: int
-    view_dim: int
-    compute_dtype: str  # "float32", "tf32" or "bfloat16-autocast"
-    token: str = "cls"  # the CLS token after the final norm (pooler_output), not the registers
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-
-def _sha256(paths: list[Path]) -> str:
-    digest = hashlib.sha256()
-    for path in paths:
-        digest.update(path.name.encode() + b"\0")
-        with path.open("rb") as f:
-            while block := f.read(1 << 24):
-                digest.update(block)
-    return digest.hexdigest()
-
-
 def _size_of(config: DINOv3ViTConfig) -> str | None:
     for name, dims in SIZES.items():
         if all(getattr(config, k) == v for k, v in dims.items()):
@@ -272,7 +231,7 @@ def load_model(
         else:
             raise EncoderError(f"encoder weights {weights}: no such file or folder")
         info |= dict(
-            weights=str(weights), weights_sha256=_sha256(files), random_init=False, seed=None
+            weights=str(weights), weights_sha256=sha256_files(files), random_init=False, seed=None
         )
     model.eval().requires_grad_(False)
     name = _size_of(model.config)
@@ -323,84 +282,3 @@ def _load_hub_file(path: Path, config: DINOv3ViTConfig) -> DINOv3ViTModel:
     except (ValueError, RuntimeError, KeyError) as e:
         raise EncoderError(f"encoder weights {path}: {e}") from e
     return model
-
-
-# --------------------------------------------------------------------------------- encoding
-
-
-class ViewEncoder:
-    """All views of a batch of samples through one batched forward pass, on the device.
-
-    Frames arrive as uint8 [B, H, W, 3] per camera; each view is cropped, resized to
-    resolution x resolution (bilinear, antialiased: what transformers' DINOv3 image processor
-    does, aspect not kept) and normalised with ImageNet's statistics, on the device. The result
-    stays on the device until the caller copies it once per batch.
-    """
-
-    def __init__(
-        self,
-        model: DINOv3ViTModel,
-        info: dict,
-        views: ViewSet,
-        resolution: int,
-        device: torch.device | str = "cpu",
-        bf16: bool = False,
-        tf32: bool = False,
-    ):
-        check_resolution(resolution, model.config.patch_size)
-        self.device = torch.device(device)
-        self.model = model.to(self.device)
-        self.views, self.resolution, self.bf16 = views, resolution, bf16
-        if self.device.type == "cuda":
-            # TF32 for the float32 matmuls and convolutions (the paper's zero-risk 2.7x, which
-            # the server takes by default); off by default here, since the paper's offline
-            # feature build is float32. A process-wide switch, which is what torch offers.
-            torch.backends.cuda.matmul.allow_tf32 = tf32
-            torch.backends.cudnn.allow_tf32 = tf32
-        compute = (
-            "bfloat16-autocast"
-            if bf16
-            else ("tf32" if tf32 and self.device.type == "cuda" else "float32")
-        )
-        self.info = EncoderInfo(
-            resolution=resolution, patch_size=model.config.patch_size, compute_dtype=compute, **info
-        )
-        self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1)
-        self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1)
-
-    @property
-    def dim(self) -> int:
-        return len(self.views.views) * self.model.config.hidden_size
-
-    def preprocess(self, view_index: int, frames: torch.Tensor) -> torch.Tensor:
-        """One view of uint8 [B, H, W, 3] frames -> normalised float [B, 3, R, R]."""
-        view = self.views.views[view_index]
-        y0, y1, x0, x1 = view.pixel_box(frames.shape[1], frames.shape[2])
-        x = frames[:, y0:y1, x0:x1].permute(0, 3, 1, 2).float().div_(255.0)
-        size = (self.resolution, self.resolution)
-        x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
-        return (x - self._mean) / self._std
-
-    @torch.inference_mode()
-    def embed(self, pixels: torch.Tensor) -> torch.Tensor:
-        """CLS tokens [N, d] (float32) of normalised images [N, 3, R, R]."""
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            cls = self.model(pixel_values=pixels).pooler_output
-        return cls.float()
-
-    @torch.inference_mode()
-    def encode(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:
-        """[B, n_views * d] on the device: view-major concatenation of each sample's CLS tokens."""
-        batch = next(iter(frames.values())).shape[0]
-        pixels = torch.cat(
-            [self.preprocess(j, frames[v.camera]) for j, v in enumerate(self.views.views)]
-        )
-        cls = self.embed(pixels)  # [V * B, d], view-major
-        return cls.view(len(self.views.views), batch, -1).transpose(0, 1).reshape(batch, -1)
-
-
-def pick_device(name: str | None = None) -> torch.device:
-    """The named device, else CUDA when present, else the CPU."""
-    if name:
-        return torch.device(name)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from features.dinov3 import ViewEncoder
+from features.encoders import ViewEncoder
 from features.store_writer import AlreadyComplete, ArrayDef, StoreWriter
 from features.video import VideoMismatch, decode_episode, video_duration
 from features.views import ViewSet
@@ -237,7 +237,7 @@ def _header(
         "encoder": encoder.info.to_json(),
         "views": views.to_json(),
         "n_views": len(views.views),
-        "view_dim": encoder.model.config.hidden_size,
+        "view_dim": encoder.view_dim,
         "state_key": STATE_KEY,
         "state_dim": datasets[0].state_dim,
         "sources": [

@@ -28,7 +28,7 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from features.dinov3 import ViewEncoder
+from features.encoders import ViewEncoder
 from features.extract import (
     Encoded,
     Options,

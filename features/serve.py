@@ -1,4 +1,4 @@
-"""The live critic server: an exported ValueFormer and its DINOv3 encoder behind a websocket.
+"""The live critic server: an exported ValueFormer and its frozen encoder behind a websocket.
 
 In the style of the policy servers robot teams already run (openpi's `WebsocketPolicyServer`):
 msgpack-numpy messages (`vfjax.formats.wire` defines the wire format and checks requests), one metadata message on
@@ -57,7 +57,7 @@ from urllib.parse import unquote, urlsplit
 import numpy as np
 import torch
 
-from features.dinov3 import ViewEncoder, load_model
+from features.encoders import EncoderError, ViewEncoder, family, family_of, load_encoder
 from features.model_torch import load_exported
 from features.views import View, ViewSet
 from vfjax.formats.auth import HEADER, key_matches
@@ -114,41 +114,57 @@ def build_encoder(
     bf16: bool = False,
     tf32: bool = True,
     allow_other_encoder: bool = False,
+    name: str | None = None,
 ) -> ViewEncoder:
     """The encoder the export's feature store was made with, at its resolution and views.
 
-    Without `weights` the export must record a random-initialised encoder, rebuilt from its seed
-    (tests and demos). With weights, their digest must match the store's unless
+    The family is the store's (`name`, when given, must be it: another family's features are
+    other numbers). Without `weights`, the export must record a random-initialised encoder,
+    rebuilt from its seed (tests and demos), or a family whose weights install with the package
+    (EfficientNet-Lite0). Whatever the weights, their digest must match the store's unless
     `allow_other_encoder`: features of another encoder would make the critic's answers meaningless.
     """
     enc = config["encoder"]
-    size = size or enc.get("size")
-    if size is None:
-        raise ExportError("the export's encoder has no named size; pass --encoder vit-s16/b16/l16")
-    if enc.get("size") and size != enc["size"] and not allow_other_encoder:
+    try:
+        fam = family_of(enc)
+        if name is not None and family(name) is not fam:
+            raise ExportError(
+                f"--encoder {name}, but the feature store was encoded with {enc['name']} "
+                f"({encoder_provenance(enc)}): serve with --encoder {fam.name}"
+            )
+        size = size or enc.get("size")
+        if fam.sizes and size is None:
+            raise ExportError(
+                f"the export's encoder has no named size; pass --encoder-size {'/'.join(fam.sizes)}"
+            )
+        if enc.get("size") and size != enc["size"] and not allow_other_encoder:
+            raise ExportError(
+                f"--encoder-size {size}, but the feature store was encoded with {enc['name']} "
+                f"({encoder_provenance(enc)})"
+            )
+        if weights is None and not enc.get("random_init") and fam.needs_weights:
+            raise ExportError(
+                f"the export's features come from {encoder_provenance(enc)}; pass "
+                "--encoder-weights with those weights"
+            )
+        random_init = weights is None and bool(enc.get("random_init"))
+        model, info = load_encoder(
+            fam.name, None if weights is None else Path(weights), size=size,
+            random_init=random_init, seed=int(enc.get("seed") or 0),
+        )  # fmt: skip
+    except EncoderError as e:
+        raise ExportError(str(e)) from None
+    want = None if enc.get("random_init") else enc.get("weights_sha256")
+    if info["weights_sha256"] != want and not allow_other_encoder:
+        given = f"--encoder-weights {weights}" if weights else f"the installed {fam.name} weights"
+        got = (info["weights_sha256"] or "random")[:12]
         raise ExportError(
-            f"--encoder-size {size}, but the feature store was encoded with {enc['name']} "
-            f"({encoder_provenance(enc)})"
+            f"{given} (sha256 {got}...) are not the weights the feature store was made with "
+            f"({encoder_provenance(enc)}); pass --allow-other-encoder to serve anyway"
         )
-    if weights is None:
-        if not enc.get("random_init"):
-            raise ExportError(
-                f"the export's features come from {encoder_provenance(enc)}; pass --encoder-weights "
-                "with those weights"
-            )
-        model, info = load_model(None, size=size, random_init=True, seed=int(enc.get("seed") or 0))
-    else:
-        model, info = load_model(Path(weights), size=size)
-        want = enc.get("weights_sha256")
-        if want != info["weights_sha256"] and not allow_other_encoder:
-            raise ExportError(
-                f"--encoder-weights {weights} (sha256 {info['weights_sha256'][:12]}...) are not the "
-                f"weights the feature store was made with ({encoder_provenance(enc)}); pass "
-                "--allow-other-encoder to serve anyway"
-            )
-    if model.config.hidden_size != config["view_dim"]:
+    if info["view_dim"] != config["view_dim"]:
         raise ExportError(
-            f"the encoder gives {model.config.hidden_size}-dim CLS tokens, the model expects "
+            f"the encoder gives {info['view_dim']}-dim features per view, the model expects "
             f"{config['view_dim']}"
         )
     return ViewEncoder(

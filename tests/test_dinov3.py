@@ -9,7 +9,6 @@ pytestmark = pytest.mark.torch
 import torch.nn.functional as F  # noqa: E402
 
 from features.dinov3 import (  # noqa: E402
-    ViewEncoder,
     check_resolution,
     dinov3_config,
     hf_to_hub,
@@ -17,6 +16,7 @@ from features.dinov3 import (  # noqa: E402
     load_model,
     rope_periods,
 )
+from features.encoders import ViewEncoder  # noqa: E402
 from features.views import View, ViewSet  # noqa: E402
 
 TINY = dict(

@@ -269,7 +269,8 @@ def test_export_and_client_never_import_torch_or_jax_at_import():
 @pytest.mark.torch
 def test_the_server_averages_an_ensemble_exports_members(run_dir, tmp_path):
     pytest.importorskip("torch")
-    from features.dinov3 import ViewEncoder, dinov3_config, load_model
+    from features.dinov3 import dinov3_config, load_model
+    from features.encoders import ViewEncoder
     from features.serve import Critic, ServeOptions, export_views
     from vfjax.formats.wire import pack
 
@@ -301,7 +302,8 @@ def test_the_server_averages_an_ensemble_exports_members(run_dir, tmp_path):
 @pytest.mark.torch
 def test_a_tick_that_fails_in_the_head_leaves_the_session_as_it_was(run_dir, tmp_path):
     pytest.importorskip("torch")
-    from features.dinov3 import ViewEncoder, dinov3_config, load_model
+    from features.dinov3 import dinov3_config, load_model
+    from features.encoders import ViewEncoder
     from features.serve import Critic, ServeOptions, export_views
     from vfjax.formats.wire import pack
 

@@ -15,7 +15,8 @@ pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
 
-from features.dinov3 import ViewEncoder, dinov3_config, load_model  # noqa: E402
+from features.dinov3 import dinov3_config, load_model  # noqa: E402
+from features.encoders import ViewEncoder  # noqa: E402
 from features.extract import DatasetSpec, Options, extract  # noqa: E402
 from features.video import decode_episode  # noqa: E402
 from features.views import View, ViewSet  # noqa: E402

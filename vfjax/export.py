@@ -389,10 +389,10 @@ def _hub_datasets(meta: Mapping[str, Any], given: Sequence[str] | None) -> list[
 
 
 CARD_TAGS = ("vfjax", "valueformer", "value-function", "failure-detection", "robotics",
-             "lerobot", "dinov3", "safetensors")  # fmt: skip
+             "lerobot", "safetensors")  # fmt: skip
 # The store's encoder record as the card's `encoder` metadata (no path: the weights' file name).
-CARD_ENCODER_KEYS = ("name", "size", "weights", "weights_sha256", "random_init", "seed",
-                     "resolution", "compute_dtype")  # fmt: skip
+CARD_ENCODER_KEYS = ("name", "family", "size", "weights", "weights_sha256", "random_init", "seed",
+                     "resolution", "compute_dtype", "pretraining")  # fmt: skip
 # metrics.json figure -> (model-index metric type, the card's name for it); detection figures
 # are of p_fail per frame, on the split `vf eval` names.
 _VALUE_FIGURES = {
@@ -477,7 +477,7 @@ def model_card(
     data = ModelCardData(
         library_name="vfjax",
         pipeline_tag="robotics",
-        tags=list(CARD_TAGS),
+        tags=[*CARD_TAGS, encoder.get("family") or "dinov3"],
         base_model=base,
         datasets=list(datasets) or None,
         model_name=name if results else None,
@@ -498,12 +498,15 @@ def model_card(
     else:
         trained_on = "a feature store that names no dataset"
     alert = config["alert"]
+    family = encoder.get("family") or "dinov3"
+    installed = family != "dinov3" and not encoder.get("random_init")
+    feature = "CLS" if (encoder.get("token") or "cls") == "cls" else "pooled"
     lines = [
         f"# {name}",
         "",
-        "A ValueFormer critic trained with vfjax: a causal transformer over a frozen DINOv3 "
-        "encoder's CLS features of the robot's camera views and its state, giving per tick the "
-        "smooth value `V_mc` and the failure probability `p_fail = 1 - V_bin`.",
+        f"A ValueFormer critic trained with vfjax: a causal transformer over a frozen {family} "
+        f"encoder's {feature} features of the robot's camera views and its state, giving per "
+        "tick the smooth value `V_mc` and the failure probability `p_fail = 1 - V_bin`.",
         "",
         "## What it needs",
         "",
@@ -511,6 +514,8 @@ def model_card(
         + (
             "`vf serve` rebuilds it from its seed (a test or demo critic)."
             if encoder.get("random_init")
+            else "Its weights install with vfjax (the torch extra); `vf serve` checks their sha256."
+            if installed
             else "Its weights are named here by file name and sha256 only"
             + (f" (`base_model`: {base})" if base else "")
             + "; `vf serve --encoder-weights` checks the weights it is given against the sha256."
@@ -562,7 +567,9 @@ def model_card(
         "",
         "```",
         "hf download REPO_ID                  # into the Hugging Face cache, where the Hub is reachable",
-        "vf serve REPO_ID --encoder-weights DINOV3_WEIGHTS   # from the cache, offline",
+        "vf serve REPO_ID"
+        + ("" if installed or encoder.get("random_init") else " --encoder-weights DINOV3_WEIGHTS")
+        + "   # from the cache, offline",
         "```",
         "",
     ]

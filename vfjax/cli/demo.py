@@ -4,7 +4,8 @@ Each step runs the same command a user would run on their own dataset (the demo 
 a subprocess, with its output in `DIR/logs/STEP.log`:
 
     sim      vf sim       a simulated ALOHA transfer-cube dataset with failures, retries, takeovers
-    extract  vf extract   DINOv3 features of six views every 0.5 s into a feature store
+    extract  vf extract   features of six views every 0.5 s into a feature store (DINOv3 when
+                          its weights are given, else the pretrained EfficientNet-Lite0)
     train    vf train     the dual-head critic
     eval     vf eval      metrics, predictions, report with figures
     weights  vf weights   per-frame policy-training weights (vf-mask and awr)
@@ -37,7 +38,7 @@ from typing import Annotated, Any
 
 import typer
 
-from vfjax.cli.encoder import SIZE_NAMES
+from vfjax.cli.encoder import FAMILY_NAMES, SIZE_NAMES
 from vfjax.cli.errors import check
 from vfjax.formats.errors import VfError
 
@@ -49,7 +50,7 @@ class DemoSize:
     episodes: int = 32
     height: int = 120
     width: int = 160
-    resolution: int = 32
+    resolution: int | None = None  # None: `default_resolution` for the demo's encoder
     epochs: int = 40
     # A small dataset gives few steps per epoch (32 episodes: about 6), so the demo trains at a
     # higher peak rate than the paper's 1e-4 (measured: validation MSE 0.011 against 0.039).
@@ -73,8 +74,12 @@ class Step:
 class Demo:
     out: Path
     size: DemoSize = field(default_factory=DemoSize)
-    weights: Path | None = None  # real DINOv3 weights; None: random-initialised ViT-S/16
-    dinov3_size: str = "vit-s16"
+    # The encoder (a family of features/encoders.py): efficientnet-lite0's ImageNet weights
+    # install with the package; dinov3 takes `weights` (real DINOv3 weights) or random_init.
+    encoder: str = "efficientnet-lite0"
+    weights: Path | None = None
+    random_init: bool = False  # a random-initialised encoder (fast; its features mean nothing)
+    dinov3_size: str = "vit-s16"  # the random or .pth DINOv3's size
     log: Any = print
     steps: list[Step] = field(default_factory=list)
     shown_out: str | None = None  # --out as the user typed it, for the commands in the report
@@ -239,15 +244,18 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
                           "--episodes", str(s.episodes), "--height", str(s.height),
                           "--width", str(s.width)]),
              output=dataset, force=["--force"])  # fmt: skip
-    if demo.weights is None:
-        enc = ["--random-init", "--encoder-size", demo.dinov3_size]
-    elif demo.weights.is_file():  # Meta's .pth names no size; a Hugging Face folder does
-        enc = ["--encoder-weights", str(demo.weights), "--encoder-size", demo.dinov3_size]
-    else:
-        enc = ["--encoder-weights", str(demo.weights)]
+    resolution = s.resolution or default_resolution(demo.encoder, demo.random_init, s.height)
+    enc = ["--encoder", demo.encoder]
+    if demo.random_init:
+        enc += ["--random-init"]
+    elif demo.weights is not None:
+        enc += ["--encoder-weights", str(demo.weights)]
+    # Meta's .pth names no size (a Hugging Face folder does); a random DINOv3 needs one too.
+    if demo.encoder == "dinov3" and (demo.random_init or demo.weights.is_file()):
+        enc += ["--encoder-size", demo.dinov3_size]
     # An interrupted extraction resumes by itself when run again with the same arguments.
     demo.run(Step("extract", ["extract", f"{dataset}=rollout", "--out", str(store), *enc,
-                              "--resolution", str(s.resolution)]),
+                              "--resolution", str(resolution)]),
              output=store, resume=[], force=["--force"])  # fmt: skip
     store_meta = _read_json(store / "meta.json", "extract")
     view_dim = store_meta["view_dim"]
@@ -293,7 +301,7 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
     if not demo.current(replay_step("...")):
         port = _free_port()
         serve = ["serve", str(out / "export"), "--host", "127.0.0.1", "--port", str(port)]
-        if demo.weights:
+        if demo.weights and not demo.random_init:
             serve += ["--encoder-weights", str(demo.weights)]
         log_path = out / "logs" / "serve.log"
         demo.log("[serve] vf " + " ".join(serve) + "   (in the background)")
@@ -369,6 +377,7 @@ def write_demo_report(
     v, d = metrics["value"], metrics["detection"]
     random_init = metrics["random_init_encoder"]
     lines = ["# vf demo", ""]
+    family = store_family(out / "store")
     if random_init:
         lines += [
             "> **The encoder was random-initialised** (no DINOv3 weights were given: pass "
@@ -376,6 +385,14 @@ def write_demo_report(
             "figures below show the pipeline working end to end, not how well ValueFormer "
             "reads real images; the joint state and the time features still carry the task's "
             "progress.",
+            "",
+        ]
+    elif family != "dinov3":
+        lines += [
+            f"> **The encoder is {family}, ImageNet-supervised, not the paper's DINOv3** (its "
+            "weights install with the package; pass `--encoder-weights` or set "
+            f"`{WEIGHTS_ENV}` for DINOv3). It sees: its features tell images apart, but it was "
+            "trained to name objects, not to read a task's progress.",
             "",
         ]
     lines += [
@@ -444,14 +461,36 @@ def write_demo_report(
     return path
 
 
+def store_family(store: Path) -> str:
+    """The encoder family a demo's store was made with (before families: dinov3)."""
+    try:
+        enc = json.loads((store / "meta.json").read_text())["encoder"]
+    except (OSError, json.JSONDecodeError, KeyError):
+        return "dinov3"
+    return enc.get("family") or "dinov3"
+
+
+RANDOM_RESOLUTION = 32  # a random encoder's features mean nothing at any size: the fastest
+REAL_WEIGHTS_RESOLUTION = 224  # the encoder's input size with real DINOv3 weights
+LITE_MULTIPLE = 32  # EfficientNet-Lite0's total stride
+
+
+def default_resolution(encoder: str, random_init: bool, height: int) -> int:
+    """The demo's encoder input size: 32 px for a random encoder; real DINOv3 at 224; the
+    pretrained EfficientNet-Lite0 at the simulated frames' height rounded up to its 32-px
+    stride (120 -> 128): the pixels the camera has, and no more."""
+    if random_init:
+        return RANDOM_RESOLUTION
+    if encoder == "dinov3":
+        return REAL_WEIGHTS_RESOLUTION
+    return -(-height // LITE_MULTIPLE) * LITE_MULTIPLE
+
+
 def weights_from_env(flag: Path | None) -> Path | None:
     if flag is not None:
         return flag
     env = os.environ.get(WEIGHTS_ENV)
     return Path(env) if env else None
-
-
-REAL_WEIGHTS_RESOLUTION = 224  # the encoder's input size with real DINOv3 weights
 
 
 def demo(
@@ -462,22 +501,36 @@ def demo(
     epochs: Annotated[
         int, typer.Option(help="Training epochs (at most; early stopping).")
     ] = DemoSize.epochs,
+    encoder: Annotated[
+        str | None,
+        typer.Option(
+            help=f"The frozen encoder: {' or '.join(FAMILY_NAMES)} (default: dinov3 when its "
+            "weights are given, else efficientnet-lite0, whose ImageNet weights install with the "
+            "package)."
+        ),
+    ] = None,
     encoder_weights: Annotated[
         Path | None,
         typer.Option(
             help="Real DINOv3 weights (Hugging Face folder or Meta's .pth); default: "
-            f"${WEIGHTS_ENV}, else a random-initialised encoder (the demo says so)."
+            f"${WEIGHTS_ENV}, else the pretrained EfficientNet-Lite0 (the demo says so)."
         ),
     ] = None,
+    random_init: Annotated[
+        bool,
+        typer.Option(
+            help="A random-initialised encoder instead (fast; features carry no meaning)."
+        ),
+    ] = False,
     encoder_size: Annotated[
         str, typer.Option(help=f"DINOv3 size: {SIZE_NAMES}.")
     ] = Demo.dinov3_size,
     resolution: Annotated[
         int | None,
         typer.Option(
-            help=f"Encoder input size in px (default: {DemoSize.resolution} for the random "
-            "encoder, whose features mean nothing at any size; "
-            f"{REAL_WEIGHTS_RESOLUTION} with real weights)."
+            help=f"Encoder input size in px (default: {RANDOM_RESOLUTION} for a random encoder, "
+            "whose features mean nothing at any size; the frames' height rounded up to 32 px "
+            f"for efficientnet-lite0 (128); {REAL_WEIGHTS_RESOLUTION} with DINOv3 weights)."
         ),
     ] = None,
     force: Annotated[bool, typer.Option(help="Delete --out first and start over.")] = False,
@@ -494,18 +547,35 @@ def demo(
         episodes >= 8,
         f"--episodes must be >= 8 (train and validation need several), got {episodes}",
     )
-    w = weights_from_env(encoder_weights)
-    check(w is None or w.exists(), f"DINOv3 weights {w} do not exist")
-    if w is None:
+    check(
+        encoder is None or encoder in FAMILY_NAMES,
+        f"--encoder must be {' or '.join(FAMILY_NAMES)}, got {encoder!r}",
+    )
+    w = None if random_init else weights_from_env(encoder_weights)
+    check(
+        not (random_init and encoder_weights), "--encoder-weights and --random-init are exclusive"
+    )
+    check(w is None or w.exists(), f"encoder weights {w} do not exist")
+    encoder = encoder or ("dinov3" if w is not None or random_init else "efficientnet-lite0")
+    check(
+        encoder != "dinov3" or w is not None or random_init,
+        f"--encoder dinov3 needs its weights (--encoder-weights or ${WEIGHTS_ENV}) or "
+        "--random-init",
+    )
+    if random_init:
+        typer.secho("note: a random-initialised encoder (--random-init); the report says so.",
+                    fg="yellow")  # fmt: skip
+    elif w is None:
         typer.secho(
-            f"note: no DINOv3 weights given (--encoder-weights or ${WEIGHTS_ENV}): using a "
-            "random-initialised encoder; the report says so.",
+            f"note: no DINOv3 weights given (--encoder-weights or ${WEIGHTS_ENV}): using "
+            "EfficientNet-Lite0, ImageNet-supervised (its weights install with the package), "
+            "not the paper's DINOv3; the report says so.",
             fg="yellow",
         )
-    if resolution is None:
-        resolution = DemoSize.resolution if w is None else REAL_WEIGHTS_RESOLUTION
     size = DemoSize(episodes=episodes, epochs=epochs, resolution=resolution)
-    report = run_demo(Demo(out, size, weights=w, dinov3_size=encoder_size), force=force)
+    demo = Demo(out, size, encoder=encoder, weights=w, random_init=random_init,
+                dinov3_size=encoder_size)  # fmt: skip
+    report = run_demo(demo, force=force)
     print_summary(json.loads((report.parent / "summary.json").read_text()), report)
 
 

@@ -12,7 +12,15 @@ from typing import Annotated
 
 import typer
 
-from vfjax.cli.encoder import SIZE_NAMES, Bf16, Device, EncoderWeights, Tf32, offline
+from vfjax.cli.encoder import (
+    FAMILY_NAMES,
+    Bf16,
+    Device,
+    EncoderSize,
+    EncoderWeights,
+    Tf32,
+    offline,
+)
 from vfjax.cli.errors import check
 
 views_app = typer.Typer(
@@ -39,6 +47,13 @@ def extract(
         Path | None,
         typer.Option(help="Views file (TOML); default: the six ALOHA views (`vf views show`)."),
     ] = None,
+    encoder: Annotated[
+        str,
+        typer.Option(
+            help=f"The frozen encoder: {' or '.join(FAMILY_NAMES)} (Google's ImageNet-1k "
+            "EfficientNet-Lite0, whose weights install with the package; docs/feature_store.md)."
+        ),
+    ] = FAMILY_NAMES[0],
     encoder_weights: EncoderWeights = None,
     random_init: Annotated[
         bool,
@@ -47,15 +62,14 @@ def extract(
         ),
     ] = False,
     seed: Annotated[int, typer.Option(help="Seed of the random-initialised encoder.")] = 0,
-    encoder_size: Annotated[
-        str, typer.Option(help=f"DINOv3 size for a .pth file or --random-init: {SIZE_NAMES}.")
-    ] = "vit-l16",
+    encoder_size: EncoderSize = None,
     resolution: Annotated[
-        int,
+        int | None,
         typer.Option(
-            help="Input size in px, a multiple of 16 (the paper's 518 is 512 exactly for patch 16)."
+            help="Input size in px. DINOv3: a multiple of 16, default 512 (the paper's 518 is 512 "
+            "exactly for patch 16); efficientnet-lite0: a multiple of 32, default 224."
         ),
-    ] = 512,
+    ] = None,
     stride_s: Annotated[
         float,
         typer.Option(help="Seconds between samples (the paper: 0.5, every 15th frame at 30 fps)."),
@@ -102,17 +116,22 @@ def extract(
     ] = 1.0,
     ray_gpus: Annotated[float, typer.Option(help="GPUs per Ray actor (with --ray).")] = 0.0,
 ) -> None:
-    """Encode every stride_s-th second of each episode through a frozen DINOv3 into a feature store.
+    """Encode every stride_s-th second of each episode through a frozen encoder into a feature store.
 
     An interrupted run resumes where it stopped when run again with the same arguments.
-    Example (a rollout dataset and an expert one, six views of DINOv3 ViT-L/16):
+    Example (a rollout dataset and an expert one, six views of DINOv3 ViT-L/16; without DINOv3
+    weights, `--encoder efficientnet-lite0` needs none):
 
         vf extract ROLLOUTS=rollout DEMOS=expert --views views.toml --encoder-weights DINOV3_DIR --out STORE
     """
     check(
-        encoder_weights is not None or random_init,
+        encoder in FAMILY_NAMES, f"--encoder must be {' or '.join(FAMILY_NAMES)}, got {encoder!r}"
+    )
+    check(
+        encoder != "dinov3" or encoder_weights is not None or random_init,
         "no encoder weights: pass --encoder-weights (a DINOv3 Hugging Face folder or Meta's "
-        ".pth), or --random-init for a random-initialised encoder (features then carry no "
+        ".pth), --encoder efficientnet-lite0 for the pretrained encoder that installs with the "
+        "package, or --random-init for a random-initialised encoder (features then carry no "
         "meaning)",
     )
     check(
@@ -123,16 +142,20 @@ def extract(
     check(ray_workers >= 1, f"--ray-workers must be >= 1, got {ray_workers}")
     check(ray_cpus > 0 and ray_gpus >= 0, "--ray-cpus must be > 0 and --ray-gpus >= 0")
     offline()
-    from features.dinov3 import SIZES, check_resolution
+    from features.encoders import family
     from features.extract import DatasetSpec, Options, plan
     from features.extract import extract as run_extract
     from features.views import load_views
 
+    fam = family(encoder)
     check(
-        encoder_size in SIZES,
-        f"--encoder-size must be one of {', '.join(SIZES)}, got {encoder_size!r}",
+        encoder_size is None or encoder_size in fam.sizes,
+        f"--encoder-size must be one of {', '.join(fam.sizes)}, got {encoder_size!r}"
+        if fam.sizes
+        else f"--encoder-size: {encoder} has one size only (leave it out)",
     )
-    check_resolution(resolution)
+    resolution = resolution or fam.default_resolution
+    fam.check_resolution(resolution)
     check(
         encoder_weights is None or encoder_weights.expanduser().exists(),
         f"encoder weights {encoder_weights}: no such file or folder",
@@ -151,8 +174,8 @@ def extract(
     # minutes for ViT-L), so bad input is refused at once and nothing is written.
     planned = plan(specs, view_set, options)
     make_encoder = functools.partial(
-        build_encoder, encoder_weights, encoder_size, random_init, seed, view_set, resolution,
-        device, bf16, tf32,
+        build_encoder, encoder, encoder_weights, encoder_size, random_init, seed, view_set,
+        resolution, device, bf16, tf32,
     )  # fmt: skip
     encoder = make_encoder()
     encoded = None
@@ -177,12 +200,12 @@ def extract(
 
 
 def build_encoder(
-    weights, size, random_init, seed, view_set, resolution, device, bf16, tf32
+    name, weights, size, random_init, seed, view_set, resolution, device, bf16, tf32
 ):  # fmt: skip
     """The extraction's encoder; a Ray actor builds its own with the same arguments."""
-    from features.dinov3 import ViewEncoder, load_model, pick_device
+    from features.encoders import ViewEncoder, load_encoder, pick_device
 
-    model, info = load_model(weights, size=size, random_init=random_init, seed=seed)
+    model, info = load_encoder(name, weights, size=size, random_init=random_init, seed=seed)
     return ViewEncoder(model, info, view_set, resolution, pick_device(device), bf16=bf16, tf32=tf32)
 
 

@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from vfjax.cli.encoder import SIZE_NAMES, Bf16, Device, EncoderWeights, Tf32, offline
+from vfjax.cli.encoder import FAMILY_NAMES, SIZE_NAMES, Bf16, Device, EncoderWeights, Tf32, offline
 from vfjax.cli.errors import ArgumentError, check
 from vfjax.formats.auth import API_KEY_ENV, env_key
 
@@ -92,6 +92,13 @@ def serve(
             "already in the local Hugging Face cache (never downloaded)."
         ),
     ],
+    encoder: Annotated[
+        str | None,
+        typer.Option(
+            help=f"The frozen encoder: {' or '.join(FAMILY_NAMES)} (default: the one the store "
+            "records; another is refused)."
+        ),
+    ] = None,
     encoder_size: Annotated[
         str | None,
         typer.Option(help=f"DINOv3 size: {SIZE_NAMES} (default: the one the store records)."),
@@ -173,7 +180,8 @@ def serve(
 
     EXPORT is a directory, or a repo pushed with `vf push` and fetched with `hf download
     ORG/NAME` into the Hugging Face cache ($HF_HUB_CACHE). --encoder-weights may be left out
-    only for an export whose store was made with a random-initialised encoder. Example:
+    for an export whose store was made with a random-initialised encoder or with the
+    efficientnet-lite0 weights installed with the package. Example:
 
         vf serve critic/ --encoder-weights DINOV3_DIR --port 8765
     """
@@ -211,7 +219,7 @@ def serve(
     import asyncio
     import logging
 
-    from features.dinov3 import SIZES, pick_device
+    from features.encoders import pick_device
     from features.serve import (
         Critic,
         CriticServer,
@@ -223,8 +231,8 @@ def serve(
     from vfjax.formats.export import load_export_config
 
     check(
-        encoder_size is None or encoder_size in SIZES,
-        f"--encoder-size must be one of {', '.join(SIZES)}, got {encoder_size!r}",
+        encoder is None or encoder in FAMILY_NAMES,
+        f"--encoder must be {' or '.join(FAMILY_NAMES)}, got {encoder!r}",
     )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     config = load_export_config(export_dir)
@@ -236,6 +244,7 @@ def serve(
         bf16=bf16,
         tf32=tf32,
         allow_other_encoder=allow_other_encoder,
+        name=encoder,
     )
     options = ServeOptions(
         threshold=p_fail_threshold,

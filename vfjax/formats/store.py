@@ -104,7 +104,10 @@ def encoder_provenance(encoder: dict[str, Any]) -> str:
             f"weights: features carry no visual meaning), {where}"
         )
     digest = (encoder.get("weights_sha256") or "")[:12]
-    return f"{encoder['name']} weights {encoder.get('weights')} (sha256 {digest}...), {where}"
+    trained = f", {encoder['pretraining']}" if encoder.get("pretraining") else ""
+    return (
+        f"{encoder['name']} weights {encoder.get('weights')} (sha256 {digest}...){trained}, {where}"
+    )
 
 
 @dataclass(frozen=True)
