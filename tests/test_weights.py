@@ -150,6 +150,38 @@ def test_p_eff_and_summary_by_hand():
     assert s["autonomous_weight"] == {"median": 1.0, "min": 0.0, "max": 1.0, "mean": 5 / 8}
 
 
+def test_a_sidecar_is_renamed_into_place_after_its_summary(tmp_path, monkeypatch):
+    """The parquet (what readers join on, and what says the sidecar is there) appears last,
+    once its summary.json is in place and whole, with nothing left to write between the two
+    renames: a kill trial of `vf weights` once found the parquet alone, killed in the fsync of
+    the summary written after it."""
+    import os
+
+    n = 6
+    columns = {f.name: np.zeros(n, f.type.to_pandas_dtype()) for f in F.SIDECAR_SCHEMA}
+    columns["index"] = np.arange(n)
+    summary = {"scheme": "awr", "p_eff": 0.5}
+    out = tmp_path / "w.parquet"
+    renames, real = [], os.replace
+
+    def replace(src, dst):
+        here = {p.name: p.stat().st_size for p in tmp_path.iterdir()}
+        renames.append((Path(dst).name, here))
+        real(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    assert F.write_sidecar(columns, summary, out) == F.summary_path(out)
+    monkeypatch.undo()
+    assert [name for name, _ in renames] == ["w.summary.json", "w.parquet"]
+    # both written whole before the first rename: the second only renames
+    assert set(renames[0][1]) == {"w.summary.json.tmp", "w.parquet.tmp"}
+    assert renames[1][1]["w.summary.json"] == F.summary_path(out).stat().st_size
+    assert renames[1][1]["w.parquet.tmp"] == out.stat().st_size
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.parquet", "w.summary.json"]
+    assert json.loads(F.summary_path(out).read_text()) == summary == F.read_sidecar_summary(out)
+    assert pq.read_table(out).column("index").to_pylist() == list(range(n))
+
+
 def test_params_are_checked():
     with pytest.raises(ValueError, match="did you mean 'vf-mask'"):
         W.WeightParams(scheme="vfmask")

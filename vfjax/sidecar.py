@@ -173,8 +173,9 @@ class Sidecar:
         return pa.table(self.columns, schema=P.SIDECAR_SCHEMA)
 
     def write(self, out: str | Path) -> Path:
-        """FILE.parquet (the summary also in its metadata) and FILE.summary.json, each
-        atomically (`vfjax.formats.predictions.write_sidecar`); returns the summary's path."""
+        """FILE.parquet (the summary also in its metadata) and FILE.summary.json, the parquet
+        renamed into place last (`vfjax.formats.predictions.write_sidecar`); returns the
+        summary's path."""
         return P.write_sidecar(self.columns, self.summary, out)
 
 

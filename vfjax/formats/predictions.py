@@ -122,15 +122,19 @@ def write_progress(columns: dict[str, Any], provenance: dict[str, Any], out: str
     return _write_table(PROGRESS_SCHEMA, columns, PROGRESS_METADATA_KEY, text, out)
 
 
+def _table(schema: pa.Schema, columns, key: bytes, text: str) -> pa.Table:
+    """`columns` as a table of `schema`, `text` in its metadata under `key`."""
+    return pa.table(
+        {f.name: pa.array(columns[f.name], f.type) for f in schema},
+        schema=schema.with_metadata({key: text.encode()}),
+    )
+
+
 def _write_table(schema: pa.Schema, columns, key: bytes, text: str, out: str | Path) -> Path:
     """`columns` as `schema`'s parquet file, `text` in its metadata under `key`, atomically."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    table = pa.table(
-        {f.name: pa.array(columns[f.name], f.type) for f in schema},
-        schema=schema.with_metadata({key: text.encode()}),
-    )
-    return atomic.write_parquet(out, table)
+    return atomic.write_parquet(out, _table(schema, columns, key, text))
 
 
 def read_progress_provenance(path: str | Path) -> dict[str, Any]:
@@ -158,12 +162,29 @@ def _json_default(x):
 
 
 def write_sidecar(columns: dict[str, Any], summary: dict[str, Any], out: str | Path) -> Path:
-    """Write FILE.parquet (the summary also in its metadata) and FILE.summary.json, each
-    atomically; returns the summary's path."""
+    """Write FILE.parquet (the summary also in its metadata) and FILE.summary.json; returns the
+    summary's path.
+
+    Both are written whole as temporaries first, then renamed into place, the parquet last
+    (`atomic.replace_files`): the parquet is the sidecar (what readers join on, and what says the
+    output is there), so a kill never leaves one without its summary beside it. (Written one
+    after the other, each atomically, a kill between the two left the parquet alone: found by
+    a kill trial of `vf weights`, docs/reliability.md.) A kill between the two renames, an
+    instant with no write or sync in it, leaves the summary alone, which the rerun's `--force`
+    replaces; over an old sidecar, the new summary beside the old parquet (whose metadata still
+    holds its own)."""
     text = json.dumps(summary, indent=2, default=_json_default) + "\n"
-    _write_table(SIDECAR_SCHEMA, columns, METADATA_KEY, text, out)
-    js = summary_path(out)
-    atomic.write_text(js, text)
+    out, js = Path(out), summary_path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    pending = [(atomic.tmp_path(js), js), (atomic.tmp_path(out), out)]
+    try:
+        pending[0][0].write_text(text, encoding="utf-8")
+        pq.write_table(_table(SIDECAR_SCHEMA, columns, METADATA_KEY, text), pending[1][0])
+        atomic.replace_files(pending)  # fsyncs both, renames in order, syncs the directory
+    except BaseException:
+        for tmp, _ in pending:
+            tmp.unlink(missing_ok=True)
+        raise
     return js
 
 
