@@ -361,10 +361,28 @@ def print_profile(cfg, p: StepProfile, top: int) -> None:
         print(f"{ns * ms:8.2f}  {op:30s} {where[:60]:60s} {sig[:150]}")
 
 
-def profile_torch(cfg, steps: int, top: int, rows: int | None = None) -> tuple[float, float]:
+@dataclass(frozen=True)
+class TorchProfile:
+    """The PyTorch twin's step under torch.profiler, per step: its wall time, the operators' self
+    CPU time (on the thread that runs them: the parts of the wall time the operators account
+    for), of which matmuls' (`MATMUL_OPS`), and the matmuls' floating-point operations as the
+    profiler counts them from their shapes."""
+
+    wall_ms: float
+    self_ms: float
+    matmul_ms: float
+    matmul_gflop: float
+
+    @property
+    def matmul_gflops(self) -> float:
+        """The matmuls' rate (GFLOP/s): their FLOPs over their own time."""
+        return self.matmul_gflop / (self.matmul_ms * 1e-3)
+
+
+def profile_torch(cfg, steps: int, top: int, rows: int | None = None) -> TorchProfile:
     """The PyTorch twin's step (`bench_train`'s, bf16 autocast or float32 as `cfg`'s matmul,
     with the last layer for the last token alone) under `torch.profiler`: prints the self CPU
-    time per aten operator; returns (wall ms per step, of which matmuls' self CPU ms)."""
+    time per aten operator and returns the step's `TorchProfile`."""
     import torch
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
@@ -375,21 +393,24 @@ def profile_torch(cfg, steps: int, top: int, rows: int | None = None) -> tuple[f
     mode = "bf16-last" if matmul_of(cfg.model.matmul) == "bfloat16" else "eager-last"
     run, _ = torch_stepper(cfg, mode, rows=rows)
     run(2)
-    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+    with torch_profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
         wall = run(steps)
     ops = sorted(prof.key_averages(), key=lambda r: -r.self_cpu_time_total)
     total = sum(r.self_cpu_time_total for r in ops)  # microseconds
     mm = sum(r.self_cpu_time_total for r in ops if r.key in MATMUL_OPS)
+    flop = sum(r.flops for r in ops if r.key in MATMUL_OPS)
     ms = 1e-3 / steps
+    p = TorchProfile(wall / steps * 1e3, total * ms, mm * ms, flop / steps * 1e-9)
     print(
         f"\nPyTorch twin ({mode}, {torch.get_num_threads()} threads), {steps} steps: "
-        f"{wall / steps * 1e3:.1f} ms wall per step under the profiler; self CPU time "
-        f"{total * ms:.1f} ms per step, of which matmuls ({', '.join(MATMUL_OPS)}) "
-        f"{mm * ms:.1f} ms ({mm / total:.1%})"
+        f"{p.wall_ms:.1f} ms wall per step under the profiler; self CPU time "
+        f"{p.self_ms:.1f} ms per step, of which matmuls ({', '.join(MATMUL_OPS)}) "
+        f"{p.matmul_ms:.1f} ms ({mm / total:.1%}; {p.matmul_gflop:.3g} GFLOP per step, "
+        f"{p.matmul_gflops:.3g} GFLOP/s)"
     )
     for r in ops[:top]:
         print(f"{r.self_cpu_time_total * ms:8.2f}  {r.key:40s} x{r.count // steps}")
-    return wall / steps * 1e3, mm * ms
+    return p
 
 
 def main():

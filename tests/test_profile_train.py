@@ -1,8 +1,9 @@
 """experiments/profile_train.py: XLA's own profile of the training step, read back and attributed
 to the step's operations. The HLO reader on a literal module (nested loops, fusions, conditional
-branches), then the whole profile at toy shapes on the CPU. No timing is asserted: only that each
+branches), then the whole profile at toy shapes on the CPU. No speed is asserted: only that each
 event lands where it ran (an operation of the training loop, however deeply nested, or outside
-it), that the parts add up to the total, and that the matmuls are found both ways."""
+it), that the parts add up to the total and fit in the wall time, and that the matmuls are
+found both ways, with at least the FLOPs the model's shapes put in them."""
 
 from __future__ import annotations
 
@@ -122,6 +123,18 @@ def test_the_profile_charges_every_event_to_the_training_loop_or_validation():
 
 @pytest.mark.slow
 def test_the_torch_profile_finds_the_twins_matmuls():
+    import torch
+
     cfg = override(get_config("paper-main"), TOY)
-    wall_ms, matmul_ms = P.profile_torch(cfg, steps=2, top=3, rows=1600)
-    assert 0 < matmul_ms < wall_ms
+    p = P.profile_torch(cfg, steps=2, top=3, rows=1600)
+    # The operators' self times are parts of the step's wall time on the thread that runs
+    # them, and account for most of it (the rest is Python between them: 7 % measured at these
+    # shapes on 2 busy cores); the matmuls are a part of theirs.
+    assert 0 < p.matmul_ms < p.self_ms <= p.wall_ms * 1.02
+    assert p.self_ms >= 0.5 * p.wall_ms
+    # The matmuls found hold at least the vision projection's forward and weight gradient
+    # (2 B S F D FLOPs each; its input needs no gradient), and ran no faster than a CPU can.
+    m, batch = cfg.model, cfg.train.batch_size
+    projection = 2 * batch * m.seq_len * m.n_views * m.view_dim * m.d_model * 1e-9
+    assert p.matmul_gflop >= 2 * projection
+    assert p.matmul_gflops < 4000 * torch.get_num_threads()
