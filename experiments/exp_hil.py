@@ -30,10 +30,13 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from vfjax.config import override
 from vfjax.data import load_corpus
 from vfjax.eval_run import run_inputs
-from vfjax.evaluate import detection_frames, evaluate
+from vfjax.evaluate import detection_frames, evaluate, onset_episodes
+from vfjax.metrics import bootstrap_ci
 from vfjax.pipeline import (
     Clock,
     episode_kinds,
@@ -202,6 +205,46 @@ def figures(out: Path, detail: list, curves: dict, n0: int, manual: int) -> list
     ]  # fmt: skip
 
 
+def summarise_onset_episodes(per_onset, n_boot: int, seed: int = 0) -> dict:
+    """The per-onset-episode figures with percentile bootstrap intervals over the episodes:
+    the share flagged before the onset, the share flagged within the window at all, and the
+    median lead of the flagged ones (NaN when none is)."""
+
+    def before(sample):
+        return float(np.mean([o.before for o in sample])) if sample else math.nan
+
+    def flagged(sample):
+        return float(np.mean([np.isfinite(o.lead_s) for o in sample])) if sample else math.nan
+
+    def median_lead(sample):
+        leads = [o.lead_s for o in sample if np.isfinite(o.lead_s)]
+        return float(np.median(leads)) if leads else math.nan
+
+    out = {"episodes": len(per_onset), "n_boot": n_boot}
+    for name, f in (("before_share", before), ("flagged_share", flagged),
+                    ("median_lead_s", median_lead)):  # fmt: skip
+        est, lo, hi = bootstrap_ci(per_onset, f, n_boot=n_boot, seed=seed) if per_onset else (
+            math.nan, math.nan, math.nan)  # fmt: skip
+        out[name] = {"estimate": est, "low": lo, "high": hi}
+    return out
+
+
+def onset_table(summary: dict) -> list[str]:
+    def cell(d, spec):
+        est, lo, hi = d["estimate"], d["low"], d["high"]
+        if not np.isfinite(est):
+            return "n/a"
+        ci = f" [{lo:{spec}}, {hi:{spec}}]" if np.isfinite(lo) else ""
+        return f"{est:{spec}}{ci}"
+
+    return table(
+        ["onset episodes", "flagged before the onset", "flagged within the window",
+         "median lead of the flagged (s)"],
+        [[summary["episodes"], cell(summary["before_share"], ".2f"),
+          cell(summary["flagged_share"], ".2f"), cell(summary["median_lead_s"], ".2f")]],
+    )  # fmt: skip
+
+
 def main(argv=None):
     p = parser(__doc__, default_config="sim-aloha")
     p.add_argument(
@@ -259,7 +302,7 @@ def main(argv=None):
             assets=assets, chunk=len(members),  # one run per group: members index its slots
         )  # fmt: skip
 
-    detail, grid, headline, held, curves = [], [], {}, {}, {}
+    detail, grid, headline, held, curves, ens_pred = [], [], {}, {}, {}, {}
     for n in args.seq_lens:
         for arm, (members, _) in arms.items():
             run = load_run(out / f"sweep-{arm}" / f"seq_len-{n}" / "chunk-0")
@@ -291,6 +334,7 @@ def main(argv=None):
                 if n == args.seq_lens[0]:
                     curves[("hil", "ensemble")] = detection_frames(ens, "heldout")
                 headline[n] = evaluate(ens, n_boot=args.n_boot, split="heldout")
+                ens_pred[n] = ens
                 held[n] = evaluate(ens, n_boot=0, split="val").value.mse
     n0 = args.seq_lens[0]  # the side-by-side table is for the first window length
     # Table IV's single models, chosen without the held-out set: the manual-only member of
@@ -306,6 +350,11 @@ def main(argv=None):
     e = headline[n0]
     ed, ci = e.detection, e.ci
     n_hil_train = len(set(hil_arm) & hil)
+    per_onset = onset_episodes(
+        ens_pred[n0], split="heldout", threshold=ed.threshold, sustain=ed.sustain_samples,
+        window_s=ed.window_s,
+    )  # fmt: skip
+    onset_summary = summarise_onset_episodes(per_onset, args.n_boot)
     body = [
         f"Store: `{args.store}` ({fs.n_episodes} episodes); encoder: {fs.provenance()}.",
         f"Configuration `{cfg.name}` (`train.takeover_share_of={args.share_of}`), at most "
@@ -365,12 +414,23 @@ def main(argv=None):
         f"[{ci.average_precision.low:.3f}, {ci.average_precision.high:.3f}], "
         f"AUROC [{ci.auroc.low:.3f}, {ci.auroc.high:.3f}]." if ci.auroc else "",
         "",
+        "## Per onset episode (the deployed ensemble)",
+        "",
+        "Each held-out episode with a mistake counted once, at its first onset (the paper's "
+        "\"one of twenty onset episodes\"): the first sustained alert that began within "
+        f"{ed.window_s:g} s of it, at the ensemble's matched {ed.fpr_target:.0%} FPR threshold; "
+        "95 % bootstrap intervals over these episodes.",
+        "",
+        *onset_table(onset_summary),
+        "",
         *figures(out, in_grid, curves, n0, manual_rows.index(best_manual)),
     ]  # fmt: skip
     meta = {
         "detail": detail, "paper": PAPER, "heldout": heldout, "val": val,
         "hil": sorted(hil), "share_of": args.share_of,
         "ensemble": {str(k): v.to_dict() for k, v in headline.items()},
+        "onset_episodes": [dataclasses.asdict(o) for o in per_onset],
+        "onset_summary": onset_summary,
     }  # fmt: skip
     cmd = "python experiments/exp_hil.py " + " ".join(sys.argv[1:] if argv is None else argv)
     path = write_report(out, "Manual vs manual + intervention (Table IV)", cmd, body, meta)

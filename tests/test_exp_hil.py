@@ -74,6 +74,19 @@ def test_table_iv_under_the_papers_protocol_end_to_end(tmp_path):
     ens = summary["ensemble"]["8"]
     assert ens["episodes"]["evaluated"] == 2 and ens["split"] == "heldout"
     assert ens["detection"]["takeovers"] == 2  # one per held-out toy HIL episode
+    # Each held-out HIL episode counted once, at its first onset (its interval's start, 5 s).
+    per_onset = summary["onset_episodes"]
+    assert {o["episode"] for o in per_onset} == heldout and {o["onset"] for o in per_onset} == {5.0}
+    onset_summary = summary["onset_summary"]
+    assert onset_summary["episodes"] == 2
+    before = np.mean([o["before"] for o in per_onset])
+    assert onset_summary["before_share"]["estimate"] == before
+    flagged = [
+        o["lead_s"] for o in per_onset if o["lead_s"] is not None and np.isfinite(o["lead_s"])
+    ]
+    assert onset_summary["flagged_share"]["estimate"] == len(flagged) / 2
+    assert all(o["before"] == (o["lead_s"] in flagged and o["lead_s"] > 0) for o in per_onset)
     report = (out / "report.md").read_text()
     assert "Table IV, side by side" in report and "paper's count" in report
+    assert "## Per onset episode (the deployed ensemble)" in report
     assert (out / "hil_sweep.png").stat().st_size > 0 and (out / "hil_prroc.png").stat().st_size

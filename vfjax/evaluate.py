@@ -393,6 +393,35 @@ def _onsets(
     return out
 
 
+@dataclass(frozen=True)
+class OnsetEpisode:
+    """One episode with a mistake, counted once (the paper's "one of twenty onset episodes"):
+    its first onset and the first sustained alert that began within the window around it."""
+
+    episode: int
+    onset: float  # s, the episode's first mistake onset
+    lead_s: float  # onset minus the alert's time (positive: before); NaN when none began
+    before: bool  # an alert began within the window and before the onset
+
+
+def onset_episodes(
+    pred: Predictions, *, split: str, threshold: float, sustain: int = 2, window_s: float = 10.0
+) -> list[OnsetEpisode]:
+    """Each labelled episode of `split` with a mistake onset, its first onset matched as
+    `evaluate` matches every onset (`vfjax.metrics.onset_detection`, at `threshold`)."""
+    cols = pred.columns
+    eps = [e for e in pred.episodes if e.split == split and e.outcome is not None and e.onsets]
+    out = []
+    for e in eps:
+        first = min(e.onsets)
+        (m,) = M.onset_detection(
+            cols["timestamp"][e.rows], cols["p_fail"][e.rows], [first], threshold,
+            min_samples=sustain, window_s=window_s,
+        )  # fmt: skip
+        out.append(OnsetEpisode(e.episode, first, m.lead_s, m.before))
+    return out
+
+
 def _paper_takeovers(eps, cols, p_fail, threshold, sustain, window_s) -> list[M.PaperTakeoverMatch]:
     """The takeover starts of every episode, counted as the paper counts them."""
     out = []
