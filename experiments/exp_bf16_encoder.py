@@ -116,6 +116,7 @@ def extract_command(meta: dict, out: Path, views: Path, batch_size: int, device)
     cmd = [sys.executable, "-m", "vfjax.cli", "extract"]
     cmd += [f"{s['root']}={s['source']}" for s in meta["sources"]]
     cmd += ["--out", str(out), "--views", str(views), "--bf16"]
+    cmd += ["--encoder", enc.get("family") or "dinov3"]  # a store before families: DINOv3
     if enc.get("random_init"):
         cmd += ["--random-init", "--seed", str(enc.get("seed") or 0)]
     else:

@@ -90,3 +90,37 @@ def test_table_iv_under_the_papers_protocol_end_to_end(tmp_path):
     assert "Table IV, side by side" in report and "paper's count" in report
     assert "## Per onset episode (the deployed ensemble)" in report
     assert (out / "hil_sweep.png").stat().st_size > 0 and (out / "hil_prroc.png").stat().st_size
+
+
+def test_two_encoders_runs_are_compared_paired_over_the_same_onset_episodes():
+    from experiments import exp_encoder_compare as C
+
+    def run(befores, leads, ap):
+        onsets = [
+            {"episode": e, "onset": 5.0, "lead_s": lead, "before": b}
+            for e, (b, lead) in enumerate(zip(befores, leads, strict=True))
+        ]
+        interval = {"estimate": float(np.mean(befores)), "low": 0.0, "high": 1.0}
+        return {
+            "heldout": [0, 1, 2, 3],
+            "ensemble": {"16": {"detection": {"average_precision": ap, "auroc": 0.8,
+                                              "paper_detected_before_takeover_share": 0.5},
+                                "ci": {"average_precision": {"low": 0.1, "high": 0.9}}}},
+            "onset_episodes": onsets,
+            "onset_summary": {"episodes": 4, "before_share": interval, "flagged_share": interval,
+                              "median_lead_s": interval},
+        }  # fmt: skip
+
+    nan = float("nan")
+    a = run([False, False, False, True], [nan, -2.0, nan, 1.0], 0.6)
+    b = run([True, True, True, True], [3.0, 1.5, 0.5, 1.0], 0.7)
+    text = "\n".join(C.compare({"random": a, "lite": b}))
+    assert "| ensemble held-out AP | 0.600 [0.100, 0.900] | 0.700 [0.100, 0.900] |" in text
+    # 3 discordant episodes, all for lite: two-sided exact p = 2 / 2^3
+    assert (
+        "by lite only 3, by random only 0, by both 1; difference +0.75, exact McNemar p = 0.25"
+        in text
+    )
+    assert "| 0 | 5.0 | not flagged | +3.0 |" in text and "| 1 | 5.0 | -2.0 | +1.5 |" in text
+    with pytest.raises(SystemExit, match="different episodes"):
+        C.compare({"random": a, "lite": {**b, "heldout": [0, 1, 2, 9]}})
