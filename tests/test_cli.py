@@ -368,7 +368,7 @@ def test_jax_side_options_restate_the_library_defaults():
 @pytest.mark.torch
 def test_torch_side_options_restate_the_library_defaults():
     pytest.importorskip("torch")
-    from features import dinov3
+    from features import dinov3, encoders
     from features.extract import Options
     from features.replay import replay
     from features.serve import CriticServer, ServeOptions, build_encoder
@@ -380,12 +380,15 @@ def test_torch_side_options_restate_the_library_defaults():
                    skip_bad_episodes="skip_bad_episodes", force="force",
                    decode_ahead="prefetch")  # fmt: skip
     _same(cli, _fields(Options), options)
-    _same(cli, _defaults(dinov3.load_model), {"seed": "seed", "encoder_size": "size"})
-    _same(cli, _defaults(dinov3.ViewEncoder.__init__), {"bf16": "bf16", "tf32": "tf32"})
-    assert (
-        cli["encoder_size"] == dinov3.DEFAULT_SIZE
-        and cli["resolution"] == dinov3.DEFAULT_RESOLUTION
-    )
+    _same(cli, _defaults(encoders.load_encoder),
+          {"encoder": "name", "seed": "seed", "encoder_size": "size"})  # fmt: skip
+    _same(cli, _defaults(encoders.ViewEncoder.__init__), {"bf16": "bf16", "tf32": "tf32"})
+    # No size or resolution given: the family's own (DINOv3: the paper's ViT-L/16 at 512 px).
+    default = encoders.family(cli["encoder"])
+    assert cli["encoder_size"] is None and cli["resolution"] is None
+    assert (default.default_size, default.default_resolution) == (
+        dinov3.DEFAULT_SIZE, dinov3.DEFAULT_RESOLUTION,
+    )  # fmt: skip
 
     cli = _defaults(serve.serve)
     _same(cli, _defaults(CriticServer.__init__), {"host": "host", "port": "port"})

@@ -18,10 +18,17 @@ def test_a_miniature_demo_makes_every_artefact(tmp_path):
     report = run_demo(Demo(tmp_path / "demo", size, log=lines.append))
     out = tmp_path / "demo"
     text = report.read_text()
-    assert "The encoder was random-initialised" in text
+    # No DINOv3 weights: the pretrained EfficientNet-Lite0 that installs with the package, at
+    # the frames' 96 px height (a multiple of its 32-px stride), and the report says what it is.
+    assert "The encoder is efficientnet-lite0, ImageNet-supervised, not the paper's DINOv3" in text
+    assert "The encoder was random-initialised" not in text
     assert "## The steps (run them on your own LeRobot dataset)" in text
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["random_init"] is True
+    assert summary["random_init"] is False
+    assert summary["encoder"].startswith("efficientnet-lite0 weights ")
+    assert "ImageNet-1k supervised" in summary["encoder"] and ", 96 px," in summary["encoder"]
+    store_encoder = json.loads((out / "store" / "meta.json").read_text())["encoder"]
+    assert store_encoder["family"] == "efficientnet-lite0" and store_encoder["resolution"] == 96
     names = [s["name"] for s in summary["steps"]]
     assert names == ["sim", "extract", "train", "eval", "weights-vf-mask", "weights-awr",
                      "export", "serve", "replay"]  # fmt: skip
@@ -35,7 +42,8 @@ def test_a_miniature_demo_makes_every_artefact(tmp_path):
         assert json.loads((out / f"weights-{scheme}.summary.json").read_text())["p_eff"] > 0
     assert (out / "export" / "model.safetensors").stat().st_size > 0
     config = json.loads((out / "export" / "config.json").read_text())
-    assert config
+    assert config["encoder"]["weights_sha256"] == store_encoder["weights_sha256"]
+    assert config["view_dim"] == 1280 and len(config["views"]) == 6
     answers = pq.read_table(out / "replay" / "answers.parquet")
     assert answers.num_rows > 0
     for png in (out / "replay" / "monitor.png", out / "run" / "eval" / "signatures.png"):
@@ -73,6 +81,18 @@ def test_a_step_is_current_only_with_the_same_arguments(tmp_path):
     assert demo.current(Step("replay", [*replay[:-1], "ws://127.0.0.1:6002"]))
     demo.rerun = True  # an earlier step ran again: everything after it is stale
     assert not demo.current(Step("replay", replay))
+
+
+def test_the_demos_encoder_input_size_follows_its_encoder():
+    from vfjax.cli.demo import default_resolution
+
+    assert default_resolution("dinov3", True, 120) == 32  # random: meaning at no size
+    assert default_resolution("efficientnet-lite0", True, 120) == 32
+    assert default_resolution("dinov3", False, 120) == 224
+    # The pretrained CNN: the frames' height, up to its 32-px stride; no more pixels than exist.
+    assert [default_resolution("efficientnet-lite0", False, h) for h in (96, 120, 480)] == [
+        96, 128, 480,
+    ]  # fmt: skip
 
 
 def test_force_deletes_only_a_demo_directory(tmp_path):
