@@ -81,21 +81,17 @@ class Family:
     why: str  # one line for --help and errors
 
     def check_resolution(self, resolution: int) -> None:
+        if self.name == "dinov3":  # the patch rule, in DINOv3's own words
+            from features.dinov3 import check_resolution
+
+            return check_resolution(resolution, self.multiple)
         if resolution < self.multiple or resolution % self.multiple:
             near = max(self.multiple, round(resolution / self.multiple) * self.multiple)
             raise EncoderError(
                 f"resolution {resolution} px is not a multiple of {self.name}'s "
-                f"{self.multiple} px ({self.why_multiple}). Use {near}."
+                f"{self.multiple}-px stride: its last feature map would cover the image "
+                f"unevenly. Use {near}."
             )
-
-    @property
-    def why_multiple(self) -> str:
-        if self.name == "dinov3":
-            return (
-                "patch: the patch embedding would drop the rest of every row and column; the "
-                "paper's 518 is DINOv2's 37 x 14"
-            )
-        return "total stride: the last feature map would cover the image unevenly"
 
 
 def sha256_files(paths: list[Path]) -> str:

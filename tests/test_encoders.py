@@ -117,7 +117,7 @@ def test_weights_that_are_not_lite0s_are_refused_naming_the_file(tmp_path):
         load_encoder("efficientnet-lite0", size="vit-s16")
     with pytest.raises(EncoderError, match="unknown encoder 'resnet'"):
         family("resnet")
-    with pytest.raises(EncoderError, match="multiple of efficientnet-lite0's 32 px"):
+    with pytest.raises(EncoderError, match="multiple of efficientnet-lite0's 32-px stride"):
         ViewEncoder(*load_encoder("efficientnet-lite0", random_init=True), WHOLE, 100)
 
 
