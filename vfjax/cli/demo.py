@@ -251,7 +251,7 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
     elif demo.weights is not None:
         enc += ["--encoder-weights", str(demo.weights)]
     # Meta's .pth names no size (a Hugging Face folder does); a random DINOv3 needs one too.
-    if demo.encoder == "dinov3" and (demo.random_init or demo.weights.is_file()):
+    if demo.encoder == "dinov3" and (demo.random_init or (demo.weights and demo.weights.is_file())):
         enc += ["--encoder-size", demo.dinov3_size]
     # An interrupted extraction resumes by itself when run again with the same arguments.
     demo.run(Step("extract", ["extract", f"{dataset}=rollout", "--out", str(store), *enc,
@@ -472,7 +472,9 @@ def store_family(store: Path) -> str:
 
 RANDOM_RESOLUTION = 32  # a random encoder's features mean nothing at any size: the fastest
 REAL_WEIGHTS_RESOLUTION = 224  # the encoder's input size with real DINOv3 weights
-LITE_MULTIPLE = 32  # EfficientNet-Lite0's total stride
+LITE_MULTIPLE = (
+    32  # EfficientNet-Lite0's total stride (features/encoders.py's; vfjax/ imports no torch)
+)
 
 
 def default_resolution(encoder: str, random_init: bool, height: int) -> int:
