@@ -18,6 +18,7 @@ setting made exact, and the default.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 from pathlib import Path
 
@@ -70,13 +71,10 @@ def dinov3_config(size: str, **overrides) -> DINOv3ViTConfig:
 
 
 def check_resolution(resolution: int, patch: int = PATCH) -> None:
-    if resolution < patch or resolution % patch:
-        near = max(patch, round(resolution / patch) * patch)
-        raise EncoderError(
-            f"resolution {resolution} px is not a multiple of DINOv3's {patch}-px patch: the patch "
-            f"embedding would drop {resolution % patch} px of every row and column (the paper's "
-            f"518 is DINOv2's 37 x 14). Use {near}."
-        )
+    """DINOv3's input-size rule (the `dinov3` family's, features/encoders.py)."""
+    from features.encoders import FAMILIES
+
+    dataclasses.replace(FAMILIES["dinov3"], multiple=patch).check_resolution(resolution)
 
 
 # ------------------------------------------------------------------- fused <-> split q/k/v

@@ -79,18 +79,19 @@ class Family:
     load: Callable[[Path | None, str | None, bool, int], tuple[torch.nn.Module, dict]]
     embed: Callable[[torch.nn.Module, torch.Tensor], torch.Tensor]  # [N, 3, R, R] -> [N, d]
     why: str  # one line for --help and errors
+    display: str  # the name in messages
+    unit: str  # what `multiple` is: "patch", "stride"
+    misfit: str  # what a size off the multiple would cost; {rest} is the left-over px
 
     def check_resolution(self, resolution: int) -> None:
-        if self.name == "dinov3":  # the patch rule, in DINOv3's own words
-            from features.dinov3 import check_resolution
-
-            return check_resolution(resolution, self.multiple)
-        if resolution < self.multiple or resolution % self.multiple:
-            near = max(self.multiple, round(resolution / self.multiple) * self.multiple)
+        """Refuse an input size that is not a multiple of the family's `multiple`, saying what
+        it would cost (`misfit`, formatted with the left-over pixels) and the nearest one."""
+        m = self.multiple
+        if resolution < m or resolution % m:
+            near = max(m, round(resolution / m) * m)
             raise EncoderError(
-                f"resolution {resolution} px is not a multiple of {self.name}'s "
-                f"{self.multiple}-px stride: its last feature map would cover the image "
-                f"unevenly. Use {near}."
+                f"resolution {resolution} px is not a multiple of {self.display}'s {m}-px "
+                f"{self.unit}: {self.misfit.format(rest=resolution % m)}. Use {near}."
             )
 
 
@@ -150,6 +151,10 @@ FAMILIES: dict[str, Family] = {
         load=_dinov3_load,
         embed=_dinov3_embed,
         why="the paper's encoder; weights are a local Hugging Face folder or Meta's .pth",
+        display="DINOv3",
+        unit="patch",
+        misfit="the patch embedding would drop {rest} px of every row and column (the paper's "
+        "518 is DINOv2's 37 x 14)",
     ),
     "efficientnet-lite0": Family(
         name="efficientnet-lite0",
@@ -164,6 +169,9 @@ FAMILIES: dict[str, Family] = {
         load=_effnet_load,
         embed=_effnet_embed,
         why="Google's ImageNet-1k EfficientNet-Lite0, weights installed with the package",
+        display="efficientnet-lite0",
+        unit="stride",
+        misfit="its last feature map would cover the image unevenly",
     ),
 }
 DEFAULT_FAMILY = "dinov3"
