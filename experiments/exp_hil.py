@@ -268,12 +268,17 @@ def main(argv=None):
         help="train.takeover_share_of of the manual + intervention arm (the paper's reading: "
         "the HIL episodes' share of the sampler's mass)",
     )  # fmt: skip
+    p.add_argument(
+        "--resume", action="store_true",
+        help="keep --out and go on: a finished run is read back as it is, a killed one "
+        "continues from its last checkpoint (the same settings; see vf train --resume)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     if args.seq_lens is None:
         args.seq_lens = [16, 8] if args.grid == "paper" else [16]
     manual_members, hil_members, deployed = GRIDS[args.grid]
     clock = Clock()
-    out = fresh(args.out)
+    out = args.out if args.resume and args.out.exists() else fresh(args.out)
     fs, cfg, stages, full = inputs(args)  # the full truth: every interval, every takeover
     cfg = override(cfg, [f"train.takeover_share_of={args.share_of}"])
     if cfg.labels.vbin_route != "intervals":
@@ -300,6 +305,7 @@ def main(argv=None):
         run_sweep(
             spec, cfg, corpus, anns, stages.n_stages, out / f"sweep-{arm}", val_episodes=val,
             assets=assets, chunk=len(members),  # one run per group: members index its slots
+            resume=args.resume,
         )  # fmt: skip
 
     detail, grid, headline, held, curves, ens_pred = [], [], {}, {}, {}, {}
