@@ -58,11 +58,17 @@ setup-client:
 	@rm -f $(STAMP)
 	$(UV) sync --frozen
 
+# Two passes: everything on two worker processes (pytest-xdist, whole modules per worker), then
+# the tests marked `serial` one at a time, whose figures need the other core free. The second
+# pass runs even when the first fails, and make fails if either did.
+XDIST := -n 2 --dist loadfile
 test: setup
-	$(BIN)/pytest -q -m "not long" --durations=30
+	rc=0; $(BIN)/pytest -q -m "not long and not serial" $(XDIST) --durations=30 || rc=$$?; \
+	$(BIN)/pytest -q -m "serial and not long" --durations=10 || { r=$$?; [ $$rc != 0 ] || rc=$$r; }; \
+	exit $$rc
 
 test-fast: setup
-	$(BIN)/pytest -q -m "not slow and not long"
+	$(BIN)/pytest -q -m "not slow and not long" $(XDIST)
 
 # The long forms CI does not run (tests marked `long`: a whole experiment's miniature, the
 # ten-minute server stress, the many-trial kills).

@@ -169,21 +169,76 @@ subprocess.Popen.__init__ = _counted_popen_init
 os.register_at_fork(after_in_parent=_counted_fork)
 
 
+# Under pytest-xdist (`make test`: two workers) each worker counts in its own process and hands
+# its figures to the controller when it finishes; the controller prints their sum.
+WORKERS: list[dict] = []
+
+
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # an xdist worker
+        workeroutput["vfjax_spent"] = dict(SPENT)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    spent = getattr(node, "workeroutput", {}).get("vfjax_spent")
+    if spent is not None:
+        WORKERS.append(spent)
+
+
 def pytest_terminal_summary(terminalreporter):
-    s = SPENT
-    if s["jax"]:
+    if getattr(terminalreporter.config, "workeroutput", None) is not None:
+        return  # a worker: the controller reports
+    where, parts = "the pytest process", [SPENT]
+    if WORKERS:
+        where, parts = f"the {len(WORKERS)} pytest worker processes", WORKERS
+    s = {k: sum(p[k] for p in parts) for k in ("compile_s", "compiles", "cache_hits")}
+    s |= {k: sum(p[k] for p in parts) for k in ("popen", "forks")}
+    if any(p["jax"] for p in parts):
         cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or "off"
         terminalreporter.write_line(
-            f"XLA compile time in the pytest process: {s['compile_s']:.1f} s over "
+            f"XLA compile time in {where}: {s['compile_s']:.1f} s over "
             f"{s['compiles']} programs, {s['cache_hits']} of them loaded from the persistent "
-            f"cache ({cache}); not counted: compiles inside the processes it started"
+            f"cache ({cache}); not counted: compiles inside the processes they started"
         )
     else:
-        terminalreporter.write_line("XLA compile time in the pytest process: jax never imported")
+        terminalreporter.write_line(f"XLA compile time in {where}: jax never imported")
     terminalreporter.write_line(
-        f"processes started by the pytest process: {s['popen'] + s['forks']} "
+        f"processes started by {where}: {s['popen'] + s['forks']} "
         f"({s['popen']} subprocess.Popen, {s['forks']} os.fork)"
     )
+
+
+# The modules that take longest, in the order of their time in a full run (`make test`'s
+# --durations), collected first: pytest-xdist's `--dist loadfile` hands whole modules to the
+# workers in collection order, so the long ones start at once and the many short ones fill in
+# around them, and the two workers finish together. A module not named keeps its place after
+# these; the order changes when a test runs, never what it checks.
+LONGEST_FIRST = (
+    "test_demo.py",
+    "test_bench_gpu.py",
+    "test_sweep.py",
+    "test_extract_cli.py",
+    "test_exp_bf16_encoder.py",
+    "test_extract_ray.py",
+    "test_sim_dataset.py",
+    "test_compile_cache.py",
+    "test_determinism.py",
+    "test_own_robot.py",
+    "test_train.py",
+    "test_sim_scene.py",
+    "test_encoders.py",
+    "test_model.py",
+    "test_exp_label_ablation.py",
+    "test_exp_binary_only.py",
+    "test_monitor.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: ties keep order
 
 
 @pytest.fixture(autouse=True)
