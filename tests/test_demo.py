@@ -2,6 +2,7 @@
 
 import json
 import re
+import sys
 
 import matplotlib.image
 import pyarrow.parquet as pq
@@ -52,17 +53,11 @@ def test_a_miniature_demo_makes_every_artefact(tmp_path):
     for target in re.findall(r"\]\(([^)#]+)\)", text):
         if "://" not in target:
             assert (out / target).exists(), target
-    # Run again: every step is skipped, the report is rewritten.
+    # Run again: every step is skipped, the report is rewritten. (A step cut off, resumed, and
+    # every step after it run again: test_a_step_cut_off_resumes_and_every_later_step_runs.)
     lines.clear()
     run_demo(Demo(out, size, log=lines.append))
     assert sum("skipped" in line for line in lines) == 9
-    # Training cut off after a checkpoint: it resumes, every later step runs again.
-    (out / "logs" / "train.done").unlink()
-    lines.clear()
-    run_demo(Demo(out, size, log=lines.append))
-    skipped = [line.split("]")[0][1:] for line in lines if "skipped" in line]
-    assert skipped == ["sim", "extract"]
-    assert any(line.startswith("[train] vf train") and line.endswith("--resume") for line in lines)
 
 
 def test_a_step_is_current_only_with_the_same_arguments(tmp_path):
@@ -81,6 +76,55 @@ def test_a_step_is_current_only_with_the_same_arguments(tmp_path):
     assert demo.current(Step("replay", [*replay[:-1], "ws://127.0.0.1:6002"]))
     demo.rerun = True  # an earlier step ran again: everything after it is stale
     assert not demo.current(Step("replay", replay))
+
+
+def test_a_step_cut_off_resumes_and_every_later_step_runs(tmp_path, monkeypatch):
+    # Each step a real process that prints the arguments it was given.
+    echo = [sys.executable, "-c", "import sys, json; print(json.dumps(sys.argv[1:]))"]
+    monkeypatch.setattr(Demo, "vf", property(lambda self: echo))
+
+    def args_of(demo, name):
+        return json.loads((demo.out / "logs" / f"{name}.log").read_text())
+
+    lines = []
+    demo = Demo(tmp_path, log=lines.append)
+    extract, train, evaluate = (Step(n, [n, "X"]) for n in ("extract", "train", "eval"))
+    for step, output in (
+        (extract, tmp_path / "store"),
+        (train, tmp_path / "run"),
+        (evaluate, None),
+    ):
+        demo.run(step, output=output, resume=["--resume"], force=["--force"])
+        (tmp_path / step.name).mkdir(exist_ok=True)  # what the step wrote
+    assert args_of(demo, "train") == ["train", "X"]  # nothing there before: neither flag
+    # Cut off during training: its marker is missing, its output is there. The next demo skips
+    # the extraction, resumes the training and runs the evaluation again.
+    (tmp_path / "logs" / "train.done").unlink()
+    (tmp_path / "store").mkdir()
+    (tmp_path / "run").mkdir()
+    again, lines[:] = Demo(tmp_path, log=lines.append), []
+    for name, output in (
+        ("extract", tmp_path / "store"),
+        ("train", tmp_path / "run"),
+        ("eval", None),
+    ):
+        again.run(Step(name, [name, "X"]), output=output, resume=["--resume"], force=["--force"])
+    assert [s.skipped for s in again.steps] == [True, False, False]
+    assert args_of(again, "train") == ["train", "X", "--resume"]
+    assert args_of(again, "eval") == ["eval", "X"]
+    # Run with other arguments for the extraction: it starts over, and so does the training.
+    third = Demo(tmp_path, log=lines.append)
+    third.run(
+        Step("extract", ["extract", "Y"]), output=tmp_path / "store", resume=[], force=["--force"]
+    )
+    third.run(
+        Step("train", ["train", "X"]),
+        output=tmp_path / "run",
+        resume=["--resume"],
+        force=["--force"],
+    )
+    assert args_of(third, "extract") == ["extract", "Y", "--force"]
+    assert args_of(third, "train") == ["train", "X", "--force"]
 
 
 def test_the_demos_encoder_input_size_follows_its_encoder():
