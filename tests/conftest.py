@@ -71,6 +71,10 @@ def jax_cache_dir() -> Path:
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(jax_cache_dir()))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+# A size limit turns on JAX's eviction, and with it the cache's file lock around every read and
+# write: the two test workers and their `vf` processes write the same entries at the same time,
+# and without the lock one could read another's half-written file (JAX then warns and compiles).
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
 if "jax" in sys.modules:  # imported already (by a plugin): the variables came too late
     _jax = sys.modules["jax"]
     _jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -83,6 +87,9 @@ if "jax" in sys.modules:  # imported already (by a plugin): the variables came t
     _jax.config.update(
         "jax_persistent_cache_min_entry_size_bytes",
         int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]),
+    )
+    _jax.config.update(
+        "jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"])
     )
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -35,6 +35,9 @@ def test_a_second_identical_vf_train_loads_every_program_from_the_cache(vf_exe, 
         # every program, however quick to compile or small (as tests/conftest.py sets)
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
         "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
+        # JAX's default, no size limit: without eviction a hit writes nothing (the suite's own
+        # cache sets a limit for its lock, and each hit then rewrites an access-time file)
+        "JAX_COMPILATION_CACHE_MAX_SIZE": "-1",
         # one line per program handed to XLA, and one per load from the persistent cache
         "JAX_LOG_COMPILES": "1",
     }

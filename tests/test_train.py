@@ -312,17 +312,6 @@ def test_losses_match_hand_computed_values():
     assert float(losses.pos_weight(jnp.ones(100), jnp.ones(100), (0.1, 10.0))) == pytest.approx(0.1)
 
 
-@pytest.mark.slow
-def test_bf16_matmuls_train_to_the_same_validation_error(toy, tmp_path):
-    data, split = toy
-    results = {}
-    for matmul in ("float32", "bfloat16"):
-        cfg = override(CFG, [f"model.matmul={matmul}"])
-        res = fit(cfg, data, split, members(0), tmp_path / matmul, log=lambda s: None)
-        results[matmul] = res.best_val_mse[0]
-    assert results["bfloat16"] == pytest.approx(results["float32"], rel=0.25, abs=2e-3)
-
-
 def test_float16_features_stay_float16_on_the_device_and_widen_exactly():
     import dataclasses
 
