@@ -9,6 +9,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from toy import CRITIC_LENGTHS as LENGTHS
+from toy import CRITIC_STRIDE as STRIDE
+from toy import critic_answers, write_predictions
 
 from vfjax import sidecar as S
 from vfjax import weights as W
@@ -34,9 +37,9 @@ def test_takeover_frames_at_9_and_takeover_free_episodes_at_1():
     flag, v_mc, v_bin = _episode()
     for scheme in W.SCHEMES:
         p = W.WeightParams(scheme=scheme)
-        w = W.weights(flag, v_mc, v_bin, p)
+        w = W.weights(flag, v_mc, v_bin, p, fps=10.0)
         assert np.all(w[flag] == 9.0), scheme
-        free = W.weights(np.zeros(10, bool), v_mc, v_bin, p)
+        free = W.weights(np.zeros(10, bool), v_mc, v_bin, p, fps=10.0)
         np.testing.assert_array_equal(free, np.ones(10), err_msg=scheme)
     np.testing.assert_array_equal(W.iwr(flag), np.where(flag, 9.0, 1.0))
 
@@ -63,16 +66,16 @@ def test_awr_flat_is_one_and_clips_at_both_ends():
     flag = np.zeros(n, bool)
     flag[100:105] = True
     flat = np.full(n, 0.4)
-    w = W.awr(flag, flat)
+    w = W.awr(flag, flat, fps=30.0)  # the paper's 1.67 s at its 30 fps: 50 frames
     np.testing.assert_array_equal(w[~flag], 1.0)
     # a value that jumps 0 -> 1 at frame 60: A = +1 on frames 10..59 (exp(1/0.3) = 28 -> 9)
     step = np.where(np.arange(n) < 60, 0.0, 1.0)
     a = W.advantage(step, 50)
     assert a[9] == 0.0 and a[10] == 1.0 and a[59] == 1.0 and a[60] == 0.0
-    w = W.awr(flag, step)
+    w = W.awr(flag, step, fps=30.0)
     assert np.all(w[10:60] == 9.0)
     # and one that drops 1 -> 0: exp(-1/0.3) = 0.036 -> 0.1
-    w = W.awr(flag, 1.0 - step)
+    w = W.awr(flag, 1.0 - step, fps=30.0)
     assert np.all(w[10:60] == pytest.approx(0.1))
     # in between, exp(A / beta) exactly; beta and H_A are parameters
     ramp = np.linspace(0.0, 0.3, n)
@@ -242,61 +245,7 @@ def test_which_store_dataset(tmp_path):
 
 # --------------------------------------------------------------- against a real dataset
 
-STRIDE = 5  # frames between critic answers: 0.5 s at the tiny dataset's 10 fps
-
-
-def _critic(e: int, k: np.ndarray):
-    v_mc = 0.2 + 0.01 * k + 0.1 * e
-    v_bin = np.where((e == 1) & (k >= 5) & (k < 12), 0.3, 0.9)  # flags the run-up to the takeover
-    return v_mc, v_bin
-
-
-def _write_predictions(path: Path, lengths, takeover, skip=(), dataset: int = 0) -> Path:
-    """A predictions parquet as `vf eval` writes it: one row per store sample."""
-    cols: dict[str, list] = {k: [] for k in (*F.WEIGHTS_INPUT_COLUMNS, "timestamp")}
-    start = 0
-    for e, n in enumerate(lengths):
-        k = np.arange(0, n, STRIDE)
-        if e not in skip:
-            v_mc, v_bin = _critic(e, k)
-            for name, values in (
-                ("episode", np.full(len(k), e)),
-                ("dataset", np.full(len(k), dataset)),
-                ("episode_index", np.full(len(k), e)),
-                ("index", start + k),
-                ("frame_index", k),
-                ("timestamp", k / 10),
-                ("takeover", [takeover(e, int(i)) for i in k]),
-                ("v_mc", v_mc),
-                ("v_bin", v_bin),
-            ):
-                cols[name] += list(values)
-        start += n
-    m = len(cols["index"])
-    table = pa.table(
-        {
-            "episode": pa.array(cols["episode"], pa.int32()),
-            "dataset": pa.array(cols["dataset"], pa.int32()),
-            "episode_index": pa.array(cols["episode_index"], pa.int64()),
-            "index": pa.array(cols["index"], pa.int64()),
-            "frame_index": pa.array(cols["frame_index"], pa.int32()),
-            "timestamp": pa.array(cols["timestamp"], pa.float32()),
-            "source": pa.array(["hil"] * m),
-            "split": pa.array(["train"] * m),
-            "takeover": pa.array(cols["takeover"], pa.bool_()),
-            "v_mc": pa.array(cols["v_mc"], pa.float32()),
-            "p_fail": pa.array(1 - np.asarray(cols["v_bin"]), pa.float32()),
-            "v_bin": pa.array(cols["v_bin"], pa.float32()),
-            **{c: pa.array(np.full(m, np.nan), pa.float32()) for c in ("label_mc", "label_bin")},
-            **{c: pa.array(np.ones(m), pa.float32()) for c in ("weight_mc", "mask_bin")},
-        }
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table, path)
-    return path
-
-
-LENGTHS = (20, 30, 40)
+# The critic and its predictions: tests/toy.py (CRITIC_STRIDE, critic_answers, write_predictions).
 
 
 @pytest.fixture(scope="module")
@@ -307,7 +256,7 @@ def v30(tmp_path_factory):
     base = tmp_path_factory.mktemp("weights")
     root = tiny.write_v30(base / "ds", lengths=LENGTHS, cameras=("cam_high",), size=(16, 16))
     run = base / "run"
-    _write_predictions(run / "eval" / "predictions.parquet", LENGTHS, tiny.takeover)
+    write_predictions(run / "eval" / "predictions.parquet", LENGTHS, tiny.takeover)
     return root, run, tiny
 
 
@@ -338,10 +287,10 @@ def test_progress_file_is_what_lerobots_rabc_reads(v30, tmp_path):
         [(LENGTHS[i] - 1) // STRIDE * STRIDE for i in e]
     )  # each episode's last answer
     np.testing.assert_allclose(
-        table["progress_sparse"], _critic(e, k // STRIDE * STRIDE)[0], rtol=1e-6
+        table["progress_sparse"], critic_answers(e, k // STRIDE * STRIDE)[0], rtol=1e-6
     )
     np.testing.assert_allclose(
-        table["progress_dense"], _critic(e, np.minimum(k, last))[0], rtol=1e-6
+        table["progress_dense"], critic_answers(e, np.minimum(k, last))[0], rtol=1e-6
     )
     assert read_progress_provenance(out)["columns"]["progress_sparse"].startswith("the last answer")
     # LeRobot's own reader: V_mc rises 0.01 a frame, so a chunk of 5 frames ahead gains 0.05,
@@ -381,7 +330,7 @@ def test_cli_sidecar_joins_the_dataset_one_to_one(v30, vf_exe, tmp_path):
         strict=True,
     ):  # fmt: skip
         held = (k // STRIDE) * STRIDE
-        v_mc, v_bin = _critic(e, np.array([held]))
+        v_mc, v_bin = critic_answers(e, np.array([held]))
         assert vm == pytest.approx(v_mc[0]) and pf == pytest.approx(1 - v_bin[0])
         if tiny.takeover(e, k):
             assert w == 9.0
@@ -399,6 +348,36 @@ def test_cli_sidecar_joins_the_dataset_one_to_one(v30, vf_exe, tmp_path):
     # the written file refuses to be overwritten
     r = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True)
     assert r.returncode == 2 and "--force" in r.stderr
+
+
+def test_awr_looks_ahead_the_papers_time_at_every_frame_rate(v30):
+    # The paper: 50 frames at its 30 fps, 1.67 s; at 10 fps that is 17 frames, not 50 (5 s).
+    assert W.WeightParams().horizon_s == pytest.approx(50 / 30)
+    assert W.WeightParams().at_fps(30.0).horizon == 50
+    at10 = W.WeightParams().at_fps(10.0)
+    assert at10.horizon == 17 and at10.horizon_s == pytest.approx(1.7)
+    assert W.WeightParams(horizon_s=0.05).at_fps(10.0).horizon == 1  # never less than a frame
+    assert W.WeightParams(horizon=7).at_fps(10.0).horizon == 7  # frames given: they stay
+    flag, v_mc, _ = _episode()
+    np.testing.assert_array_equal(
+        W.awr(flag, v_mc, fps=2.0), W.awr(flag, v_mc, W.WeightParams(horizon=3))
+    )
+    with pytest.raises(W.WeightsError, match="frame rate"):  # seconds, and no rate to turn them
+        W.awr(flag, v_mc)
+    # The sidecar of a dataset converts at the dataset's fps and records both figures.
+    root, run, _ = v30
+    frames = read_frame_table(root)
+    joined = S.join(frames, F.read_predictions(run / "eval" / "predictions.parquet"), 0, "p")
+    side = S.build_sidecar(joined, W.WeightParams(scheme="awr"))
+    fps = frames["fps"]
+    want = max(1, round(50 / 30 * fps))
+    assert side.summary["params"]["horizon"] == want
+    assert side.summary["params"]["horizon_s"] == pytest.approx(want / fps)
+    ep, v = side.columns["episode_index"], np.asarray(side.columns["v_mc"], np.float64)
+    for e, n in enumerate(LENGTHS):
+        ve = v[ep == e]
+        expected = ve[np.minimum(np.arange(n) + want, n - 1)] - ve
+        np.testing.assert_allclose(side.columns["advantage"][ep == e], expected, atol=1e-6)
 
 
 def test_awr_sidecar_advantage_in_dataset_frames(v30):
@@ -424,7 +403,7 @@ def test_missing_episodes_are_named_or_filled(v30, tmp_path):
     from vfjax.cli import app
 
     root, _, tiny = v30
-    preds = _write_predictions(tmp_path / "p.parquet", LENGTHS, tiny.takeover, skip=(1, 2))
+    preds = write_predictions(tmp_path / "p.parquet", LENGTHS, tiny.takeover, skip=(1, 2))
     out = tmp_path / "w.parquet"
     args = ["weights", str(preds), "--dataset", str(root), "--scheme", "soft", "--out", str(out)]
     r = CliRunner().invoke(app, args)
@@ -458,16 +437,17 @@ def test_cli_passes_every_option_to_the_params(v30, tmp_path):
     r = CliRunner().invoke(app, ["weights", str(run), "--dataset", str(root), "--out", str(out),
                                  *flags])  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert json.loads(F.summary_path(out).read_text())["params"] == dataclasses.asdict(p)
+    applied = p.at_fps(read_frame_table(root)["fps"])  # horizon_s: what the 7 frames last
+    assert json.loads(F.summary_path(out).read_text())["params"] == dataclasses.asdict(applied)
 
 
 def test_predictions_of_another_dataset_are_refused(v30, tmp_path):
     root, _, tiny = v30
     frames = read_frame_table(root)
-    longer = _write_predictions(tmp_path / "p.parquet", (20, 35, 40), tiny.takeover)
+    longer = write_predictions(tmp_path / "p.parquet", (20, 35, 40), tiny.takeover)
     with pytest.raises(W.WeightsError, match=r"episode 1 frame 30 .*does not match"):
         S.join(frames, F.read_predictions(longer), 0, "p.parquet")
-    flipped = _write_predictions(tmp_path / "q.parquet", LENGTHS, lambda e, k: e == 2)
+    flipped = write_predictions(tmp_path / "q.parquet", LENGTHS, lambda e, k: e == 2)
     with pytest.raises(W.WeightsError, match="episode 1 frame 15: the takeover flag differs"):
         S.join(frames, F.read_predictions(flipped), 0, "q.parquet")
 
@@ -477,7 +457,7 @@ def test_v2_dataset_without_takeover_flag(tmp_path):
     import tiny_lerobot as tiny
 
     root = tiny.write_v2(tmp_path / "v21", lengths=(12, 9), size=(16, 16))
-    preds = _write_predictions(tmp_path / "p.parquet", (12, 9), lambda e, k: False)
+    preds = write_predictions(tmp_path / "p.parquet", (12, 9), lambda e, k: False)
     frames = read_frame_table(root)
     assert frames["takeover_key"] is None and frames["fps"] == 10.0
     joined = S.join(frames, F.read_predictions(preds), 0, "p.parquet")

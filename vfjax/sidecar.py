@@ -195,10 +195,11 @@ def build_sidecar(joined: Joined, params: WeightParams, fill: bool = False) -> S
             "(pass --fill to give them the critic-free IWR weight)"
         )
     ep, flag, cov = f["episode_index"], f["takeover"], joined.covered
+    params = params.at_fps(f.get("fps"))  # awr's look-ahead in this dataset's frames
     w = np.empty(len(ep), np.float64)
     a = np.full(len(ep), np.nan)
     w[cov] = weights(flag[cov], joined.v_mc[cov], joined.v_bin[cov], params, ep[cov])
-    a[cov] = advantage(joined.v_mc[cov], params.horizon, ep[cov])
+    a[cov] = advantage(joined.v_mc[cov], params.frames(), ep[cov])
     w[~cov] = np.where(flag[~cov], params.takeover_weight, 1.0)
     summary = {
         "format": P.SIDECAR_FORMAT,

@@ -8,6 +8,11 @@ episodes at 1; they differ only on the autonomous frames of takeover episodes:
     soft     floor + (1 - floor) V_bin           a smooth mask, no threshold cliff
     awr      clip(exp(A_t / beta), w_min, w_max) A_t = V_mc(t + H_A) - V_mc(t)
 
+H_A is a time: the paper's 50 frames at its 30 fps, 1.67 s (`WeightParams.horizon_s`), turned
+into frames at each dataset's own rate (`WeightParams.at_fps`; `vf weights` reads the rate from
+the dataset), so that a 10-fps dataset looks 17 frames ahead, not 50 (5 s). `horizon`, in
+frames, overrides it where a caller means frames.
+
 `SCHEME_FNS` is the registry: one function per scheme, all with the signature
 `(takeover, v_mc, v_bin, params, episode) -> w` (a scheme ignores the signal it does not use),
 as `vfjax.labels.SHAPES` is for the label shapes; `SCHEMES` is its names, `weights` dispatches
@@ -152,7 +157,7 @@ def _soft(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
 
 def _awr(takeover, v_mc, v_bin, p: WeightParams, episode) -> np.ndarray:
     flag = _flag(takeover)
-    a = advantage(_signal(v_mc, len(flag), "v_mc"), p.horizon, episode)
+    a = advantage(_signal(v_mc, len(flag), "v_mc"), p.frames(), episode)
     return _apply(flag, np.clip(np.exp(a / p.awr_beta), p.w_min, p.w_max), p, episode)
 
 
@@ -178,6 +183,8 @@ def scheme_fn(name: str) -> SchemeFn:
 
 
 # ----------------------------------------------------------------------------- parameters
+# awr's look-ahead in the paper: 50 frames of its 30-fps data.
+PAPER_HORIZON_S = 50 / 30
 
 
 @dataclass(frozen=True)
@@ -189,7 +196,8 @@ class WeightParams:
     takeover_weight: float = 9.0  # w on human-takeover frames, every scheme
     v_bin_threshold: float = 0.5  # vf-mask: w = 0 where V_bin < v_bin_threshold
     soft_floor: float = 0.1  # soft: w = floor + (1 - floor) V_bin
-    horizon: int = 50  # awr: H_A, in frames of the dataset
+    horizon_s: float = PAPER_HORIZON_S  # awr: H_A in seconds (the paper: 50 frames at 30 fps)
+    horizon: int | None = None  # awr: H_A in frames; None: horizon_s at the dataset's fps
     awr_beta: float = 0.3  # awr: temperature beta_awr
     w_min: float = 0.1  # awr: clip range of exp(A / beta)
     w_max: float = 9.0
@@ -209,14 +217,40 @@ class WeightParams:
             raise WeightsError(f"v_bin_threshold must be in [0, 1], got {self.v_bin_threshold}")
         if not 0.0 <= self.soft_floor <= 1.0:
             raise WeightsError(f"soft_floor must be in [0, 1], got {self.soft_floor}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
-            raise WeightsError(f"horizon must be a whole number of frames, got {self.horizon!r}")
-        if self.horizon < 1:
-            raise WeightsError(f"horizon must be >= 1 frame, got {self.horizon}")
+        if self.horizon is not None:
+            if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
+                raise WeightsError(
+                    f"horizon must be a whole number of frames, got {self.horizon!r}"
+                )
+            if self.horizon < 1:
+                raise WeightsError(f"horizon must be >= 1 frame, got {self.horizon}")
+        if not self.horizon_s > 0:
+            raise WeightsError(f"horizon_s must be > 0 seconds, got {self.horizon_s}")
         if not self.awr_beta > 0:
             raise WeightsError(f"awr_beta must be > 0, got {self.awr_beta}")
         if not 0 <= self.w_min <= self.w_max:
             raise WeightsError(f"w_min must be in [0, w_max = {self.w_max}], got {self.w_min}")
+
+    def at_fps(self, fps: float | None) -> WeightParams:
+        """These parameters at a dataset's frame rate: `horizon` in frames (horizon_s x fps,
+        rounded, at least 1) and `horizon_s` what those frames last, so that a sidecar records
+        both as applied. With `horizon` given in frames it stays, and only horizon_s follows;
+        without a rate (None) nothing changes."""
+        if fps is None:
+            return self
+        if isinstance(fps, bool) or not (isinstance(fps, int | float) and 0 < fps < math.inf):
+            raise WeightsError(f"fps must be a positive number of frames per second, got {fps!r}")
+        frames = self.horizon if self.horizon is not None else max(1, round(self.horizon_s * fps))
+        return replace(self, horizon=int(frames), horizon_s=frames / fps)
+
+    def frames(self) -> int:
+        """H_A in frames; an error naming the fix when it is still in seconds only."""
+        if self.horizon is None:
+            raise WeightsError(
+                f"awr's horizon is {self.horizon_s:.3g} s: give the dataset's frame rate "
+                "(WeightParams.at_fps(fps), or fps= to awr/weights) or horizon in frames"
+            )
+        return int(self.horizon)
 
 
 def _params(params: WeightParams | None, scheme: str) -> WeightParams:
@@ -238,14 +272,19 @@ def soft(takeover, v_bin, params: WeightParams | None = None, episode=None) -> n
     return _soft(takeover, None, v_bin, _params(params, "soft"), episode)
 
 
-def awr(takeover, v_mc, params: WeightParams | None = None, episode=None) -> np.ndarray:
-    """awr: w = clip(exp(A_t / beta), w_min, w_max) on autonomous frames of takeover episodes."""
-    return _awr(takeover, v_mc, None, _params(params, "awr"), episode)
+def awr(
+    takeover, v_mc, params: WeightParams | None = None, episode=None, fps: float | None = None
+) -> np.ndarray:
+    """awr: w = clip(exp(A_t / beta), w_min, w_max) on autonomous frames of takeover episodes;
+    `fps` turns the horizon in seconds into frames (or give `params.horizon` in frames)."""
+    return _awr(takeover, v_mc, None, _params(params, "awr").at_fps(fps), episode)
 
 
-def weights(takeover, v_mc, v_bin, params: WeightParams, episode=None) -> np.ndarray:
-    """The weight of params.scheme, per frame."""
-    return scheme_fn(params.scheme)(takeover, v_mc, v_bin, params, episode)
+def weights(
+    takeover, v_mc, v_bin, params: WeightParams, episode=None, fps: float | None = None
+) -> np.ndarray:
+    """The weight of params.scheme, per frame (`fps`: as `awr`'s)."""
+    return scheme_fn(params.scheme)(takeover, v_mc, v_bin, params.at_fps(fps), episode)
 
 
 def p_eff(weight, takeover) -> float:
@@ -354,7 +393,7 @@ def plot_schemes(
     rows = [
         ("vf-mask", vf_mask(flag, vb, p), "tab:red"),
         ("soft", soft(flag, vb, p), "tab:green"),
-        ("awr", awr(flag, vm, p), "tab:blue"),
+        ("awr", awr(flag, vm, p, fps=fps), "tab:blue"),
     ]
     edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
     spans = list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))

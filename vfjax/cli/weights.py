@@ -86,9 +86,17 @@ def weights(
     soft_floor: Annotated[
         float, typer.Option(help="soft: weight = floor + (1 - floor) V_bin.")
     ] = 0.1,
+    horizon_s: Annotated[
+        float,
+        typer.Option(
+            help="awr: advantage look-ahead H_A in seconds, turned into frames at the "
+            "dataset's fps (the paper: 50 frames at 30 fps)."
+        ),
+    ] = 50 / 30,  # vfjax.weights.PAPER_HORIZON_S (numpy is not imported here)
     horizon: Annotated[
-        int, typer.Option(help="awr: advantage lookahead H_A in dataset frames.")
-    ] = 50,
+        int | None,
+        typer.Option(help="awr: H_A in dataset frames instead (overrides --horizon-s)."),
+    ] = None,
     awr_beta: Annotated[
         float, typer.Option(help="awr: temperature beta_awr of exp(A / beta_awr).")
     ] = 0.3,
