@@ -587,6 +587,12 @@ def _response(status: HTTPStatus, body: bytes, content_type: str, **extra: str):
     return Response(status.value, status.phrase, headers, body)
 
 
+def normal_origin(origin: str) -> str:
+    """An origin as compared: scheme and host in lower case, no trailing slash (a browser sends
+    `http://localhost:3000`; a user may type `HTTP://LocalHost:3000/`)."""
+    return origin.strip().rstrip("/").lower()
+
+
 def _host_name(netloc: str | None) -> str | None:
     """The host of a Host header (or an address's netloc), without the port and brackets."""
     if not netloc:
@@ -663,12 +669,23 @@ class CriticServer:
         port: int = 8765,
         api_key: str | None = None,
         reuse_port: bool = False,
+        allow_origins: tuple[str, ...] = (),
     ):
         """`api_key`: when set, a websocket must send the header `Authorization: Api-Key KEY`
         (what openpi's client sends) or is refused with 401; /healthz stays open. The monitor
         wants the key too, as that header or `?token=KEY` (a browser cannot set headers on a
-        websocket)."""
+        websocket).
+
+        `allow_origins`: the web origins (`scheme://host[:port]`, as a browser sends them)
+        whose pages may open a critic session. A browser sends `Origin` on every websocket
+        and a websocket is not bound by the same-origin rule, so without this any page open in
+        the operator's browser could open a session on a key-less loopback server and feed it
+        frames or read its answers (cross-site websocket hijacking): a session whose upgrade
+        carries an `Origin` not listed is refused with 403. Policy clients (openpi's, this
+        project's `vfjax.client`) send no `Origin` and are not affected; the monitor page has
+        its own rule (`_foreign`)."""
         self.critic, self.host, self.port, self.api_key = critic, host, port, api_key
+        self.allow_origins = frozenset(normal_origin(o) for o in allow_origins)
         # SO_REUSEPORT: several server processes on one port, the kernel handing each new
         # connection to one of them (a session stays with the process that accepted it)
         self.reuse_port = reuse_port
@@ -697,6 +714,14 @@ class CriticServer:
             return connection.respond(HTTPStatus.OK, json.dumps(body) + "\n")
         if url.path == "/monitor" or url.path.startswith("/monitor/"):
             return await self._monitor_request(connection, request, url)
+        origin = request.headers.get("Origin")
+        if origin is not None and normal_origin(origin) not in self.allow_origins:
+            log.info("refused a critic session from origin %r", origin)
+            return connection.respond(
+                HTTPStatus.FORBIDDEN,
+                f"Forbidden: a page of origin {origin!r} may not open a critic session; "
+                "start the server with --allow-origin ORIGIN to let it\n",
+            )
         if self.api_key is not None:
             if not key_matches(request.headers.get(HEADER), self.api_key):
                 log.info("refused a connection without the API key")

@@ -175,6 +175,14 @@ def serve(
             "kernel gives each new session to one of them, and it stays there (docs/serving.md)."
         ),
     ] = False,
+    allow_origin: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="A web origin (scheme://host:port) whose pages may open critic sessions; "
+            "repeat for more. Default none: a session from a browser page is refused (policy "
+            "clients send no Origin), so no other site's page can use the critic."
+        ),
+    ] = None,
 ) -> None:
     """Serve the critic over a websocket: per-session windows, V_mc, p_fail and the alert.
 
@@ -200,6 +208,16 @@ def serve(
         "--max-message-mb must be > 0 and --max-sessions >= 1",
     )
     check(max_rate_hz >= 0, f"--max-rate-hz must be >= 0, got {max_rate_hz}")
+    for origin in allow_origin or ():
+        from urllib.parse import urlsplit
+
+        parts = urlsplit(origin.strip())
+        check(
+            parts.scheme in ("http", "https") and parts.netloc and parts.path in ("", "/")
+            and not parts.query,
+            f"--allow-origin {origin!r} is not a web origin: give scheme://host[:port], "
+            "as the page's address starts (e.g. http://localhost:3000)",
+        )  # fmt: skip
     api_key = api_key or env_key()
     check(
         is_loopback(host) or allow_remote,
@@ -256,7 +274,10 @@ def serve(
         max_rate_hz=max_rate_hz,
     )
     critic = Critic(export_dir, enc, options)
-    server = CriticServer(critic, host, port, api_key=api_key, reuse_port=reuse_port)
+    server = CriticServer(
+        critic, host, port, api_key=api_key, reuse_port=reuse_port,
+        allow_origins=tuple(allow_origin or ()),
+    )  # fmt: skip
     meta = critic.metadata(Session(0, critic.seq_len))
     # An address a browser can open (not 0.0.0.0; IPv6 in brackets). The key is not printed:
     # the log is no place for it; in the address it goes percent-encoded
