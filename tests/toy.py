@@ -1,12 +1,20 @@
-"""A small corpus whose features carry the task's progress, so a model can learn the labels."""
+"""A small corpus whose features carry the task's progress, so a model can learn the labels;
+and the helpers several test modules share (one of each: `vf` in this process, a free port, the
+test-size extraction settings, a critic's predictions, a run's offline values).
+
+Nothing heavy is imported at the top: a module that takes only `free_port` or `run` from here
+does not import jax.
+"""
+
+import json
 
 import numpy as np
 
-from vfjax.data import Corpus, EpisodeRecord
-from vfjax.formats.annotations import EpisodeAnnotation
-
 
 def toy_corpus(n_episodes=24, n_views=2, view_dim=32, state_dim=14, n_stages=4, seed=0):
+    from vfjax.data import Corpus, EpisodeRecord
+    from vfjax.formats.annotations import EpisodeAnnotation
+
     rng = np.random.default_rng(seed)
     proj = rng.normal(size=(4, n_views * view_dim)) / 2
     feats, states, times, flags, records, anns = [], [], [], [], [], {}
@@ -124,3 +132,131 @@ def toy_annotations(directory, corpus, anns, task="sandwich"):
     }
     write_annotations(directory, anns, infos, get_task(task))
     return directory
+
+
+# ------------------------------------------------------------------------ shared helpers
+
+
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that nothing listens on now (the kernel's pick)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(*args):
+    """`vf ARGS` in this process (typer's test runner), each argument as a string."""
+    from typer.testing import CliRunner
+
+    from vfjax.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+# Two views of one camera (the ALOHA sets' and the shared G1 set's `cam_high`), the whole image
+# and a region of it: the views file of the tests that extract.
+VIEWS_TOML = """
+[[views]]
+name = "cam_high"
+camera = "observation.images.cam_high"
+
+[[views]]
+name = "cam_high_roi"
+camera = "observation.images.cam_high"
+box = [0.3, 0.2, 0.7, 0.8]
+"""
+# `vf extract` at test size: a random-initialised ViT-S/16 at 32 px.
+FAST = ["--random-init", "--encoder-size", "vit-s16", "--resolution", "32", "--batch-size", "8"]
+
+
+# A hand-made critic's predictions over a tiny LeRobot dataset (tests/tiny_lerobot.py, 10 fps):
+# an answer every CRITIC_STRIDE frames, in `vf eval`'s predictions format.
+CRITIC_STRIDE = 5  # frames between critic answers: 0.5 s at the tiny dataset's 10 fps
+CRITIC_LENGTHS = (20, 30, 40)  # the episodes (frames) of the dataset the weights tests score
+
+
+def critic_answers(e: int, k: np.ndarray):
+    """V_mc and V_bin of episode `e` at frames `k`."""
+    v_mc = 0.2 + 0.01 * k + 0.1 * e
+    v_bin = np.where((e == 1) & (k >= 5) & (k < 12), 0.3, 0.9)  # flags the run-up to the takeover
+    return v_mc, v_bin
+
+
+def write_predictions(path, lengths, takeover, skip=(), dataset: int = 0):
+    """A predictions parquet as `vf eval` writes it: one row per store sample."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from vfjax.formats import predictions as F
+
+    cols: dict[str, list] = {k: [] for k in (*F.WEIGHTS_INPUT_COLUMNS, "timestamp")}
+    start = 0
+    for e, n in enumerate(lengths):
+        k = np.arange(0, n, CRITIC_STRIDE)
+        if e not in skip:
+            v_mc, v_bin = critic_answers(e, k)
+            for name, values in (
+                ("episode", np.full(len(k), e)),
+                ("dataset", np.full(len(k), dataset)),
+                ("episode_index", np.full(len(k), e)),
+                ("index", start + k),
+                ("frame_index", k),
+                ("timestamp", k / 10),
+                ("takeover", [takeover(e, int(i)) for i in k]),
+                ("v_mc", v_mc),
+                ("v_bin", v_bin),
+            ):
+                cols[name] += list(values)
+        start += n
+    m = len(cols["index"])
+    table = pa.table(
+        {
+            "episode": pa.array(cols["episode"], pa.int32()),
+            "dataset": pa.array(cols["dataset"], pa.int32()),
+            "episode_index": pa.array(cols["episode_index"], pa.int64()),
+            "index": pa.array(cols["index"], pa.int64()),
+            "frame_index": pa.array(cols["frame_index"], pa.int32()),
+            "timestamp": pa.array(cols["timestamp"], pa.float32()),
+            "source": pa.array(["hil"] * m),
+            "split": pa.array(["train"] * m),
+            "takeover": pa.array(cols["takeover"], pa.bool_()),
+            "v_mc": pa.array(cols["v_mc"], pa.float32()),
+            "p_fail": pa.array(1 - np.asarray(cols["v_bin"]), pa.float32()),
+            "v_bin": pa.array(cols["v_bin"], pa.float32()),
+            **{c: pa.array(np.full(m, np.nan), pa.float32()) for c in ("label_mc", "label_bin")},
+            **{c: pa.array(np.ones(m), pa.float32()) for c in ("weight_mc", "mask_bin")},
+        }
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+    return path
+
+
+def offline_values(tmp, episode):
+    """V_mc and p_fail of every store row of an episode (the run `tmp/run` on the store
+    `tmp/store`): window_rows + ValueFormer in JAX."""
+    import jax
+    import jax.numpy as jnp
+
+    from vfjax.config import config_from_dict
+    from vfjax.formats.store import open_store
+    from vfjax.model import ValueFormer, inference_config, time_features
+    from vfjax.run import load_best_params
+    from vfjax.windows import window_rows
+
+    cfg = config_from_dict(json.loads((tmp / "run" / "config.json").read_text()))
+    params = jax.tree.map(lambda x: x[0], load_best_params(tmp / "run", cfg))
+    fs = open_store(tmp / "store")
+    ep = fs.episodes
+    i = int(np.flatnonzero(ep["episode_index"] == episode)[0])
+    first, n = int(ep["first_row"][i]), int(ep["n_rows"][i])
+    rows = np.arange(first, first + n)
+    win = np.asarray(window_rows(jnp.asarray(rows), jnp.full(n, first), cfg.model.seq_len))
+    feats, state, ts = fs.read("features"), fs.read("state"), fs.read("timestamp")
+    tfeat = np.asarray(time_features(ts, float(ep["duration_s"][i]), cfg.model))
+    v_mc, v_bin = ValueFormer(inference_config(cfg.model)).apply(
+        {"params": params}, feats[win], state[win], tfeat[win]
+    )
+    return np.asarray(jax.nn.sigmoid(v_mc)), 1 - np.asarray(jax.nn.sigmoid(v_bin)), ts[rows]
