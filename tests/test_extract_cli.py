@@ -8,34 +8,16 @@ import time
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
+from g1 import G1, g1_store_fixture  # noqa: E402, F401  (the g1_store fixture)
+from toy import FAST, VIEWS_TOML, run  # noqa: E402
 
 from features.views import ALOHA_VIEWS, load_views  # noqa: E402
-from vfjax.cli import app  # noqa: E402
 from vfjax.formats.store import EPISODE_MARKERS, IncompleteStoreError, open_store  # noqa: E402
-
-runner = CliRunner()
-G1 = "datasets/g1_pick_bottle_v21"
-VIEWS_TOML = """
-[[views]]
-name = "cam_high"
-camera = "observation.images.cam_high"
-
-[[views]]
-name = "cam_high_roi"
-camera = "observation.images.cam_high"
-box = [0.3, 0.2, 0.7, 0.8]
-"""
-FAST = ["--random-init", "--encoder-size", "vit-s16", "--resolution", "32", "--batch-size", "8"]
-
-
-def run(*args):
-    return runner.invoke(app, [str(a) for a in args])
 
 
 @pytest.fixture
@@ -165,10 +147,11 @@ def _markers(store):
 
 
 @pytest.mark.slow
-def test_killed_extraction_resumes_to_the_same_store(shared_dir, tmp_path, views_file, vf_exe):
+def test_killed_extraction_resumes_to_the_same_store(
+    shared_dir, tmp_path, views_file, vf_exe, g1_store
+):
     args = [str(shared_dir / G1), "--views", str(views_file), *FAST]
-    whole = tmp_path / "whole"
-    assert run("extract", *args, "--out", whole).exit_code == 0
+    whole = g1_store  # the same command, uninterrupted (tests/g1.py)
 
     killed = tmp_path / "killed"
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}

@@ -3,7 +3,8 @@
 
 Short form (`slow`): two actors, one of them killed (SIGKILL) once the store has its first
 episodes; Ray restarts it and retries its episode, and the store equals the single-process one
-bit for bit. Long form (`long`): the driver killed mid-run, its cluster gone with it, and the
+bit for bit (the single-process store: tests/g1.py's `g1_store`, the same command without
+`--ray`). Long form (`long`): the driver killed mid-run, its cluster gone with it, and the
 same command run again finishing the store.
 """
 
@@ -21,7 +22,8 @@ pytest.importorskip("torch")
 pytest.importorskip("ray")
 pytestmark = pytest.mark.torch
 
-from test_extract_cli import FAST, G1, VIEWS_TOML, run  # noqa: E402
+from g1 import G1, g1_store_fixture  # noqa: E402, F401  (the g1_store fixture)
+from toy import FAST, VIEWS_TOML, run  # noqa: E402
 
 from vfjax.formats.store import EPISODE_MARKERS, IncompleteStoreError, open_store  # noqa: E402
 
@@ -56,15 +58,12 @@ def _same_store(a: Path, b: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def setup(shared_dir, tmp_path_factory):
+def setup(shared_dir, tmp_path_factory, g1_store):
     root = tmp_path_factory.mktemp("ray")
     views = root / "views.toml"
     views.write_text(VIEWS_TOML)
     args = [str(shared_dir / G1), "--views", str(views), *FAST]
-    whole = root / "whole"
-    res = run("extract", *args, "--out", whole)
-    assert res.exit_code == 0, res.output
-    return args, whole
+    return args, g1_store  # the store of the same command in one process
 
 
 def _start(vf_exe: str, args: list[str], out: Path) -> subprocess.Popen:

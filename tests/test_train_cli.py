@@ -1,33 +1,20 @@
-"""`vf extract` then `vf train` on the real v2.1 dataset: the job's middle, end to end."""
+"""`vf extract` then `vf train` on the real v2.1 dataset: the job's middle, end to end.
+
+The store is the shared G1 set's test-size extraction, made once per run (tests/g1.py).
+"""
 
 import csv
 import json
 
 import pyarrow.parquet as pq
 import pytest
-from test_extract_cli import VIEWS_TOML as VIEWS
-from typer.testing import CliRunner
-
-from vfjax.cli import app
-
-G1 = "datasets/g1_pick_bottle_v21"
-runner = CliRunner()
+from g1 import g1_store_fixture  # noqa: F401  (the g1_store fixture)
+from toy import run
 
 
-def run(*args):
-    return runner.invoke(app, [str(a) for a in args])
-
-
-@pytest.fixture(scope="module")
-def store(shared_dir, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("store")
-    (tmp / "views.toml").write_text(VIEWS)
-    res = run(
-        "extract", shared_dir / G1, "--out", tmp / "store", "--views", tmp / "views.toml",
-        "--random-init", "--encoder-size", "vit-s16", "--resolution", "32", "--batch-size", "16",
-    )  # fmt: skip
-    assert res.exit_code == 0, res.output
-    return tmp / "store"
+@pytest.fixture
+def store(g1_store):
+    return g1_store
 
 
 @pytest.mark.slow
@@ -75,6 +62,7 @@ def test_train_on_an_extracted_store_learns_and_keeps_its_best(store, tmp_path):
     assert all((out / f"{p}.png").stat().st_size > 0 for p in ("overlays", "signatures", "pr_roc"))
 
 
+@pytest.mark.slow  # its store is the G1 extraction
 def test_train_names_a_bad_annotation_row(store, tmp_path):
     ann = tmp_path / "annotations"
     ann.mkdir()
