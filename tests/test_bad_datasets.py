@@ -19,7 +19,7 @@ pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
 import bad_datasets as bad  # noqa: E402
-from test_extract_cli import VIEWS_TOML  # noqa: E402  (its camera is bad.CAMERA)
+from toy import VIEWS_TOML  # noqa: E402  (its camera is bad.CAMERA)
 
 from features.store_writer import REPLACED, REPLACING  # noqa: E402
 from vfjax.cli import app  # noqa: E402

@@ -19,8 +19,7 @@ pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
 import torch  # noqa: E402
-from test_extract_cli import VIEWS_TOML  # noqa: E402
-from test_serve import offline_values  # noqa: E402
+from toy import VIEWS_TOML, offline_values  # noqa: E402
 
 from features import efficientnet  # noqa: E402
 from features.encoders import (  # noqa: E402

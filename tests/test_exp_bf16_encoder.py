@@ -12,7 +12,8 @@ import json
 import shutil
 
 import pytest
-from test_own_robot import G1, run
+from g1 import G1
+from toy import run
 
 from experiments import exp_bf16_encoder
 

@@ -3,7 +3,7 @@ lerobot's own dataset tools and loaded back by lerobot's `LeRobotDataset`.
 
 A tiny v3.0 dataset from lerobot's writer (`tests/tiny_lerobot.py`: frame k of episode e has
 state (e, k, ...), so the new dataset's frames say which source episode they came from) and
-predictions in `vf eval`'s format (`tests/test_weights.py`'s writer) with a hand-made critic
+predictions in `vf eval`'s format (`tests/toy.py`'s writer) with a hand-made critic
 answering every 5 frames (0.5 s at 10 fps):
 
 | episode | frames | takeover | p_fail (samples at or above 0.7)   | final V_mc |
@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from test_weights import _write_predictions
+from toy import write_predictions
 from typer.testing import CliRunner
 
 from vfjax.cli import app
@@ -35,7 +35,7 @@ REPORT = "meta/valueformer_filter.json"
 
 def _predictions(path: Path, takeover, lengths=LENGTHS, skip=()) -> Path:
     """`vf eval`'s predictions file, with the critic of the table above."""
-    _write_predictions(path, lengths, takeover, skip=skip)
+    write_predictions(path, lengths, takeover, skip=skip)
     t = pq.read_table(path)
     e, k = t["episode_index"].to_numpy(), t["frame_index"].to_numpy()
     p_fail = np.array(

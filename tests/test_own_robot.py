@@ -13,16 +13,8 @@ import json
 import pyarrow.parquet as pq
 import pytest
 from conftest import vf_serve_process
-from typer.testing import CliRunner
-
-from vfjax.cli import app
-
-G1 = "datasets/g1_pick_bottle_v21"
-runner = CliRunner()
-
-
-def run(*args):
-    return runner.invoke(app, [str(a) for a in args])
+from g1 import G1
+from toy import run
 
 
 def refused(res, *fragments):

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
 from conftest import vf_serve_process  # noqa: E402
-from test_extract_cli import VIEWS_TOML  # noqa: E402
+from toy import VIEWS_TOML, offline_values  # noqa: E402
 
 from vfjax.cli import app  # noqa: E402
 from vfjax.client import CriticClient, CriticError, health  # noqa: E402
@@ -59,33 +59,6 @@ def chain(tmp_path_factory):
     port = server.start_in_thread()
     yield {"tmp": tmp, "dataset": dataset, "uri": f"ws://127.0.0.1:{port}", "server": server}
     server.stop()
-
-
-def offline_values(tmp, episode):
-    """V_mc and p_fail of every store row of an episode: window_rows + ValueFormer in JAX."""
-    import jax
-    import jax.numpy as jnp
-
-    from vfjax.config import config_from_dict
-    from vfjax.formats.store import open_store
-    from vfjax.model import ValueFormer, inference_config, time_features
-    from vfjax.run import load_best_params
-    from vfjax.windows import window_rows
-
-    cfg = config_from_dict(json.loads((tmp / "run" / "config.json").read_text()))
-    params = jax.tree.map(lambda x: x[0], load_best_params(tmp / "run", cfg))
-    fs = open_store(tmp / "store")
-    ep = fs.episodes
-    i = int(np.flatnonzero(ep["episode_index"] == episode)[0])
-    first, n = int(ep["first_row"][i]), int(ep["n_rows"][i])
-    rows = np.arange(first, first + n)
-    win = np.asarray(window_rows(jnp.asarray(rows), jnp.full(n, first), cfg.model.seq_len))
-    feats, state, ts = fs.read("features"), fs.read("state"), fs.read("timestamp")
-    tfeat = np.asarray(time_features(ts, float(ep["duration_s"][i]), cfg.model))
-    v_mc, v_bin = ValueFormer(inference_config(cfg.model)).apply(
-        {"params": params}, feats[win], state[win], tfeat[win]
-    )
-    return np.asarray(jax.nn.sigmoid(v_mc)), 1 - np.asarray(jax.nn.sigmoid(v_bin)), ts[rows]
 
 
 def test_replayed_episode_matches_offline_evaluation_of_the_same_frames(chain):
