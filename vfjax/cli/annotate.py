@@ -35,15 +35,19 @@ def annotate(
         ),
     ] = None,
     host: Annotated[
-        str, typer.Option(help="Address to listen on; one other than loopback needs --token.")
+        str, typer.Option(help="Address to listen on; one other than loopback needs --api-key.")
     ] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port to listen on (0: any free one).")] = DEFAULT_PORT,
-    token: Annotated[
+    api_key: Annotated[
         str | None,
         typer.Option(
             help="A secret every request must carry (open the printed URL, which holds it); "
-            "required to listen beyond this machine."
+            "required to listen beyond this machine. The same option name as vf serve's."
         ),
+    ] = None,
+    token: Annotated[
+        str | None,
+        typer.Option(hidden=True, help="The former name of --api-key (deprecated)."),
     ] = None,
     task: TaskName = None,
     task_file: TaskFile = None,
@@ -64,13 +68,26 @@ def annotate(
     from vfjax.formats.lerobot import resolve_dataset
 
     check(0 <= port <= 65535, f"--port {port} is not a port (0 to 65535)")
-    check(token is None or len(token) >= 8, "--token must be at least 8 characters")
+    if token is not None:  # one name for one secret, as vf serve's; the old one for a release
+        check(
+            api_key is None or api_key == token,
+            "--token and --api-key are one secret under two names (--token is the former "
+            "name): give --api-key alone",
+        )
+        typer.echo(
+            "warning: --token is deprecated and goes in the next release: use --api-key "
+            "(the name vf serve uses for its secret)",
+            err=True,
+        )
+        api_key = token
+    token = api_key
+    check(token is None or len(token) >= 8, "--api-key must be at least 8 characters")
     local = server.is_loopback(host)
     check(
         local or token is not None,
         f"--host {host} would let other machines open the annotation page and rewrite the "
-        f"tables: pass --token SECRET (for instance --token {secrets.token_urlsafe(12)}), or "
-        "listen on 127.0.0.1",
+        f"tables: pass --api-key SECRET (for instance --api-key {secrets.token_urlsafe(12)}), "
+        "or listen on 127.0.0.1",
     )
     roots = [resolve_dataset(d) for d in datasets]
     twice = sorted({str(r) for r in roots if roots.count(r) > 1})
