@@ -22,7 +22,8 @@ def _failures(report: dict) -> list[dict]:
 def inputs(tmp_path_factory):
     pytest.importorskip("lerobot")
     import tiny_lerobot as tiny
-    from test_weights import LENGTHS, _write_predictions
+    from toy import CRITIC_LENGTHS as LENGTHS
+    from toy import write_predictions as _write_predictions
 
     from vfjax.formats.annotations import EpisodeInfo, write_annotations
     from vfjax.formats.stages import get_task
