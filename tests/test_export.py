@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from toy import toy_corpus
+from toy import free_port, toy_corpus
 from typer.testing import CliRunner
 
 from vfjax.cli import app
@@ -502,7 +502,6 @@ def test_vf_push_refuses_an_incomplete_export_and_says_when_the_hub_is_unreachab
 ):
     import os
     import shutil
-    import socket
 
     out = tmp_path / "critic"
     _export(run_dir, out)
@@ -525,9 +524,7 @@ def test_vf_push_refuses_an_incomplete_export_and_says_when_the_hub_is_unreachab
     assert res.exit_code == 2 and "TRANSFORMERS_OFFLINE is set" in res.output
     # A Hub that does not answer: a port nothing listens on. In a fresh process, as a user
     # runs it, so that huggingface_hub reads the endpoint from the environment.
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     # Neither offline switch, and no proxy between the client and the closed local port.
     drop = {"hf_hub_offline", "transformers_offline", "http_proxy", "https_proxy", "all_proxy"}
     env = {k: v for k, v in os.environ.items() if k.lower() not in drop}

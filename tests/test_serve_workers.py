@@ -4,7 +4,6 @@ go on taking new sessions. Real processes, a real export (random weights, the ti
 
 import os
 import signal
-import socket
 import subprocess
 import time
 from collections import Counter
@@ -14,6 +13,8 @@ import pytest
 
 pytest.importorskip("torch")
 pytestmark = [pytest.mark.torch, pytest.mark.slow]
+
+from toy import free_port  # noqa: E402
 
 from experiments.stress_serve import CAMERA, IMAGE, STATE_DIM, write_random_export  # noqa: E402
 from vfjax.client import CriticClient, health  # noqa: E402
@@ -26,9 +27,7 @@ def _tick(client: CriticClient, k: int) -> dict:
 
 def test_sessions_spread_over_processes_that_share_one_port(tmp_path, vf_exe):
     export = write_random_export(tmp_path / "export")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     uri = f"ws://127.0.0.1:{port}"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [vf_exe, "serve", str(export), "--host", "127.0.0.1", "--port", str(port), "--reuse-port"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toy import toy_corpus
+from toy import free_port, toy_corpus
 
 from vfjax.config import ABLATION_SHAPES, get_config, override
 from vfjax.data import build_train_data
@@ -182,14 +182,6 @@ print(json.dumps({{"devices": jax.device_count(), "process": jax.process_index()
 """
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp_path):
     """Two processes on this machine (one CPU device each, gloo collectives), as two hosts would
@@ -201,7 +193,7 @@ def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=path.rstrip(os.pathsep))
     env.pop("XLA_FLAGS", None)
     out = tmp_path / "hosts"
-    code = DISTRIBUTED.format(coordinator=f"127.0.0.1:{_free_port()}", out=str(out))
+    code = DISTRIBUTED.format(coordinator=f"127.0.0.1:{free_port()}", out=str(out))
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", code, str(i)],
