@@ -18,63 +18,32 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
-import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from experiments.stress_serve import load_sessions, write_random_export
+from experiments.stress_serve import free_port, load_sessions, serve_process, write_random_export
 from vfjax.client import CriticClient, health
 
 
 @contextlib.contextmanager
 def servers(export: Path, n: int, threads: int, logs: Path):
-    """N `vf serve --reuse-port` processes on one free loopback port; yields the uri."""
-    vf = str(Path(sys.executable).parent / "vf")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    uri = f"ws://127.0.0.1:{port}"
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    procs = []
-    try:
+    """N `vf serve --reuse-port` processes on one free loopback port (the stress harness's
+    `serve_process` each, its log `LOGS/serve-N-I.log`); yields the uri."""
+    port = free_port()
+    with contextlib.ExitStack() as stack:
         for i in range(n):
-            cmd = [vf, "serve", str(export), "--host", "127.0.0.1", "--port", str(port),
-                   "--reuse-port"]  # fmt: skip
-            with open(logs / f"serve-{n}-{i}.log", "w") as out:
-                procs.append(
-                    subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, text=True)
+            # each listens before the next starts: a connection never meets a half-started one
+            uri, _ = stack.enter_context(
+                serve_process(
+                    export, "--reuse-port", log=logs / f"serve-{n}-{i}.log", threads=threads,
+                    port=port, ready=lambda proc: _listening(proc.pid),
                 )
-            # each answers before the next starts: a connection never meets a half-started one
-            deadline = time.monotonic() + 180
-            while not (ready := _all_listening(procs)) and time.monotonic() < deadline:
-                time.sleep(0.2)
-            if not ready:
-                raise RuntimeError(f"vf serve {i} did not start; see {logs}")
+            )  # fmt: skip
         assert health(uri)
         yield uri
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-
-
-def _all_listening(procs) -> bool:
-    """Every process holds its listening socket."""
-    if any(p.poll() is not None for p in procs):
-        raise RuntimeError("a vf serve process exited")
-    return all(_listening(p.pid) for p in procs)
 
 
 def _listening(pid: int) -> bool:
@@ -111,7 +80,12 @@ def main() -> None:
     ap.add_argument("--export", type=Path)
     ap.add_argument("--workers", default="1,2", help="server process counts, comma-separated")
     ap.add_argument("--sessions", default="4,8,16", help="K, comma-separated")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads per server process")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads per server process (0: torch's default)",
+    )
     ap.add_argument("--rate-hz", type=float, default=2.0)
     ap.add_argument("--duration-s", type=float, default=20.0)
     args = ap.parse_args()

@@ -131,6 +131,13 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for process {pid}")
 
 
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that nothing listens on now (the kernel's pick)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @contextlib.contextmanager
 def serve_process(
     export: Path,
@@ -139,16 +146,19 @@ def serve_process(
     threads: int = 1,
     vf: str | None = None,
     timeout_s: float = 180,
+    port: int | None = None,
+    ready: Callable[[subprocess.Popen], bool] | None = None,
 ):
-    """`vf serve EXPORT` on a free loopback port as its own process, its output to the file
-    `log` (a pipe nobody reads would fill and stall the server's logging), with `threads`
-    torch CPU threads (OMP_NUM_THREADS; 0: torch's default, one per core); yields
-    (uri, process) once it answers its health check, and stops it with SIGINT (SIGKILL after
-    30 s)."""
+    """`vf serve EXPORT` on a loopback port as its own process, its output to the file `log` (a
+    pipe nobody reads would fill and stall the server's logging), with `threads` torch CPU
+    threads (OMP_NUM_THREADS; 0: torch's default, one per core); yields (uri, process) once it
+    has started, and stops it with SIGINT (SIGKILL after 30 s).
+
+    The port is a free one unless `port` is given (processes that share one with
+    --reuse-port). Started means `ready(process)`, by default that the address answers its
+    health check (on a shared port another process may answer it: say `ready` there)."""
     vf = vf or str(Path(sys.executable).parent / "vf")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = port or free_port()
     cmd = [vf, "serve", str(export), "--host", "127.0.0.1", "--port", str(port), *args]
     uri = f"ws://127.0.0.1:{port}"
     with open(log, "w") as out:
@@ -156,11 +166,12 @@ def serve_process(
         if threads:  # the server shares its CPU with the attackers: one thread (docs)
             env["OMP_NUM_THREADS"] = str(threads)
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, text=True, env=env)
+    started = ready or (lambda _: health(uri))
     try:
         deadline = time.monotonic() + timeout_s
-        while not health(uri) and proc.poll() is None and time.monotonic() < deadline:
+        while not started(proc) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
-        if not health(uri):
+        if not started(proc):
             raise RuntimeError(f"vf serve did not start: {Path(log).read_text()[-2000:]}")
         yield uri, proc
     finally:
