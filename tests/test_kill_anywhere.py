@@ -46,6 +46,7 @@ def inputs(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.serial  # its kill points are fractions of a reference run's wall time
 def test_killed_train_weights_and_export_rerun_to_the_uninterrupted_result(inputs):
     """One kill of `vf train` (then --resume) and of `vf weights`, two of `vf export` (one into a
     fresh output, one with --force over a complete one, which must survive the kill whole)."""

@@ -9,7 +9,8 @@ about 15 s of it; the long form (`make test-long`) ten minutes, with the memory 
 import pytest
 
 pytest.importorskip("torch")
-pytestmark = pytest.mark.torch
+# Its deadlines (2 Hz sessions answered on time under load) need the other core free.
+pytestmark = [pytest.mark.torch, pytest.mark.serial]
 
 from experiments import stress_serve as S  # noqa: E402
 

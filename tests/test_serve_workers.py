@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 pytest.importorskip("torch")
-pytestmark = [pytest.mark.torch, pytest.mark.slow]
+# Several server processes, one per core: run with the other core free.
+pytestmark = [pytest.mark.torch, pytest.mark.slow, pytest.mark.serial]
 
 from toy import free_port  # noqa: E402
 
