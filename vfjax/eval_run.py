@@ -18,6 +18,7 @@ from typing import Any
 
 from vfjax.evaluate import METRICS_FILE, EvaluatedRun, Metrics, SweepRow, evaluate
 from vfjax.formats import atomic
+from vfjax.formats.errors import reason
 from vfjax.formats.predictions import PREDICTIONS_FILE
 from vfjax.predict import members_subset, pred_member, predict
 from vfjax.report import (
@@ -182,7 +183,7 @@ def evaluate_sweep(sweep_dir: Path, *, n_boot: int = 200, **kwargs) -> tuple[lis
     except FileNotFoundError:
         raise ValueError(f"{path}: missing; has the sweep finished its first epoch?") from None
     except (KeyError, ValueError) as e:
-        raise ValueError(f"{path}: not a vf sweep results table ({e!r})") from None
+        raise ValueError(f"{path}: not a vf sweep results table ({reason(e)})") from None
     rows = []
     for run_dir in runs:
         metrics, _ = evaluate_run(run_dir, n_boot=n_boot, **kwargs)

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from vfjax.formats import atomic
+from vfjax.formats.errors import reason
 from vfjax.formats.export import (
     CARD_FILE,
     CONFIG_FILE,
@@ -220,7 +221,7 @@ def _alert(run_dir: Path) -> dict[str, Any]:
             }
         threshold = float(alert["threshold"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ExportError(f"{path}: no alert threshold in it ({e!r})") from e
+        raise ExportError(f"{path}: no alert threshold in it ({reason(e)})") from e
     if not 0.0 <= threshold <= 1.0:
         raise ExportError(f"{path}: alert threshold {threshold} is not a probability")
     conformal = alert.get("conformal_threshold")

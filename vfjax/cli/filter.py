@@ -116,7 +116,7 @@ def _alert_rule(predictions: Path, threshold: float | None, sustain: int | None)
     import json
 
     from vfjax.cli.evaluate import eval_
-    from vfjax.formats.errors import VfError
+    from vfjax.formats.errors import VfError, reason
 
     path = predictions.parent / METRICS_FILE
     alert: dict = {}
@@ -128,7 +128,7 @@ def _alert_rule(predictions: Path, threshold: float | None, sustain: int | None)
             if not isinstance(alert, dict):
                 raise TypeError("not an object")
         except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise VfError(f"{path}: no alert rule in it ({e!r})") from e
+            raise VfError(f"{path}: no alert rule in it ({reason(e)})") from e
     elif threshold is None:
         raise VfError(
             f"{path}: no such file, so no alert threshold: run `vf eval` on the run first, or "

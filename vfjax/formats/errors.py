@@ -15,3 +15,30 @@ class VfError(ValueError):
     def cli_message(self) -> str:
         """The text `vf` prints after `error: ` (subclasses with several problems override)."""
         return str(self)
+
+
+def reason(e: BaseException) -> str:
+    """A caught exception as words for the line a user reads, never its repr: a missing key
+    is "no field 'x'", an index out of range "an entry is missing", bad JSON says where, and any
+    other exception its own message (its kind in words when it has none).
+
+    `tests/test_messages.py` fails on any `{e!r}` or `repr(e)` of a caught exception in the
+    messages of `vfjax/` and `features/`; they go through this instead."""
+    import json
+
+    if isinstance(e, KeyError):
+        key = e.args[0] if e.args else None
+        return f"no field {key!r}" if key is not None else "a field is missing"
+    if isinstance(e, IndexError):
+        return "an entry is missing" + (f": {e}" if str(e) else "")
+    if isinstance(e, json.JSONDecodeError):
+        return f"not JSON: {e.msg} at line {e.lineno} column {e.colno}"
+    text = str(e).strip()
+    if text:
+        return text
+    words = {
+        TypeError: "a value of the wrong type",
+        ValueError: "a value out of range",
+        AttributeError: "a value of the wrong kind",
+    }
+    return next((w for kind, w in words.items() if isinstance(e, kind)), type(e).__name__)

@@ -55,7 +55,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from vfjax.formats.annotations import EpisodeInfo
-from vfjax.formats.errors import VfError
+from vfjax.formats.errors import VfError, reason
 
 # lerobot 0.4.4's layout (lerobot.datasets.utils); tests/test_lerobot_format.py pins each value.
 INFO_PATH = "meta/info.json"
@@ -242,7 +242,9 @@ def episode_records(root: Path, info: dict[str, Any]) -> list[dict[str, Any]]:
                 "length": int(row["length"]),
             }
         except (KeyError, TypeError, ValueError) as e:
-            raise DatasetError(root, f"{where} has no episode_index and length ({e!r})") from e
+            raise DatasetError(
+                root, f"{where} has no episode_index and length ({reason(e)})"
+            ) from e
         if record["episode_index"] in seen:
             raise DatasetError(
                 root, "listed twice in the episode metadata", record["episode_index"]
@@ -338,7 +340,7 @@ def open_dataset(root: str | Path) -> LocalDataset:
             episodes.append(ref(root, info, video_keys, record))
         except (AttributeError, KeyError, IndexError, TypeError, ValueError) as e:
             raise DatasetError(
-                root, f"cannot read the episode metadata ({e!r})", record["episode_index"]
+                root, f"cannot read the episode metadata ({reason(e)})", record["episode_index"]
             ) from e
     return LocalDataset(
         root, version, float(info["fps"]), info.get("robot_type"), features, tuple(episodes)
