@@ -27,6 +27,7 @@ pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
+from toy import export_encoder, serve_in_thread  # noqa: E402
 
 from experiments import stress_serve as S  # noqa: E402
 from vfjax.client import CriticClient, CriticError  # noqa: E402
@@ -45,17 +46,7 @@ def export(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def encoder(export):
-    from features.serve import build_encoder
-    from vfjax.formats.export import load_export_config
-
-    return build_encoder(load_export_config(export))
-
-
-def _server(export, encoder, api_key=None, **options):
-    from features.serve import Critic, CriticServer, ServeOptions
-
-    server = CriticServer(Critic(export, encoder, ServeOptions(**options)), "127.0.0.1", 0, api_key)
-    return server, server.start_in_thread()
+    return export_encoder(export)
 
 
 def _tick(k, h=48, w=64, e=0):
@@ -85,7 +76,7 @@ def test_the_monitor_wants_the_key_and_is_not_a_session(export, encoder):
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
 
-    server, port = _server(
+    server, port = serve_in_thread(
         export, encoder, KEY, threshold=THRESHOLD, sustain=SUSTAIN, max_sessions=1
     )
     http, ws, token = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}", quote(KEY, safe="")
@@ -208,7 +199,7 @@ def test_a_frozen_or_talking_monitor_is_closed_and_holds_up_no_tick(export, enco
 
     monkeypatch.setattr(serve, "MONITOR_SNDBUF", 4096)  # fills in a second, not a minute
     monkeypatch.setattr(serve, "MONITOR_SEND_TIMEOUT_S", 1.0)
-    server, port = _server(export, encoder)
+    server, port = serve_in_thread(export, encoder)
     ws = f"ws://127.0.0.1:{port}"
     rng = np.random.default_rng(0)
     try:

@@ -18,6 +18,7 @@ pytest.importorskip("torch")
 pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
+from toy import export_encoder, serve_in_thread  # noqa: E402
 
 from experiments import stress_serve as S  # noqa: E402
 from vfjax.client import CriticClient  # noqa: E402
@@ -37,19 +38,7 @@ def export(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def encoder(export):
-    from features.serve import build_encoder
-    from vfjax.formats.export import load_export_config
-
-    return build_encoder(load_export_config(export))
-
-
-def _server(export, encoder, allow_origins=()):
-    from features.serve import Critic, CriticServer, ServeOptions
-
-    server = CriticServer(
-        Critic(export, encoder, ServeOptions()), "127.0.0.1", 0, allow_origins=allow_origins
-    )
-    return server, server.start_in_thread()
+    return export_encoder(export)
 
 
 class _Page(http.server.BaseHTTPRequestHandler):
@@ -83,8 +72,10 @@ def _infer(port) -> dict:
 def test_a_page_of_another_origin_cannot_open_a_session_unless_allowed(export, encoder, other_site):
     from browser import chromium_page
 
-    closed, closed_port = _server(export, encoder)
-    allowed, allowed_port = _server(export, encoder, allow_origins=(other_site.upper() + "/",))
+    closed, closed_port = serve_in_thread(export, encoder)
+    allowed, allowed_port = serve_in_thread(
+        export, encoder, allow_origins=(other_site.upper() + "/",)
+    )
     try:
         with chromium_page() as (page, _console):
             page.goto(other_site + "/")
@@ -107,7 +98,7 @@ def test_a_foreign_origin_is_refused_with_a_reason(export, encoder):
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
 
-    server, port = _server(export, encoder, allow_origins=("http://localhost:3000",))
+    server, port = serve_in_thread(export, encoder, allow_origins=("http://localhost:3000",))
     try:
         with pytest.raises(InvalidStatus, match="403") as refused:
             connect(f"ws://127.0.0.1:{port}", origin="https://evil.example")

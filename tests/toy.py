@@ -260,3 +260,21 @@ def offline_values(tmp, episode):
         {"params": params}, feats[win], state[win], tfeat[win]
     )
     return np.asarray(jax.nn.sigmoid(v_mc)), 1 - np.asarray(jax.nn.sigmoid(v_bin)), ts[rows]
+
+
+def export_encoder(export):
+    """The encoder an export's config names, built as `vf serve` builds it."""
+    from features.serve import build_encoder
+    from vfjax.formats.export import load_export_config
+
+    return build_encoder(load_export_config(export))
+
+
+def serve_in_thread(export, encoder, api_key=None, allow_origins=(), **options):
+    """A `CriticServer` of `export` on a free loopback port, in a thread of this process:
+    `(server, port)`; `options` are `ServeOptions`' fields. Stop it with `server.stop()`."""
+    from features.serve import Critic, CriticServer, ServeOptions
+
+    critic = Critic(export, encoder, ServeOptions(**options))
+    server = CriticServer(critic, "127.0.0.1", 0, api_key, allow_origins=allow_origins)
+    return server, server.start_in_thread()
