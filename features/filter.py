@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from features.scheduling import normal_scheduling
 from vfjax.formats import atomic
 from vfjax.formats.errors import VfError
 from vfjax.formats.lerobot import CODEBASE_VERSION, INFO_PATH, open_dataset
@@ -88,12 +89,15 @@ def write_without_episodes(
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     try:
-        if drop:
-            written = work / "dataset"
-            new = delete_episodes(source, drop, output_dir=written, repo_id=f"local/{out.name}")
-        else:  # lerobot's delete_episodes refuses an empty list; a one-split split copies
-            split = split_dataset(source, {"kept": list(range(n_src))}, output_dir=work)
-            written, new = work / "kept", split["kept"]
+        # lerobot re-encodes videos here: its SVT-AV1 encoder, as root, would leave the
+        # process's threads real-time
+        with normal_scheduling():
+            if drop:
+                written = work / "dataset"
+                new = delete_episodes(source, drop, output_dir=written, repo_id=f"local/{out.name}")
+            else:  # lerobot's delete_episodes refuses an empty list; a one-split split copies
+                split = split_dataset(source, {"kept": list(range(n_src))}, output_dir=work)
+                written, new = work / "kept", split["kept"]
         n_episodes, n_frames = new.meta.total_episodes, new.meta.total_frames
         if n_episodes != n_src - len(drop):
             raise RuntimeError(f"lerobot wrote {n_episodes} episodes, not {n_src - len(drop)}")

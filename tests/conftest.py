@@ -257,9 +257,10 @@ def _normal_scheduling(request):
     started after that inherited it, and in the serving tests two such threads spinning on the
     two cores starved the critic's own thread for half an hour. A test that finds the policy
     changed puts it back and says which test it followed, so that the run neither hangs nor
-    hides it. (The next run found it after tests/test_filter.py's
-    test_alerted_episodes_are_dropped_and_lerobot_loads_the_rest, in which lerobot loads the
-    filtered dataset and decodes its videos: a native library below it sets the policy.)"""
+    hides it. The cause, found since: lerobot's SVT-AV1 encoder run as root makes its threads and
+    its caller SCHED_FIFO 99 (tests/test_scheduling.py); vfjax's own encoding paths now run under
+    features.scheduling.normal_scheduling, and this stays as a net for the tests that call
+    lerobot's writer directly."""
     yield
     with contextlib.suppress(AttributeError, OSError):  # not Linux, or not allowed
         policy = os.sched_getscheduler(0)

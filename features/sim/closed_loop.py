@@ -31,6 +31,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from features.scheduling import normal_scheduling
 from features.sim import episodes as E
 from features.sim import physics, scene, truth
 from features.sim.policies import ARMS
@@ -318,7 +319,8 @@ def write_rollouts(
     model = scene.load_model(spec, "joint")
     data = mujoco.MjData(model)
     cameras = scene.Cameras(model, *hw)
-    with warnings.catch_warnings():
+    # lerobot's SVT-AV1 encoder, as root, would leave this process's threads real-time
+    with warnings.catch_warnings(), normal_scheduling():
         warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
         try:
             ds = LeRobotDataset.create(

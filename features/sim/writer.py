@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from features.scheduling import normal_scheduling
 from features.sim import scene
 from features.sim.episodes import KINDS, Episode
 
@@ -294,7 +295,8 @@ def write_dataset(
         shutil.rmtree(tmp)
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
+    # lerobot's SVT-AV1 encoder, as root, would leave this process's threads real-time
+    with warnings.catch_warnings(), normal_scheduling():
         # lerobot's statistics histogram the bool columns and warn once per episode
         warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
         try:
