@@ -21,6 +21,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from features.scheduling import normal_scheduling
+
 STATE_DIM = 4
 TASK = "pick up the cube"
 
@@ -42,6 +44,8 @@ def takeover(e: int, k: int) -> bool:
     return e % 2 == 1 and k >= 12
 
 
+# lerobot's writer and PyAV encode in this process: as root, SVT-AV1 would leave it real-time
+@normal_scheduling()
 def write_v30(
     root: Path,
     lengths=(20, 30, 40),
@@ -103,6 +107,7 @@ def write_v30(
     return root
 
 
+@normal_scheduling()
 def _write_mp4(path: Path, frames: list[np.ndarray], fps: int, codec: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as out:
