@@ -1,7 +1,12 @@
 """`vf sim` end to end: a tiny simulated dataset, read back with lerobot and vfjax.formats.
 
-One dataset per task is generated once per session (six episodes, one of each kind, 64x80 px
-cameras); every test reads it. Physics, rendering and lerobot's writer are the real ones.
+One dataset per task is generated once per session (five episodes, one of each kind but the
+clean rollout, 64x80 px cameras, 2 frames/s: the paper's stride of 0.5 s); every test reads it.
+The clean rollout is what each perturbed episode's counterfactual simulates (physics only), and
+tests/test_sim_scene.py runs it; the expert kind is the clean success written. The long form
+(`make test-long`) reads six episodes, one of each kind, at the default 10 frames/s as well.
+Physics, rendering and lerobot's writer are the real ones; physics and control run at 50 Hz
+whatever the frame rate.
 """
 
 import csv
@@ -29,23 +34,52 @@ from vfjax.formats.lerobot import read_lerobot_episodes
 from vfjax.formats.stages import get_task
 
 ONE_OF_EACH = "expert=1,clean=1,retry=1,collapse=1,stuck=1,takeover=1"
+BUT_CLEAN = "expert=1,retry=1,collapse=1,stuck=1,takeover=1"
 HW = (64, 80)
+FPS = 2  # the short form's frame rate; the long form's, the default 10 as well
 
 
 def _make(
-    root: Path, task: str, n: int = 6, mix: str = ONE_OF_EACH, seed: int = 0, workers: int = 2
+    root: Path,
+    task: str,
+    n: int = 6,
+    mix: str = ONE_OF_EACH,
+    seed: int = 0,
+    workers: int = 2,
+    fps: int = FPS,
 ) -> Path:
-    out = root / f"{task}-{seed}-{n}"
+    out = root / f"{task}-{seed}-{n}-{fps}fps-{workers}w"
     generate.generate(
-        task, out, n, seed=seed, mix=generate.parse_mix(mix), camera_hw=HW, workers=workers
-    )
+        task, out, n, seed=seed, mix=generate.parse_mix(mix), fps=fps, camera_hw=HW,
+        workers=workers,
+    )  # fmt: skip
     return out
 
 
-@pytest.fixture(scope="session", params=["transfer-cube", "insertion"])
+@pytest.fixture(
+    scope="session",
+    params=[
+        ("transfer-cube", FPS, BUT_CLEAN),
+        ("insertion", FPS, BUT_CLEAN),
+        pytest.param(("transfer-cube", 10, ONE_OF_EACH), marks=pytest.mark.long),
+        pytest.param(("insertion", 10, ONE_OF_EACH), marks=pytest.mark.long),
+    ],
+    ids=["transfer-cube", "insertion", "transfer-cube-10fps", "insertion-10fps"],
+)
 def dataset(request, tmp_path_factory) -> tuple[str, Path]:
-    task = request.param
-    return task, _make(tmp_path_factory.mktemp("sim"), task)
+    task, fps, mix = request.param
+    n = len(generate.parse_mix(mix))
+    return task, _make(tmp_path_factory.mktemp("sim"), task, n, mix, fps=fps)
+
+
+# Two slow-takeover episodes of the cube (seed 7 draws one of each of its causes), written by one
+# process: read by the slow-takeover test, compared with two workers' by the same-seed test.
+SLOW = ("transfer-cube", 2, "slow-takeover=1", 7)
+
+
+@pytest.fixture(scope="module")
+def slow_takeovers(tmp_path_factory) -> Path:
+    return _make(tmp_path_factory.mktemp("slow"), *SLOW, workers=1)
 
 
 def _sim(root: Path) -> dict:
@@ -79,8 +113,9 @@ def test_opens_with_lerobot_from_its_local_root_offline(dataset):
 
     task, root = dataset
     ds = LeRobotDataset(f"vfjax/sim-{task}", root=root)
-    assert ds.meta.info["codebase_version"] == "v3.0" and ds.fps == 10
-    assert ds.num_episodes == 6 and ds.meta.robot_type == "aloha"
+    fps = _sim(root)["fps"]
+    assert ds.meta.info["codebase_version"] == "v3.0" and ds.fps == fps in (FPS, 10)
+    assert ds.num_episodes == _sim(root)["episodes_requested"] and ds.meta.robot_type == "aloha"
     assert set(ds.meta.video_keys) == {
         "observation.images.cam_high",
         "observation.images.cam_left_wrist",
@@ -103,7 +138,7 @@ def test_vfjax_reads_the_episodes_and_frames_lerobot_reads(dataset):
     _, root = dataset
     assert tiny.vfjax_episodes(root) == tiny.lerobot_episodes(root)
     frames, parquet = read_frame_table(root), _frames(root)
-    assert frames["takeover_key"] == "intervention" and frames["fps"] == 10.0
+    assert frames["takeover_key"] == "intervention" and frames["fps"] == float(_sim(root)["fps"])
     for e, f in parquet.items():
         mine = frames["episode_index"] == e
         np.testing.assert_array_equal(frames["index"][mine], f["index"])
@@ -122,7 +157,7 @@ def test_stage_rewards_never_decrease_on_clean_successes(dataset):
     _, root = dataset
     frames = _frames(root)
     clean = [r for r in _sim(root)["episodes"] if r["outcome"] == "success" and not r["intervals"]]
-    assert clean  # expert and clean kinds at least
+    assert "expert" in {r["kind"] for r in clean}  # and the clean kind, where there is one
     for r in clean:
         reward = frames[r["episode"]]["next.reward"]
         assert np.all(np.diff(reward) >= 0) and reward[-1] == 4, r["episode"]
@@ -187,7 +222,8 @@ def test_takeover_flags_form_the_annotated_segments(dataset):
 def test_episode_table_matches_the_annotations(dataset):
     task, root = dataset
     sim, rows, _, got = _annotations(root, task)
-    assert not got.unknown and set(got.episodes) == set(rows) == set(range(6))
+    n = sim["episodes_requested"]
+    assert not got.unknown and set(got.episodes) == set(rows) == set(range(n))
     for e, row in rows.items():
         assert got.episodes[e].outcome == row["outcome"]
         assert (
@@ -195,17 +231,17 @@ def test_episode_table_matches_the_annotations(dataset):
             and row["source"] == generate.E.KINDS[row["kind"]].source
         )
     rep = sim["report"]
-    assert rep["episodes"] == 6 and sum(v["episodes"] for v in rep["per_kind"].values()) == 6
+    assert rep["episodes"] == n and sum(v["episodes"] for v in rep["per_kind"].values()) == n
+    assert {r["kind"] for r in rows.values()} == set(sim["mix"])  # one of each kind asked for
 
 
 def test_slow_takeover_episodes_are_hil_successes_whose_mistake_develops_before_the_takeover(
-    tmp_path,
+    slow_takeovers,
 ):
     """A HIL set like the paper's: the mistake (a slow drift or hesitation, kinds no rollout kind
     has) starts developing seconds before the operator takes over; its interval, from that onset
     to the repair, is in sim.json and intervals.csv."""
-    task = "transfer-cube"
-    root = _make(tmp_path, task, 2, "slow-takeover=1", seed=7, workers=1)
+    task, root = SLOW[0], slow_takeovers
     sim, rows, _, got = _annotations(root, task)
     causes = set()
     for r in sim["episodes"]:
@@ -243,13 +279,7 @@ def test_adding_kinds_leaves_the_existing_kinds_draws_alone():
     assert "slow-takeover" not in E.DEFAULT_MIX
 
 
-def test_the_same_seed_gives_the_same_dataset_in_one_process_or_several(tmp_path):
-    """Same, whether one process simulates every episode or two worker processes share them:
-    identical parquet data, episode metadata, annotation tables and video frames;
-    meta/stats.json equal as JSON (lerobot writes its keys in set order); sim.json equal but for
-    the timings of its report."""
-    a = _make(tmp_path / "a", "transfer-cube", 3, "retry=1,takeover=1,collapse=1", 3, workers=1)
-    b = _make(tmp_path / "b", "transfer-cube", 3, "retry=1,takeover=1,collapse=1", 3, workers=2)
+def _assert_same_dataset(a: Path, b: Path) -> None:
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
     for rel in files:
@@ -274,6 +304,18 @@ def test_the_same_seed_gives_the_same_dataset_in_one_process_or_several(tmp_path
             assert sx == sy
         else:
             assert x == y, rel
+
+
+def test_the_same_seed_gives_the_same_dataset_in_one_process_or_several(slow_takeovers, tmp_path):
+    """Same, whether one process simulates every episode or two worker processes share them:
+    identical parquet data, episode metadata, annotation tables and video frames;
+    meta/stats.json equal as JSON (lerobot writes its keys in set order); sim.json equal but for
+    the timings of its report. The two slow-takeover episodes (a takeover, its flags and the
+    clean counterfactual each), one per worker, against the one process's that the slow-takeover
+    test reads; the long form below writes three episodes of other kinds at 10 frames/s."""
+    b = _make(tmp_path, *SLOW, workers=2)
+    assert _sim(b)["episodes"][0]["takeovers"]  # the flags are compared, not only plain frames
+    _assert_same_dataset(slow_takeovers, b)
     # and another seed draws other episodes
     x, y = (
         generate.E.make_plan("transfer-cube", "retry", 3, 0),
@@ -282,13 +324,24 @@ def test_the_same_seed_gives_the_same_dataset_in_one_process_or_several(tmp_path
     assert not np.array_equal(x.objects, y.objects) and x.perturbations != y.perturbations
 
 
+@pytest.mark.long
+def test_the_same_seed_gives_the_same_dataset_in_one_process_or_several_long(tmp_path):
+    """The same-seed test's full form: a retry, a takeover and a collapse (seed 3) at 10 frames/s,
+    by one process and by two workers (one of them simulates two episodes in a row)."""
+    mix = "retry=1,takeover=1,collapse=1"
+    a = _make(tmp_path / "a", "transfer-cube", 3, mix, 3, workers=1, fps=10)
+    b = _make(tmp_path / "b", "transfer-cube", 3, mix, 3, workers=2, fps=10)
+    _assert_same_dataset(a, b)
+
+
 def test_cli_writes_reports_and_refuses_to_overwrite(tmp_path):
     from vfjax.cli import app
 
     out = tmp_path / "ds"
     runner = CliRunner()
+    # 2 frames/s: the report and the refusals are what is checked, not the frame rate's frames
     args = ["sim", "--task", "transfer-cube", "--episodes", "1", "--mix", "clean=1", "--out", str(out),
-            "--height", "32", "--width", "40"]  # fmt: skip
+            "--height", "32", "--width", "40", "--fps", "2"]  # fmt: skip
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     assert "transfer-cube: 1 episodes" in res.output and "success rate 1/1" in res.output

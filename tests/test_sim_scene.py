@@ -76,25 +76,40 @@ def test_stage_reward_equals_gym_alohas_on_a_whole_episode(task):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_clean_scripted_episodes_succeed(task):
+    """The short form of the success rate below: all of 6 clean plans (seed 100) succeed."""
     sim = physics.Sim(scene.get_task(task), 5, None)
     assert all(_success(sim, p) for p in _clean_plans(task, 6))
 
 
 @pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("task", TASKS)
 def test_clean_success_rate_over_30_seeds(task):
     """docs/sim.md reports it: 30/30 on either task with both fixes (measured; ENVIRONMENT.md
-    measured 30/30 and 29/30 for ACT's own scripts with them)."""
+    measured 30/30 and 29/30 for ACT's own scripts with them).
+
+    At least 29 of 30 (seed 200): an exact (Clopper-Pearson) one-sided 95% lower bound on the
+    rate of 0.85. Its short form, in `make test`, is test_clean_scripted_episodes_succeed: all of
+    6 (seed 100), a bound of 0.05 ** (1 / 6) = 0.61. A script failing one episode in three passes
+    that with probability (2/3) ** 6 = 0.09 (0.35 were one failure of the 6 allowed, so none is);
+    one at this form's floor of 29/30 with (29/30) ** 6 = 0.82 (those 6 plans succeed, measured)."""
     sim = physics.Sim(scene.get_task(task), 5, None)
     assert sum(_success(sim, p) for p in _clean_plans(task, 30, seed=200)) >= 29
 
 
+# Without the two settings the insertion mostly fails (measured 2/30). The slower cube transfer of
+# this project's script hides the rolled gripper (29/30 without them). Plans of seed 200: the long
+# form allows 3 successes of 10 (exact one-sided 95% upper bound on the rate 0.61), the short form
+# 1 of 4 (upper bound 0.75; measured: 1 of the 4, 1 of the 10). At the measured rate of 2/30 a draw
+# of 4 plans passes with probability 0.98; were the fixes irrelevant to it (a rate of 29/30, as
+# the cube's), with 1.4e-4.
 @pytest.mark.slow
-def test_without_the_fixes_the_insertion_fails():
-    """Without the two settings the insertion mostly fails (measured 2/30). The slower cube
-    transfer of this project's script hides the rolled gripper (29/30 without them)."""
+@pytest.mark.parametrize(
+    ("n", "at_most"), [(4, 1), pytest.param(10, 3, marks=pytest.mark.long)], ids=["4", "10"]
+)
+def test_without_the_fixes_the_insertion_fails(n, at_most):
     raw = physics.Sim(scene.get_task("insertion"), 5, None, mujoco3_fixes=False)
-    assert sum(_success(raw, p) for p in _clean_plans("insertion", 10, seed=200)) <= 3
+    assert sum(_success(raw, p) for p in _clean_plans("insertion", n, seed=200)) <= at_most
 
 
 def test_debounce_drops_blips_and_fills_short_gaps():
