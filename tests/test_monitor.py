@@ -4,17 +4,19 @@ The export has random weights (experiments/stress_serve.py's `write_random_expor
 tick, meaningless numbers). The tests without a browser run a server in this process: the key,
 the host and origin rules, that a monitor is not a session, what its snapshots hold, that a
 monitor which never reads is closed without holding up a tick, and the monitor's bookkeeping
-(missed ticks, NaN, chunked histories). The browser test runs `vf serve` as its own process at
-a threshold chosen, from a first pass over the same ticks, to be crossed both ways; it opens
-/monitor in a real Chromium, steps one session tick by tick (the page's alert is the server's,
-on and off again) and watches `vf replay` stream an episode of a tiny LeRobot dataset into it.
+(missed ticks, NaN, chunked histories). The browser test runs the server in this process too,
+with the module's encoder (`vf serve` as its own process, and its flags and the monitor address
+it prints, are tests/test_serve.py's), at a threshold chosen, from a first pass over the same
+ticks, to be crossed both ways; it opens /monitor in a real Chromium, steps one session tick by
+tick (the page's alert is the server's, on and off again) and watches `vf replay` (the command,
+run in a thread of this process) stream an episode of a tiny LeRobot dataset into it.
 """
 
 import itertools
 import json
 import math
 import socket
-import subprocess
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -352,89 +354,98 @@ def _crossing_rule(export, encoder):
 
 
 @pytest.mark.slow
-def test_the_monitor_page_follows_sessions_live_in_chromium(export, encoder, tmp_path, vf_exe):
+def test_the_monitor_page_follows_sessions_live_in_chromium(export, encoder, tmp_path):
     import pyarrow.parquet as pq
     from browser import chromium_page, screenshot
-    from conftest import vf_serve_process
+    from typer.testing import CliRunner
+
+    from vfjax.cli import app
 
     threshold, sustain = _crossing_rule(export, encoder)
     dataset = tiny.write_v2(tmp_path / "ds", lengths=(100,))  # 10 s at 10 fps: 20 ticks
-    args = ("--p-fail-threshold", repr(threshold), "--sustain", str(sustain))
-    with (
-        vf_serve_process(vf_exe, export, *args) as (uri, log),
-        chromium_page(viewport=(1300, 500)) as (page, console),
-    ):
-        http = uri.replace("ws://", "http://")
-        page.goto(http + "/monitor")
-        _wait(page, "window.vfMonitor && vfMonitor.connected && vfMonitor.snapshots > 0")
-        assert page.locator("#empty").is_visible()
-        # One session stepped tick by tick: the page's alert is the server's reply's, tick by
-        # tick, as it goes on and off again.
-        with CriticClient(uri) as c:
-            sid = c.metadata["session"]
-            _wait_attr(page, sid, "d.ticks === '0'")
-            badge = page.locator(f"{_panel(sid)} .badge")
-            alerts = []
-            for k, tick in enumerate(_stepped_ticks()):
-                answer = c.infer(*tick)
-                alerts.append(answer["alert"])
-                _wait_attr(page, sid, f"d.ticks === '{k + 1}'")
-                panel = page.locator(_panel(sid))
-                assert panel.get_attribute("data-alert") == str(answer["alert"]).lower()
-                assert badge.is_visible() == answer["alert"]
-                assert float(panel.get_attribute("data-last-pfail")) == answer["p_fail"]
-                assert int(panel.get_attribute("data-points")) == k + 1
-            on = alerts.index(True)
-            assert False in alerts[on:], alerts  # seen on, then off
-            assert badge.inner_text() == "VALUE ALERT"
-            # The latest frame, downscaled to the thumbnails' 160 px by the server.
-            thumb = f"{_panel(sid)} img[data-camera='{CAMERA}']"
-            _wait(page, f"document.querySelector({json.dumps(thumb)})?.naturalWidth === 160")
+    # The server in a thread of this process, with the module's encoder: a `vf serve` process
+    # would add its start (imports, the encoder built again), not a path of the page's.
+    server, port = serve_in_thread(export, encoder, threshold=threshold, sustain=sustain)
+    uri, http = f"ws://127.0.0.1:{port}", f"http://127.0.0.1:{port}"
+    try:
+        with chromium_page(viewport=(1300, 500)) as (page, console):
+            page.goto(http + "/monitor")
+            _wait(page, "window.vfMonitor && vfMonitor.connected && vfMonitor.snapshots > 0")
+            assert page.locator("#empty").is_visible()
+            # One session stepped tick by tick: the page's alert is the server's reply's, tick by
+            # tick, as it goes on and off again.
+            with CriticClient(uri) as c:
+                sid = c.metadata["session"]
+                assert (c.metadata["threshold"], c.metadata["sustain"]) == (threshold, sustain)
+                _wait_attr(page, sid, "d.ticks === '0'")
+                badge = page.locator(f"{_panel(sid)} .badge")
+                alerts = []
+                for k, tick in enumerate(_stepped_ticks()):
+                    answer = c.infer(*tick)
+                    alerts.append(answer["alert"])
+                    _wait_attr(page, sid, f"d.ticks === '{k + 1}'")
+                    panel = page.locator(_panel(sid))
+                    assert panel.get_attribute("data-alert") == str(answer["alert"]).lower()
+                    assert badge.is_visible() == answer["alert"]
+                    assert float(panel.get_attribute("data-last-pfail")) == answer["p_fail"]
+                    assert int(panel.get_attribute("data-points")) == k + 1
+                on = alerts.index(True)
+                assert False in alerts[on:], alerts  # seen on, then off
+                assert badge.inner_text() == "VALUE ALERT"
+                # The latest frame, downscaled to the thumbnails' 160 px by the server.
+                thumb = f"{_panel(sid)} img[data-camera='{CAMERA}']"
+                _wait(page, f"document.querySelector({json.dumps(thumb)})?.naturalWidth === 160")
 
-            # `vf replay` streams an episode into the server; its panel follows live.
-            out = tmp_path / "replay"
-            cmd = [vf_exe, "replay", str(dataset), "--episode", "0", "--server", uri,
-                   "--out", str(out), "--speed", "2"]  # fmt: skip
-            replay = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-            try:
-                rid = sid + 1
-                _wait_attr(page, rid, "+d.ticks >= 1", timeout_s=2 * DEADLINE_S)
-                # What the page showed, gathered while the episode ran (tick -> its point):
-                # whatever the page's minute has dropped by the end on a slow machine.
-                shown, newest, shot = {}, [], None
-                deadline = time.monotonic() + 2 * DEADLINE_S
-                while len(shown) < 20 or page.evaluate(
-                    f"document.querySelector('{_panel(rid)}').dataset.closed !== 'true'"
-                ):
-                    assert time.monotonic() < deadline, f"the page's curve stopped at {newest}"
-                    series = page.evaluate(f"vfMonitor.series({rid})")
-                    cols = (series[f] for f in ("tick", "p_fail", "v_mc", "alert"))
-                    for row in zip(*cols, strict=True):
-                        shown[row[0]] = row[1:]
-                    if series["tick"] and (not newest or series["tick"][-1] != newest[-1]):
-                        newest.append(series["tick"][-1])
-                        if shot is None and 12 <= len(shown) < 20:  # mid-episode: the figure
-                            shot = screenshot(page, tmp_path, "monitor.png")
-                    page.wait_for_timeout(50)
-                output = replay.communicate(timeout=2 * DEADLINE_S)[0].decode()
-            finally:
-                if replay.poll() is None:
-                    replay.kill()
-            assert replay.returncode == 0, output
-        # It grew while the replay ran: its newest tick seen at several values on the way.
-        assert newest == sorted(newest) and len([n for n in newest if n < 19]) >= 3, newest
-        shot = shot or screenshot(page, tmp_path, "monitor.png")
-        answers = pq.read_table(out / "answers.parquet").to_pydict()
-        assert len(answers["p_fail"]) == 20
-        _wait_attr(page, rid, "d.ticks === '20' && d.closed === 'true'")
-        _wait_attr(page, sid, "d.closed === 'true'")
-        # The page showed every tick of the replay, with the server's values and alerts.
-        assert sorted(shown) == list(range(20))
-        rows = [shown[k] for k in range(20)]
-        assert [r[0] for r in rows] == pytest.approx(answers["p_fail"], abs=1e-12)
-        assert [r[1] for r in rows] == pytest.approx(answers["v_mc"], abs=1e-12)
-        assert [r[2] for r in rows] == answers["alert"]
-        assert page.locator(f"{_panel(rid)} .badge").is_visible() == answers["alert"][-1]
-        assert page.evaluate(f"document.querySelector('{_panel(rid)} img').naturalWidth") == 64
-        assert not console.errors, console.errors
-    assert f"monitor page: {http}/monitor\n" in log[0]  # where `vf serve` says it is
+                # `vf replay` streams an episode into the server; its panel follows live. The
+                # command runs in a thread (the page is driven from this one): no process start.
+                out = tmp_path / "replay"
+                cmd = ["replay", str(dataset), "--episode", "0", "--server", uri, "--out", str(out),
+                       "--speed", "2"]  # fmt: skip
+                result = {}
+                replay = threading.Thread(
+                    target=lambda: result.update(r=CliRunner().invoke(app, cmd)), daemon=True
+                )
+                replay.start()
+                try:
+                    rid = sid + 1
+                    _wait_attr(page, rid, "+d.ticks >= 1", timeout_s=2 * DEADLINE_S)
+                    # What the page showed, gathered while the episode ran (tick -> its point):
+                    # whatever the page's minute has dropped by the end on a slow machine.
+                    shown, newest, shot = {}, [], None
+                    deadline = time.monotonic() + 2 * DEADLINE_S
+                    while len(shown) < 20 or page.evaluate(
+                        f"document.querySelector('{_panel(rid)}').dataset.closed !== 'true'"
+                    ):
+                        assert time.monotonic() < deadline, f"the page's curve stopped at {newest}"
+                        series = page.evaluate(f"vfMonitor.series({rid})")
+                        cols = (series[f] for f in ("tick", "p_fail", "v_mc", "alert"))
+                        for row in zip(*cols, strict=True):
+                            shown[row[0]] = row[1:]
+                        if series["tick"] and (not newest or series["tick"][-1] != newest[-1]):
+                            newest.append(series["tick"][-1])
+                            if shot is None and 12 <= len(shown) < 20:  # mid-episode: the figure
+                                shot = screenshot(page, tmp_path, "monitor.png")
+                        page.wait_for_timeout(50)
+                finally:
+                    replay.join(2 * DEADLINE_S)
+                assert not replay.is_alive(), "vf replay never ended"
+                res = result["r"]
+                assert res.exit_code == 0, (res.output, res.exception)
+            # It grew while the replay ran: its newest tick seen at several values on the way.
+            assert newest == sorted(newest) and len([n for n in newest if n < 19]) >= 3, newest
+            shot = shot or screenshot(page, tmp_path, "monitor.png")
+            answers = pq.read_table(out / "answers.parquet").to_pydict()
+            assert len(answers["p_fail"]) == 20
+            _wait_attr(page, rid, "d.ticks === '20' && d.closed === 'true'")
+            _wait_attr(page, sid, "d.closed === 'true'")
+            # The page showed every tick of the replay, with the server's values and alerts.
+            assert sorted(shown) == list(range(20))
+            rows = [shown[k] for k in range(20)]
+            assert [r[0] for r in rows] == pytest.approx(answers["p_fail"], abs=1e-12)
+            assert [r[1] for r in rows] == pytest.approx(answers["v_mc"], abs=1e-12)
+            assert [r[2] for r in rows] == answers["alert"]
+            assert page.locator(f"{_panel(rid)} .badge").is_visible() == answers["alert"][-1]
+            assert page.evaluate(f"document.querySelector('{_panel(rid)} img').naturalWidth") == 64
+            assert not console.errors, console.errors
+    finally:
+        server.stop()

@@ -5,6 +5,7 @@ ViT-S/16 at 32 px, vf train of the tiny model for one epoch, vf export) and star
 a free port of 127.0.0.1 in a background thread.
 """
 
+import itertools
 import json
 import time
 import urllib.request
@@ -201,14 +202,26 @@ def test_serve_refuses_a_missing_export_and_an_encoder_it_cannot_rebuild(chain, 
 
 @pytest.mark.slow
 def test_vf_serve_as_a_process_answers_a_client(chain, vf_exe):
+    """The console script's flags reach the critic, it answers, and its log says where it and
+    its monitor page are (tests/test_monitor.py's browser test runs its server in a thread of the
+    test process: the process, its flags and the monitor address it prints are checked here)."""
     export = chain["tmp"] / "export"
-    with vf_serve_process(vf_exe, export, "--p-fail-threshold", "0.25") as (uri, log):
+    args = ("--p-fail-threshold", "0.25", "--sustain", "2")
+    with vf_serve_process(vf_exe, export, *args) as (uri, log):
         with CriticClient(uri) as c:
             assert c.metadata["threshold"] == 0.25
             assert c.metadata["threshold_source"] == "--p-fail-threshold"
-            answer = c.infer(*_tick(0))
-            assert answer["window"] == 1 and answer["alert"] == (answer["p_fail"] >= 0.25)
+            assert c.metadata["sustain"] == 2
+            answers = [c.infer(*_tick(k)) for k in range(3)]
+    above = [a["p_fail"] >= 0.25 for a in answers]
+    assert [a["window"] for a in answers] == [1, 2, 3]
+    # --sustain 2: an alert once two ticks in a row are at or above the threshold.
+    assert [a["alert"] for a in answers] == [False] + [
+        x and y for x, y in itertools.pairwise(above)
+    ]
+    http = uri.replace("ws://", "http://")
     assert f"serving {export} on {uri}" in log[0]
+    assert f"monitor page: {http}/monitor\n" in log[0]
 
 
 def test_serve_listens_on_loopback_unless_told_and_then_wants_a_key(tmp_path, monkeypatch):
