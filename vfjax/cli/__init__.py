@@ -9,6 +9,7 @@ handler (`vfjax.cli.errors`): `error: ...` in red on stderr, exit code 2.
 
 from __future__ import annotations
 
+import functools
 import inspect
 
 import typer
@@ -19,6 +20,7 @@ from vfjax.cli import annotations, config, demo, evaluate, extract, hub, labels,
 from vfjax.cli import filter as filter_cli
 from vfjax.cli import weights as weights_cli
 from vfjax.cli.errors import handle
+from vfjax.formats.lock import writing
 
 # The steps of the job, in order, in the panels of `vf --help`: each a command function or a
 # group of commands, with the extras of pyproject.toml it needs beyond the core (named when a
@@ -52,6 +54,30 @@ COMMANDS: tuple[tuple[str, object, tuple[str, ...], str], ...] = (
     ("demo", demo.demo, ("jax", "torch", "sim"), WHOLE),
 )
 EXTRAS = {name: extras for name, _, extras, _ in COMMANDS}
+# The commands that write an output, by the option that names it: each holds an OS lock on it
+# for as long as it runs (`vfjax.formats.lock`), so a second command aimed at the same output is
+# refused at once, naming the first. A sweep's processes other than process 0 write into process
+# 0's output and hold nothing; a `--distributed` sweep that leaves its process id to the cluster
+# cannot know its rank before JAX starts, and holds nothing either.
+WRITES = dict.fromkeys(
+    ("extract", "train", "sweep", "weights", "progress", "export", "filter", "sim"), "out"
+)
+
+
+def _holds(command: str, fn):
+    """`fn` (a command) run while holding the lock on its output option (WRITES)."""
+    option = WRITES[command]
+
+    @functools.wraps(fn)
+    def held(*args, **kwargs):
+        out = kwargs.get(option)
+        primary = not kwargs.get("distributed") or kwargs.get("process_id") == 0
+        if out is None or not primary:
+            return fn(*args, **kwargs)
+        with writing(out, f"vf {command}"):
+            return fn(*args, **kwargs)
+
+    return held
 
 
 class _Vf(TyperGroup):
@@ -100,7 +126,7 @@ for _name, _target, _, _panel in COMMANDS:
     else:
         app.command(
             _name, help=_help(_target), short_help=_summary(_target), rich_help_panel=_panel
-        )(_target)
+        )(_holds(_name, _target) if _name in WRITES else _target)
 
 
 def main() -> None:
