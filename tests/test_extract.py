@@ -1,9 +1,11 @@
 """Extraction end to end on real LeRobot files: the shared v2.1 dataset (AV1), lerobot-written
-v3.0 datasets (H.264), hand-written v2.0 / v2.1 ones (MPEG-4), and every kind of bad input."""
+v3.0 datasets (H.264), hand-written v2.0 / v2.1 ones (MPEG-4), and every kind of bad input.
+
+That the PyTorch side imports no jax is checked on a `vf extract` process that already runs for
+another reason: tests/test_extract_cli.py's killed extraction.
+"""
 
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pyarrow as pa
@@ -305,19 +307,6 @@ def test_video_disagreeing_with_the_parquet_stops_then_resumes_skipping(tmp_path
     store = open_store(url)
     assert list(store.episodes["episode_index"]) == [0, 2]
     assert store.meta["skipped"][0]["episode_index"] == 1
-
-
-def test_the_pytorch_side_imports_no_jax(shared_dir):
-    """transformers imports jax when it is installed; features/ must stop it (docs/design.md)."""
-    code = (
-        "import sys; import vfjax.cli.extract, features.extract, features.dinov3; "
-        f"from vfjax.formats.lerobot import open_dataset; open_dataset({str(shared_dir / G1)!r}); "
-        "print(sorted(m for m in ('jax', 'flax', 'optax', 'orbax', 'tensorflow') if m in sys.modules))"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
-    )
-    assert out.stdout.strip().splitlines()[-1] == "[]"
 
 
 def test_episode_without_a_video_of_a_camera(tmp_path, v30):

@@ -1,10 +1,18 @@
-"""`vf extract` and `vf views` as a user runs them, including a real kill and resume."""
+"""`vf extract` and `vf views` as a user runs them, including a real kill and resume.
+
+The kill: `vf extract` of a tiny dataset as its own process, SIGKILLed once the store has its
+first episode; the same command run again (in this process) finishes it, and the store is the
+uninterrupted run's bit for bit. The same process, before the kill, shows that the PyTorch side
+loads no jax. The long form kills the extraction of the whole shared G1 set (AV1) and resumes it
+as a second process, against tests/g1.py's `g1_store`.
+"""
 
 import json
 import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -146,10 +154,80 @@ def _markers(store):
     return len(list(folder.glob("*.json"))) if folder.is_dir() else 0
 
 
+def _same_store(a, b):
+    x, y = open_store(a), open_store(b)
+    strip = lambda meta: {k: v for k, v in meta.items() if k != "created"}  # noqa: E731
+    assert json.dumps(strip(x.meta), sort_keys=True) == json.dumps(strip(y.meta), sort_keys=True)
+    for name, value in y.load().items():
+        np.testing.assert_array_equal(x.read(name), value, err_msg=name)
+
+
+# The killed extraction's dataset (tests/tiny_lerobot.py, MPEG-4, 10 fps): a short first episode,
+# whose journal entry is the signal to kill, and three more (16 samples of 2 views each at the
+# default 0.5 s stride) that the process is still encoding when the kill lands.
+LENGTHS = (20, 80, 80, 80)
+
+
+@pytest.fixture(scope="module")
+def killed(tmp_path_factory, vf_exe):
+    """`vf extract` of a tiny dataset as its own process, SIGKILLed once the store has its first
+    episode; beside it the same command run whole, in this process. Before the kill, the
+    process's memory map (/proc/PID/maps): the shared libraries it had loaded by then."""
+    tmp = tmp_path_factory.mktemp("killed")
+    dataset = tiny.write_v2(tmp / "ds", lengths=LENGTHS)
+    views = tmp / "views.toml"
+    views.write_text(VIEWS_TOML)
+    args = [f"{dataset}=rollout", "--views", str(views), *FAST]
+    whole = tmp / "whole"
+    res = run("extract", *args, "--out", whole)
+    assert res.exit_code == 0, res.output
+
+    store = tmp / "killed"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    cmd = [vf_exe, "extract", *args, "--out", str(store)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while _markers(store) < 1 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, "the extraction finished before it could be killed"
+        maps = Path(f"/proc/{proc.pid}/maps").read_text()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    return {"args": args, "store": store, "whole": whole, "done": _markers(store), "maps": maps}
+
+
 @pytest.mark.slow
-def test_killed_extraction_resumes_to_the_same_store(
+def test_the_pytorch_side_imports_no_jax(killed):
+    """transformers imports jax when it is installed; features/ must stop it (docs/design.md).
+    The `vf extract` process, one episode encoded, has loaded no library of jax (jaxlib's, which
+    `import jax`, and so flax, optax and orbax, load at once) nor TensorFlow's."""
+    libraries = {line.split()[-1] for line in killed["maps"].splitlines() if "/" in line}
+    assert any("/torch/" in lib for lib in libraries)  # the map is the extracting process's
+    assert not [lib for lib in libraries if "/jaxlib/" in lib or "/tensorflow/" in lib]
+
+
+@pytest.mark.slow
+def test_killed_extraction_resumes_to_the_same_store(killed):
+    store, done = killed["store"], killed["done"]
+    assert 1 <= done < len(LENGTHS)
+    with pytest.raises(IncompleteStoreError):
+        open_store(store)
+    resumed = run("extract", *killed["args"], "--out", store)  # the same command, again
+    assert resumed.exit_code == 0, resumed.output
+    assert f"resumed: {done} episodes were finished by an earlier run" in resumed.stdout
+    _same_store(store, killed["whole"])  # nothing missing, nothing twice, the same bits
+
+
+@pytest.mark.slow
+@pytest.mark.long
+def test_killed_g1_extraction_resumes_to_the_same_store(
     shared_dir, tmp_path, views_file, vf_exe, g1_store
 ):
+    """The short form's kill at the full size: the whole shared G1 set, killed after 3 of its 12
+    episodes and resumed as a second process."""
     args = [str(shared_dir / G1), "--views", str(views_file), *FAST]
     whole = g1_store  # the same command, uninterrupted (tests/g1.py)
 
@@ -174,8 +252,4 @@ def test_killed_extraction_resumes_to_the_same_store(
     resumed = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert f"resumed: {done} episodes were finished by an earlier run" in resumed.stdout
-    a, b = open_store(killed), open_store(whole)
-    strip = lambda meta: {k: v for k, v in meta.items() if k != "created"}  # noqa: E731
-    assert json.dumps(strip(a.meta), sort_keys=True) == json.dumps(strip(b.meta), sort_keys=True)
-    for name, value in b.load().items():
-        np.testing.assert_array_equal(a.read(name), value, err_msg=name)
+    _same_store(killed, whole)
