@@ -28,6 +28,10 @@ setup: $(STAMP)
 # (torch, lerobot, transformers), the simulator, dev tools. System packages (FFmpeg for
 # torchcodec, Mesa/EGL for MuJoCo rendering, Chromium for the browser tests, driven by Playwright)
 # via apt as root.
+# --compile-bytecode: every package's bytecode is written as it installs. Where
+# PYTHONDONTWRITEBYTECODE is set (as in many containers) Python would otherwise compile torch,
+# transformers and jax from source in every process it starts (measured: the imports of
+# `vf serve` took 31 s of CPU without the bytecode and 12 s with it).
 $(STAMP): pyproject.toml uv.lock
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  need=""; for p in ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6 chromium; do dpkg -s $$p >/dev/null 2>&1 || need="$$need $$p"; done; \
@@ -35,7 +39,7 @@ $(STAMP): pyproject.toml uv.lock
 	  if [ -n "$$need" ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need; fi; \
 	else echo "not root: skipping apt packages (ffmpeg libegl1 libegl-mesa0 libgl1 libosmesa6 chromium); install them yourself"; fi
 	@$(INSTALL_UV)
-	$(UV) sync --frozen --all-extras --no-extra gpu
+	$(UV) sync --frozen --compile-bytecode --all-extras --no-extra gpu
 	@touch $@
 
 # The same plus CUDA JAX for an NVIDIA GPU: the `gpu` extra (jax[cuda12] at the locked jax's
@@ -43,7 +47,7 @@ $(STAMP): pyproject.toml uv.lock
 # `make setup` after a change of pyproject.toml or uv.lock takes the extra out again.
 setup-gpu: $(STAMP)
 	@$(INSTALL_UV)
-	$(UV) sync --frozen --all-extras
+	$(UV) sync --frozen --compile-bytecode --all-extras
 
 # Part of it (uv sync removes what the chosen extras leave out, so the full stamp goes too):
 # the core and the JAX side (train and evaluate on a precomputed feature store; no torch), or the
@@ -51,12 +55,12 @@ setup-gpu: $(STAMP)
 setup-jax:
 	@$(INSTALL_UV)
 	@rm -f $(STAMP)
-	$(UV) sync --frozen --extra jax
+	$(UV) sync --frozen --compile-bytecode --extra jax
 
 setup-client:
 	@$(INSTALL_UV)
 	@rm -f $(STAMP)
-	$(UV) sync --frozen
+	$(UV) sync --frozen --compile-bytecode
 
 # Two passes: everything on two worker processes (pytest-xdist, whole modules per worker), then
 # the tests marked `serial` one at a time, whose figures need the other core free. The second
