@@ -6,6 +6,7 @@ export, the server): the features the server computes for a frame are the ones e
 stored, and a server of another encoder, or other weights, is refused in one line.
 """
 
+import contextlib
 import hashlib
 import json
 from pathlib import Path
@@ -19,7 +20,7 @@ pytestmark = pytest.mark.torch
 
 import tiny_lerobot as tiny  # noqa: E402
 import torch  # noqa: E402
-from toy import VIEWS_TOML, offline_values  # noqa: E402
+from toy import VIEWS_TOML, export_encoder, offline_values, serve_in_thread  # noqa: E402
 
 from features import efficientnet  # noqa: E402
 from features.encoders import (  # noqa: E402
@@ -148,10 +149,30 @@ def chain(tmp_path_factory):
     return {"tmp": tmp, "dataset": dataset}
 
 
+@contextlib.contextmanager
+def _server(where, export, vf_exe):
+    """The export's server: `vf serve` as its own process (`log`: its output once stopped), or
+    its `CriticServer` in a thread of this process with the encoder built as `vf serve` builds
+    it (`log`: empty; its errors would fail the replay)."""
+    if where == "process":
+        from conftest import vf_serve_process
+
+        with vf_serve_process(vf_exe, export) as (uri, log):
+            yield uri, log
+        return
+    server, port = serve_in_thread(export, export_encoder(export))
+    try:
+        yield f"ws://127.0.0.1:{port}", []
+    finally:
+        server.stop()
+
+
+# The server in this process (no second import of torch and the stack), and as `vf serve`'s own
+# process in the long form; `vf serve` as a process is tests/test_serve.py's.
 @pytest.mark.slow
-def test_extraction_and_serving_give_the_same_features_and_values(chain, vf_exe):
+@pytest.mark.parametrize("where", ["thread", pytest.param("process", marks=pytest.mark.long)])
+def test_extraction_and_serving_give_the_same_features_and_values(chain, vf_exe, where):
     import pyarrow.parquet as pq
-    from conftest import vf_serve_process
 
     tmp = chain["tmp"]
     meta = json.loads((tmp / "store" / "meta.json").read_text())
@@ -167,12 +188,12 @@ def test_extraction_and_serving_give_the_same_features_and_values(chain, vf_exe)
     card = (tmp / "export" / "README.md").read_text()
     assert "frozen efficientnet-lite0 encoder's pooled features" in card
     assert "--encoder-weights" not in card  # its weights install with the package
-    with vf_serve_process(vf_exe, tmp / "export") as (uri, log):
+    with _server(where, tmp / "export", vf_exe) as (uri, log):
         res = runner.invoke(app, ["replay", str(chain["dataset"]), "--episode", "2", "--server",
-                                  uri, "--out", str(tmp / "replay"), "--speed", "0"])  # fmt: skip
+                                  uri, "--out", str(tmp / f"replay-{where}"), "--speed", "0"])  # fmt: skip
         assert res.exit_code == 0, res.output
     assert "efficientnet-lite0 weights " in res.output and "ImageNet-1k supervised" in res.output
-    answers = pq.read_table(tmp / "replay" / "answers.parquet").to_pydict()
+    answers = pq.read_table(tmp / f"replay-{where}" / "answers.parquet").to_pydict()
     v_mc, p_fail, ts = offline_values(tmp, 2)
     assert len(answers["v_mc"]) == len(v_mc) == 14
     np.testing.assert_allclose(answers["timestamp"], ts, atol=1e-6)
@@ -180,7 +201,8 @@ def test_extraction_and_serving_give_the_same_features_and_values(chain, vf_exe)
     # values the head computes from them are the offline ones.
     np.testing.assert_allclose(answers["v_mc"], v_mc, atol=2e-5)
     np.testing.assert_allclose(answers["p_fail"], p_fail, atol=2e-5)
-    assert "Traceback" not in log[0]
+    if where == "process":
+        assert "Traceback" not in log[0]
 
 
 def test_a_server_of_another_encoder_or_other_weights_is_refused_in_one_line(chain, tmp_path):
