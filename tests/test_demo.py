@@ -10,33 +10,48 @@ import pytest
 
 from vfjax.cli.demo import Demo, DemoError, DemoSize, Step, run_demo
 
+# The short form: 32 x 40 px frames at 2 frames/s (one frame per 0.5-s row), so that simulation,
+# AV1 encoding, decoding and the encoder's forward passes are small; eight episodes, the fewest
+# `vf demo` takes, so that every kind the validation split holds out has two. The long form:
+# 96 x 128 px at the simulator's 10 frames/s, the pretrained encoder at a resolution it sees
+# something at, and the extraction picking every fifth frame.
+SIZES = [
+    pytest.param(DemoSize(episodes=8, height=32, width=40, fps=2, epochs=2, n_boot=20,
+                          replay_speed=0), id="short"),
+    pytest.param(DemoSize(episodes=8, height=96, width=128, epochs=2, n_boot=20, replay_speed=0),
+                 id="full", marks=pytest.mark.long),
+]  # fmt: skip
+
 
 @pytest.mark.slow
 @pytest.mark.torch
-def test_a_miniature_demo_makes_every_artefact(tmp_path):
+@pytest.mark.parametrize("size", SIZES)
+def test_a_miniature_demo_makes_every_artefact(tmp_path, size):
     lines = []
-    size = DemoSize(episodes=8, height=96, width=128, epochs=2, n_boot=20, replay_speed=0)
     report = run_demo(Demo(tmp_path / "demo", size, log=lines.append))
     out = tmp_path / "demo"
     text = report.read_text()
+    px = size.height  # a multiple of the encoder's 32-px stride, so its input size
     # No DINOv3 weights: the pretrained EfficientNet-Lite0 that installs with the package, at
-    # the frames' 96 px height (a multiple of its 32-px stride), and the report says what it is.
+    # the frames' height (a multiple of its 32-px stride), and the report says what it is.
     assert "The encoder is efficientnet-lite0, ImageNet-supervised, not the paper's DINOv3" in text
     assert "The encoder was random-initialised" not in text
     assert "## The steps (run them on your own LeRobot dataset)" in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["random_init"] is False
     assert summary["encoder"].startswith("efficientnet-lite0 weights ")
-    assert "ImageNet-1k supervised" in summary["encoder"] and ", 96 px," in summary["encoder"]
-    store_encoder = json.loads((out / "store" / "meta.json").read_text())["encoder"]
-    assert store_encoder["family"] == "efficientnet-lite0" and store_encoder["resolution"] == 96
+    assert "ImageNet-1k supervised" in summary["encoder"] and f", {px} px," in summary["encoder"]
+    store_meta = json.loads((out / "store" / "meta.json").read_text())
+    store_encoder = store_meta["encoder"]
+    assert store_encoder["family"] == "efficientnet-lite0" and store_encoder["resolution"] == px
+    assert store_meta["sources"][0]["fps"] == size.fps  # the dataset at the size's frame rate
     names = [s["name"] for s in summary["steps"]]
     assert names == ["sim", "extract", "train", "eval", "weights-vf-mask", "weights-awr",
                      "export", "serve", "replay"]  # fmt: skip
     metrics = json.loads((out / "run" / "eval" / "metrics.json").read_text())
     assert metrics["alert"]["threshold"] is not None
     preds = pq.read_table(out / "run" / "eval" / "predictions.parquet")
-    assert preds.num_rows == json.loads((out / "store" / "meta.json").read_text())["n_rows"]
+    assert preds.num_rows == store_meta["n_rows"]
     for scheme in ("vf-mask", "awr"):
         side = pq.read_table(out / f"weights-{scheme}.parquet")
         assert {"index", "episode_index", "frame_index", "weight"} <= set(side.column_names)

@@ -50,6 +50,7 @@ class DemoSize:
     episodes: int = 32
     height: int = 120
     width: int = 160
+    fps: int = 10  # the simulated dataset's frame rate (`vf sim --fps`; rows are every 0.5 s)
     resolution: int | None = None  # None: `default_resolution` for the demo's encoder
     epochs: int = 40
     # A small dataset gives few steps per epoch (32 episodes: about 6), so the demo trains at a
@@ -242,7 +243,9 @@ def run_demo(demo: Demo, force: bool = False) -> Path:
     t_start = time.perf_counter()
     demo.run(Step("sim", ["sim", "--task", "transfer-cube", "--out", str(dataset),
                           "--episodes", str(s.episodes), "--height", str(s.height),
-                          "--width", str(s.width)]),
+                          "--width", str(s.width),
+                          # vf sim's own default left out: a demo made before is still current
+                          *(["--fps", str(s.fps)] if s.fps != 10 else [])]),
              output=dataset, force=["--force"])  # fmt: skip
     resolution = s.resolution or default_resolution(demo.encoder, demo.random_init, s.height)
     enc = ["--encoder", demo.encoder]
