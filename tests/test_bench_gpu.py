@@ -91,26 +91,37 @@ def column(header: list[str], rows: list[list[str]], name: str) -> list[str]:
     return [r[header.index(name)] for r in rows]
 
 
-@pytest.fixture(scope="module")
-def toy_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bench-gpu")
-    proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--toy", "--out", str(out)],
-        cwd=ROOT, env=env(), capture_output=True, text=True, timeout=900,
-    )  # fmt: skip
-    return out, proc
+def toy_run_in_process(out: Path, only: str, monkeypatch) -> str:
+    """`bench_gpu.py --toy --out OUT --only ONLY` in this process (its `main`): what it printed.
+    torch sees no CUDA, as the subprocess's CUDA_VISIBLE_DEVICES= makes it; the toy run sets torch
+    to one thread, which is undone after it."""
+    import contextlib
+    import io
+
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    threads = torch.get_num_threads()
+    printed = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(printed):
+            code = G.main(["--toy", "--out", str(out), "--only", only])
+    finally:
+        torch.set_num_threads(threads)
+    assert code == 0, printed.getvalue()[-3000:]
+    return printed.getvalue()
 
 
-@pytest.mark.slow
-@pytest.mark.torch
-def test_toy_run_writes_every_table_with_positive_finite_figures(toy_run):
-    out, proc = toy_run
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "tables in" in proc.stdout
+def check_tables(out: Path, stdout: str, names: list[str]) -> None:
+    """The tables of a toy run of the benchmarks `names`: each written, in the combined file, with
+    its header, its baseline at 1.00x and finite positive figures."""
+    assert "tables in" in stdout
     readme = (out / "README.md").read_text()
     assert "watchdog" not in readme and "not run" not in readme, readme[:2000]
-    texts = {name: (out / f"{name}.md").read_text() for name in TABLES}
-    for name, (header, numeric) in TABLES.items():
+    texts = {name: (out / f"{name}.md").read_text() for name in names}
+    assert not {f"{b}.md" for b in G.BENCHMARKS if b not in names} & {p.name for p in out.iterdir()}
+    for name in names:
+        header, numeric = TABLES[name]
         text = texts[name]
         assert "Command: `python experiments/bench_gpu.py --toy" in text, name
         assert "Devices: torch " in text, name
@@ -127,33 +138,65 @@ def test_toy_run_writes_every_table_with_positive_finite_figures(toy_run):
                 x = first_number(row[header.index(col)])
                 assert x is not None and math.isfinite(x) and x > 0, (name, col, row)
 
-    # The training step: every variant in the order run (the matched pairs first), the baseline
-    # at 1.00x, JAX float32 against its pair (the baseline itself) alike in both ratio columns.
-    header, rows = table_of(texts["train_step"])
-    assert [r[0] for r in rows] == [v[0] for v in G.TRAIN_VARIANTS]
-    assert column(header, rows, "x PyTorch float32")[0] == "1.00x"
-    jax_f32 = rows[1]
-    assert jax_f32[0] == "JAX float32 (`highest`)"
-    assert jax_f32[header.index("x PyTorch same precision")] == jax_f32[3]
-    assert first_number(jax_f32[header.index("TFLOP/s")]) > 0
-    assert "JAX's first call of its epoch program" in texts["train_step"]
-    # The sweep: the one run (the baseline) at 1.00x, then each S of the toy shapes.
-    header, rows = table_of(texts["sweep"])
-    assert column(header, rows, "S") == ["1 (one run: the baseline)", "2"]
-    assert column(header, rows, "vmapped / one run")[0] == "1.00x"
-    assert "the median of 2 calls" in texts["sweep"]
-    # The encoder: every path but TF32 (CUDA only), the per-view baseline at 1.00x, every tick.
-    header, rows = table_of(texts["encoder"])
-    assert [r[1] == "n/a (CUDA only)" for r in rows] == [False, False, True, False]
-    assert column(header, rows, "x per-view (p50)")[0] == "1.00x"
-    assert "random-initialised" in texts["encoder"]
-    assert f"{G.TOY.ticks} ticks after" in texts["encoder"]
-    # The server's baseline is the encoder table's per-view tick.
-    p50 = column(header, rows, "p50 ms")[0]
-    assert f"({p50} ms p50)" in texts["serve_tick"], texts["serve_tick"]
-    epochs = dict(table_of(texts["epochs_100"])[1])
-    assert epochs["epochs run"].startswith("3 of 3"), epochs
-    assert "validation included" in texts["epochs_100"]
+    if "train_step" in names:
+        # The training step: every variant in the order run (the matched pairs first), the
+        # baseline at 1.00x, JAX float32 against its pair (the baseline itself) alike in both
+        # ratio columns.
+        header, rows = table_of(texts["train_step"])
+        assert [r[0] for r in rows] == [v[0] for v in G.TRAIN_VARIANTS]
+        assert column(header, rows, "x PyTorch float32")[0] == "1.00x"
+        jax_f32 = rows[1]
+        assert jax_f32[0] == "JAX float32 (`highest`)"
+        assert jax_f32[header.index("x PyTorch same precision")] == jax_f32[3]
+        assert first_number(jax_f32[header.index("TFLOP/s")]) > 0
+        assert "JAX's first call of its epoch program" in texts["train_step"]
+    if "sweep" in names:
+        # The sweep: the one run (the baseline) at 1.00x, then each S of the toy shapes.
+        header, rows = table_of(texts["sweep"])
+        assert column(header, rows, "S") == ["1 (one run: the baseline)", "2"]
+        assert column(header, rows, "vmapped / one run")[0] == "1.00x"
+        assert "the median of 2 calls" in texts["sweep"]
+    if "encoder" in names:
+        # The encoder: every path but TF32 (CUDA only), the per-view baseline at 1.00x, every
+        # tick.
+        header, rows = table_of(texts["encoder"])
+        assert [r[1] == "n/a (CUDA only)" for r in rows] == [False, False, True, False]
+        assert column(header, rows, "x per-view (p50)")[0] == "1.00x"
+        assert "random-initialised" in texts["encoder"]
+        assert f"{G.TOY.ticks} ticks after" in texts["encoder"]
+        if "serve_tick" in names:  # the server's baseline is the encoder table's per-view tick
+            p50 = column(header, rows, "p50 ms")[0]
+            assert f"({p50} ms p50)" in texts["serve_tick"], texts["serve_tick"]
+    if "epochs_100" in names:
+        epochs = dict(table_of(texts["epochs_100"])[1])
+        assert epochs["epochs run"].startswith("3 of 3"), epochs
+        assert "validation included" in texts["epochs_100"]
+
+
+@pytest.mark.slow
+@pytest.mark.long
+@pytest.mark.torch
+def test_toy_run_writes_every_table_with_positive_finite_figures(tmp_path):
+    """The whole toy run as `make bench-gpu` runs it: its own process, every benchmark."""
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--toy", "--out", str(tmp_path)],
+        cwd=ROOT, env=env(), capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    check_tables(tmp_path, proc.stdout, list(G.BENCHMARKS))
+
+
+@pytest.mark.slow
+@pytest.mark.torch
+def test_toy_serving_benchmarks_write_their_tables_in_process(tmp_path, monkeypatch):
+    """The short form of the toy run: the serving benchmarks (the encoder's paths, then the real
+    server, whose baseline is the encoder table's tick) through `main`, `--only` and the combined
+    file, in this process. The training benchmarks' tables (JAX epoch programs to trace, most of
+    the whole run's time) are the long form's; `vfjax.run.fit` through `epochs_100` is also run
+    by test_a_spent_allotment_stops_the_epochs_and_says_so."""
+    pytest.importorskip("torch")
+    stdout = toy_run_in_process(tmp_path, "encoder,serve_tick", monkeypatch)
+    check_tables(tmp_path, stdout, ["encoder", "serve_tick"])
 
 
 @pytest.mark.torch

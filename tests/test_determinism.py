@@ -1,9 +1,10 @@
 """Same seed, same result: a run repeated in a fresh process is bit for bit the same; the mapped and vmapped member forms agree to float reassociation; bf16 matmuls stay within
 a stated tolerance of float32 (docs/reliability.md, "Same seed, same result").
 
-Tolerances, measured on the tiny model, two seeds, three epochs of the toy corpus: a repeated
-run 0 (exactly equal, in the same process or another), map against vmap 3e-7 relative (the order of additions differs), bf16
-against float32 4e-3 relative. The tests hold them to 0, 1e-5 and 2e-2.
+Tolerances, measured on the tiny model, two seeds, three epochs of 16 episodes of the toy
+corpus: a repeated run 0 (exactly equal, in the same process or another), map against vmap
+3e-7 relative (the order of additions differs), bf16 against float32 4e-3 relative; at the
+tests' two epochs of 8 episodes: 0, 8e-8 and 8e-4. The tests hold them to 0, 1e-5 and 2e-2.
 """
 
 import json
@@ -23,7 +24,11 @@ from vfjax.sweep import member_hparams
 from vfjax.train import stack_members
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = ["train.max_epochs=3", "train.patience=3", "train.lr=0.001"]
+# Two epochs (the second starts from the first's state, so a difference carried over from an
+# epoch shows) of eight episodes: the same code paths as a longer run, at a third of its cost.
+EPOCHS = 2
+N_EPISODES = 8
+BASE = [f"train.max_epochs={EPOCHS}", f"train.patience={EPOCHS}", "train.lr=0.001"]
 SEEDS = (0, 1)
 
 FRESH = """
@@ -36,7 +41,7 @@ print(json.dumps(curves({sets!r}, {out!r})))
 
 def curves(sets: list[str], out: str) -> list[list[float]]:
     """(val_mse, loss) of every history row of a two-seed run of the tiny model."""
-    corpus, anns = toy_corpus(n_episodes=16)
+    corpus, anns = toy_corpus(n_episodes=N_EPISODES)
     cfg = override(get_config("tiny"), BASE + sets)
     data, split = build_train_data(corpus, anns, cfg, 4)
     members = stack_members([member_hparams(cfg, {"seed": s}) for s in SEEDS])
@@ -71,7 +76,7 @@ def test_the_same_seed_gives_the_same_run_in_a_fresh_process(runs, tmp_path):
 
 @pytest.mark.slow
 def test_mapped_and_vmapped_members_agree(runs):
-    assert runs["map"].shape == runs["vmap"].shape == (3 * len(SEEDS), 2)
+    assert runs["map"].shape == runs["vmap"].shape == (EPOCHS * len(SEEDS), 2)
     np.testing.assert_allclose(runs["map"], runs["vmap"], rtol=1e-5)
 
 

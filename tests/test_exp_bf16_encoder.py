@@ -58,7 +58,15 @@ def _annotate(ann, episodes):
 
 
 @pytest.mark.slow
-def test_bf16_revalidation_of_a_run(shared_dir, tmp_path, capsys):
+@pytest.mark.parametrize(
+    "rerun",
+    [pytest.param(True, marks=pytest.mark.long, id="and-rerun"), pytest.param(False, id="once")],
+)
+def test_bf16_revalidation_of_a_run(shared_dir, tmp_path, capsys, rerun):
+    """One re-validation, then (long form) a second call that reuses the bf16 store on held-out
+    episodes of an experiment, then the refusal of a bf16 run. The short form leaves out the
+    second call: another `vf extract` process and two more evaluations, the resume of a store
+    that tests/test_extract_cli.py checks on its own."""
     from vfjax.formats.lerobot import read_lerobot_episodes
     from vfjax.formats.store import open_store
 
@@ -103,6 +111,12 @@ def test_bf16_revalidation_of_a_run(shared_dir, tmp_path, capsys):
         assert (out / f"eval-{name}" / "metrics.json").is_file()
     assert "0.99994" in report and "0.943 -> 0.942" in report
 
+    if rerun:
+        _rerun(run_dir, out, tmp_path, capsys)
+    _refused(run_dir, out, tmp_path, capsys)
+
+
+def _rerun(run_dir, out, tmp_path, capsys):
     # Run again: the complete bf16 store is kept, `vf extract` says so. Here on an
     # experiment's held-out episodes (its summary.json), as the paper's check is run on
     # exp_hil.py's held-out HIL set.
@@ -118,6 +132,8 @@ def test_bf16_revalidation_of_a_run(shared_dir, tmp_path, capsys):
         assert m["split"] == "heldout" and m["episodes"]["evaluated"] == 1
     assert "Evaluated on the held-out episodes of " in (out / "report.md").read_text()
 
+
+def _refused(run_dir, out, tmp_path, capsys):
     # A run whose store is bf16 already is refused: one line naming the store, exit code 2.
     bf16_run = tmp_path / "run-bf16"
     shutil.copytree(run_dir, bf16_run)

@@ -124,48 +124,71 @@ def test_views_and_annotations_start_from_the_dataset(shared_dir, tmp_path):
 # -------------------------------------------------------------------- the whole path, slow
 
 
-def _annotate(ann, episodes):
-    """The test's fixture annotations over `vf annotations init`'s template (see the module
-    docstring): episodes 3 and 7 failed, 5 recovered a mistake, 0-2, 4, 6 succeeded; 8-11 are
-    left unknown."""
+# The test's fixture annotations (see the module docstring) for the whole set and for the short
+# form's cut of its first six episodes: the episode that failed with a t_fail and a mistake
+# interval ("dropped the bottle"), the one that failed without ("missed the grasp"), the one
+# that recovered a mistake, the plain successes; every other episode is left unknown.
+FIXTURES = {
+    12: {"dropped": 3, "missed": 7, "recovered": 5, "success": (0, 1, 2, 4, 6)},  # 8-11 unknown
+    6: {"dropped": 3, "missed": 4, "recovered": 2, "success": (0, 1)},  # 5 unknown
+}
+
+
+def _annotate(ann, episodes, fx):
+    """The fixture `fx` (of FIXTURES) over `vf annotations init`'s template."""
     rows = list(csv.DictReader((ann / "intervals.csv").open()))
     fixture = {
-        3: ("failure", "4.0", "6.5", "dropped the bottle"),
-        7: ("failure", "", "", "missed the grasp"),
-        5: ("success", "1.0", "2.5", "regrasped the bottle"),
+        fx["dropped"]: ("failure", "4.0", "6.5", "dropped the bottle"),
+        fx["missed"]: ("failure", "", "", "missed the grasp"),
+        fx["recovered"]: ("success", "1.0", "2.5", "regrasped the bottle"),
     }
     for r in rows:
         e = int(r["episode"])
         if e in fixture:
             r["outcome"], r["start_1"], r["end_1"], r["reason"] = fixture[e]
-        elif e in (0, 1, 2, 4, 6):
+        elif e in fx["success"]:
             r["outcome"] = "success"
     with (ann / "intervals.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    t_fail = round(episodes[3].duration_s - 3.0, 2)
+    t_fail = round(episodes[fx["dropped"]].duration_s - 3.0, 2)
     (ann / "failures.csv").write_text(
-        f"episode,t_fail,stages_done,reason\n3,{t_fail},,dropped the bottle\n"
+        f"episode,t_fail,stages_done,reason\n{fx['dropped']},{t_fail},,dropped the bottle\n"
     )
 
 
 @pytest.mark.slow
-def test_the_whole_job_on_a_robot_of_its_own(shared_dir, tmp_path, vf_exe):
+@pytest.mark.parametrize(
+    "n_episodes",
+    [pytest.param(12, marks=pytest.mark.long, id="whole-set"), pytest.param(6, id="six-episodes")],
+)
+def test_the_whole_job_on_a_robot_of_its_own(shared_dir, tmp_path, vf_exe, n_episodes):
+    """Every command of the job on the set (long form: all 12 episodes) or on its first six
+    (the short form, with tests/test_exp_bf16_encoder.py's cut: the same files, the meta cut):
+    the same commands, flags and fixture kinds; extraction, which costs per episode, at half."""
+    from test_exp_bf16_encoder import _first_episodes
+
     from vfjax.formats.lerobot import read_lerobot_episodes
 
+    fx = FIXTURES[n_episodes]
     data = shared_dir / G1
+    if n_episodes < 12:
+        data = _first_episodes(data, tmp_path / "g1", n_episodes)
+    frames = json.loads((data / "meta" / "info.json").read_text())["total_frames"]
+    assert n_episodes < 12 or frames == 4489
     ann, task = tmp_path / "annotations", tmp_path / "task.toml"
     ok = lambda res: res.exit_code == 0 or pytest.fail(res.output)  # noqa: E731
 
     ok(run("views", "init", data, "--out", tmp_path / "views.toml"))
     ok(run("task", "init", "--out", task, "--name", "pick-bottle", "--stages", "reach,grasp,lift"))
     ok(run("annotations", "init", data, "--annotations", ann))
-    _annotate(ann, read_lerobot_episodes(data))
+    _annotate(ann, read_lerobot_episodes(data), fx)
     res = run("annotations", "check", data, "--annotations", ann, "--task-file", task)
     ok(res)
     assert "task 'pick-bottle' (3 stages)" in res.stdout
-    assert "outcome known: 8 (6 success, 2 failure)" in res.stdout
+    n_success = len(fx["success"]) + 1  # and the recovered one
+    assert f"outcome known: {n_success + 2} ({n_success} success, 2 failure)" in res.stdout
     assert "failures by stages done: 1: 1, 2: 1" in res.stdout
 
     store = tmp_path / "store"
@@ -213,8 +236,8 @@ def test_the_whole_job_on_a_robot_of_its_own(shared_dir, tmp_path, vf_exe):
     ok(run("weights", run_dir, "--dataset", data, "--scheme", "vf-mask", "--out", sidecar,
            "--v-bin-threshold", "0.5", "--fill"))  # fmt: skip
     table = pq.read_table(sidecar)
-    assert table.num_rows == 4489  # every frame of the dataset, keyed as LeRobot's frame table
-    assert table.column("index").to_pylist() == list(range(4489))
+    assert table.num_rows == frames  # every frame of the dataset, keyed as LeRobot's frame table
+    assert table.column("index").to_pylist() == list(range(frames))
 
     export = tmp_path / "critic"
     res = run("export", run_dir, "--out", export)
