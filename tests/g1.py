@@ -10,8 +10,8 @@ and renamed once complete, so that no reader ever sees half a store. A test read
 writes into it. Its extraction takes minutes on a small CPU: a test that uses it is `slow`.
 
 tests/test_own_robot.py and tests/test_exp_bf16_encoder.py extract the set themselves, to other
-stores: the views `vf views init` writes and the source tag `rollout` (the user's path), and the
-set's first three episodes.
+stores: the views `vf views init` writes and the source tag `rollout` (the user's path); the
+first at the set's first six episodes (all twelve in its long form), the second at its first three.
 
 A module takes it with `from g1 import g1_store_fixture` (pytest finds a fixture imported into a
 test module's namespace; the function's own name is not the fixture's, so that a test's

@@ -241,9 +241,9 @@ def test_cuda_jax_is_the_gpu_extra_at_the_locked_jax_and_only_setup_gpu_installs
     )
     make = (ROOT / "Makefile").read_text()
     syncs = re.findall(r"^\t\$\(UV\) sync (.*)$", make, re.M)
-    assert "--frozen --all-extras --no-extra gpu" in syncs  # make setup: no CUDA JAX
+    assert "--frozen --compile-bytecode --all-extras --no-extra gpu" in syncs  # no CUDA JAX
     setup_gpu = re.search(r"^setup-gpu: \$\(STAMP\)\n((?:\t.*\n)+)", make, re.M)[1]
-    assert "\t$(UV) sync --frozen --all-extras\n" in setup_gpu, setup_gpu
+    assert "\t$(UV) sync --frozen --compile-bytecode --all-extras\n" in setup_gpu, setup_gpu
     assert re.search(r"^bench-gpu: setup-gpu$", make, re.M)
 
 
