@@ -22,9 +22,20 @@ def _entries(cache):
     return {p.name: (p.stat().st_size, p.stat().st_mtime_ns) for p in cache.iterdir()}
 
 
+# The short form trains one epoch on eight episodes (every program of a run is compiled in its
+# first epoch: training, validation, keeping the best); the long form two on twelve.
+SIZES = [
+    pytest.param(1, 8, id="short"),
+    pytest.param(2, 12, id="full", marks=pytest.mark.long),
+]
+
+
 @pytest.mark.slow
-def test_a_second_identical_vf_train_loads_every_program_from_the_cache(vf_exe, tmp_path):
-    corpus, anns = toy_corpus(n_episodes=12)
+@pytest.mark.parametrize("epochs, n_episodes", SIZES)
+def test_a_second_identical_vf_train_loads_every_program_from_the_cache(
+    vf_exe, tmp_path, epochs, n_episodes
+):
+    corpus, anns = toy_corpus(n_episodes=n_episodes)
     toy_store(tmp_path / "store", corpus)
     toy_annotations(tmp_path / "annotations", corpus, anns)
     cache = tmp_path / "jax-cache"
@@ -45,7 +56,9 @@ def test_a_second_identical_vf_train_loads_every_program_from_the_cache(vf_exe, 
     def train(out):
         cmd = [
             vf_exe, "train", tmp_path / "store", "--out", out, "--annotations",
-            tmp_path / "annotations", "--config", "tiny", "--set", "train.max_epochs=2",
+            tmp_path / "annotations", "--config", "tiny", "--set", f"train.max_epochs={epochs}",
+            # tiny's one warm-up epoch must be shorter than the run: none in a run of one epoch
+            "--set", f"train.warmup_epochs={min(1, epochs - 1)}",
             "--set", "data.task=sandwich", "--no-tensorboard",
         ]  # fmt: skip
         res = subprocess.run(

@@ -144,8 +144,9 @@ def test_bf16_matmuls_stay_close_to_float32_with_float32_gradients():
         v_mc, v_bin = ValueFormer(c).apply({"params": params}, *x)
         return jnp.mean(v_mc**2 + v_bin**2)
 
-    l32, g32 = jax.value_and_grad(loss)(params, cfg)
-    l16, g16 = jax.value_and_grad(loss)(params, bf)
+    # jitted, as training runs it (op by op, the model is hundreds of dispatches)
+    l32, g32 = jax.jit(jax.value_and_grad(lambda p: loss(p, cfg)))(params)
+    l16, g16 = jax.jit(jax.value_and_grad(lambda p: loss(p, bf)))(params)
     assert float(l16) == pytest.approx(float(l32), rel=0.05)
     for a, b in zip(jax.tree.leaves(g32), jax.tree.leaves(g16), strict=True):
         assert b.dtype == jnp.float32

@@ -270,7 +270,12 @@ def test_the_client_installs_without_jax_or_torch(wheel, tmp_path):
 
 
 @pytest.mark.slow
-def test_the_wheel_with_jax_runs_a_named_sweep_from_a_fresh_venv(wheel, tmp_path):
+@pytest.mark.parametrize(
+    # the named sweep's five members on a corpus of 8 episodes; the long form on the toy's 24
+    "n_episodes",
+    [pytest.param(8, id="short"), pytest.param(24, id="full", marks=pytest.mark.long)],
+)
+def test_the_wheel_with_jax_runs_a_named_sweep_from_a_fresh_venv(wheel, tmp_path, n_episodes):
     from toy import toy_corpus, toy_store
 
     from vfjax.formats.annotations import EpisodeInfo, write_annotations
@@ -279,7 +284,7 @@ def test_the_wheel_with_jax_runs_a_named_sweep_from_a_fresh_venv(wheel, tmp_path
     venv = _venv(wheel, tmp_path, "jax")
     outside = tmp_path / "elsewhere"
     outside.mkdir()
-    corpus, anns = toy_corpus()
+    corpus, anns = toy_corpus(n_episodes=n_episodes)
     toy_store(tmp_path / "store", corpus)
     infos = {
         r.episode: EpisodeInfo(r.episode, r.duration_s, None, r.source) for r in corpus.episodes

@@ -27,19 +27,31 @@ def toy():
     return toy_corpus(n_episodes=16)
 
 
+# The short form trains two epochs (one program for both is the claim), the long form three.
+EPOCHS = [pytest.param(2, id="short"), pytest.param(3, id="full", marks=pytest.mark.long)]
+
+
 @pytest.mark.slow
+@pytest.mark.parametrize("epochs", EPOCHS)
 @pytest.mark.parametrize("strategy", ["vmap", "map"])
 def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(
-    toy, tmp_path, strategy
+    toy, tmp_path, strategy, epochs, monkeypatch
 ):
+    import vfjax.sweep as S
+
     corpus, anns = toy
-    cfg = override(CFG, [f"train.members={strategy}"])
+    cfg = override(CFG, [f"train.members={strategy}", f"train.max_epochs={epochs}"])
     sweep = Sweep(
         "ablation",
         "five shapes",
         (Group("shapes", members=tuple({"shape": s} for s in ABLATION_SHAPES)),),
     )
+    # The sweep's own fit, its result kept (what a second fit of the five would return)
+    results = []
+    real_fit = S.fit
+    monkeypatch.setattr(S, "fit", lambda *a, **k: results.append(real_fit(*a, **k)) or results[-1])
     rows = run_sweep(sweep, cfg, corpus, anns, 4, tmp_path / "sweep", log=lambda s: None)
+    monkeypatch.undo()
     assert [r["shape"] for r in rows] == list(ABLATION_SHAPES)
     assert (tmp_path / "sweep" / "results.csv").exists() and (
         tmp_path / "sweep" / "results.md"
@@ -49,8 +61,9 @@ def test_five_shape_ablation_is_one_program_and_member_i_equals_its_single_run(
 
     data, split = build_train_data(corpus, anns, cfg, 4)
     hps = [member_hparams(cfg, {"shape": s}) for s in ABLATION_SHAPES]
-    together = fit(cfg, data, split, stack_members(hps), tmp_path / "all", log=lambda s: None)
-    assert together.n_traces == 1  # three epochs, five shapes, one compiled program
+    (together,) = results  # one fit: the five shapes in one run
+    assert together.epochs_run == epochs
+    assert together.n_traces == 1  # every epoch, five shapes, one compiled program
     i = 2  # cliff
     alone = fit(cfg, data, split, stack_members([hps[i]]), tmp_path / "one", log=lambda s: None)
     got = [h["val_mse"] for h in together.history if h["member"] == i]
@@ -68,7 +81,7 @@ from vfjax.data import build_train_data
 from vfjax.run import fit
 from vfjax.sweep import member_hparams
 from vfjax.train import stack_members
-cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+cfg = override(get_config("tiny"), {train!r})
 corpus, anns = toy_corpus(n_episodes=16)
 data, split = build_train_data(corpus, anns, cfg, 4)
 hps = stack_members([member_hparams(cfg, {{"seed": s}}) for s in (0, 1)])
@@ -77,8 +90,23 @@ print(json.dumps({{"devices": jax.device_count(), "mse": res.best_val_mse}}))
 """
 
 
+# Epochs of the runs below: one in the short form (training, validation and a checkpoint, each
+# sharded), two in the long form.
+SHORT_LONG = [pytest.param(1, id="short"), pytest.param(2, id="full", marks=pytest.mark.long)]
+
+
+def train_settings(epochs):
+    # tiny's one warm-up epoch must be shorter than the run: none in a run of one epoch
+    return [
+        f"train.max_epochs={epochs}",
+        f"train.warmup_epochs={min(1, epochs - 1)}",
+        "train.lr=0.001",
+    ]
+
+
 @pytest.mark.slow
-def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
+@pytest.mark.parametrize("epochs", SHORT_LONG)
+def test_members_shard_over_fake_cpu_devices(toy, tmp_path, epochs):
     path = os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])
     env = dict(
         os.environ,
@@ -86,14 +114,14 @@ def test_members_shard_over_fake_cpu_devices(toy, tmp_path):
         JAX_PLATFORMS="cpu",
         PYTHONPATH=path.rstrip(os.pathsep),
     )
-    code = SHARDED.format(out=str(tmp_path / "sharded"))
+    code = SHARDED.format(out=str(tmp_path / "sharded"), train=train_settings(epochs))
     proc = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     sharded = json.loads(proc.stdout.strip().splitlines()[-1])
     assert sharded["devices"] == 2
-    cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+    cfg = override(get_config("tiny"), train_settings(epochs))
     corpus, anns = toy
     data, split = build_train_data(corpus, anns, cfg, 4)
     hps = stack_members([member_hparams(cfg, {"seed": s}) for s in (0, 1)])
@@ -116,7 +144,7 @@ def spy(*args, devices=None, **kwargs):  # the real fit, its devices and times n
     calls.append({{"ids": [d.id for d in devices or []], "t": [t0, time.monotonic()]}})
     return result
 S.fit = spy
-cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+cfg = override(get_config("tiny"), {train!r})
 corpus, anns = toy_corpus(n_episodes=16)
 sweep = Sweep("side", "two shapes", (
     Group("a", members=({{"seed": 0}}, {{"seed": 1}})),
@@ -135,7 +163,8 @@ print(json.dumps({{"devices": jax.device_count(), "side": side, "apart": calls,
 
 
 @pytest.mark.slow
-def test_groups_of_a_sweep_run_side_by_side_on_disjoint_devices(tmp_path):
+@pytest.mark.parametrize("epochs", SHORT_LONG)
+def test_groups_of_a_sweep_run_side_by_side_on_disjoint_devices(tmp_path, epochs):
     """Four (fake CPU) devices, two groups of two members with different static shapes: the two
     programs run at the same time, each on its own two devices, and give the results of the
     groups run one after another over all four."""
@@ -146,7 +175,7 @@ def test_groups_of_a_sweep_run_side_by_side_on_disjoint_devices(tmp_path):
         JAX_PLATFORMS="cpu",
         PYTHONPATH=path.rstrip(os.pathsep),
     )
-    code = SIDE_BY_SIDE.format(out=str(tmp_path))
+    code = SIDE_BY_SIDE.format(out=str(tmp_path), train=train_settings(epochs))
     proc = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
     )
@@ -170,7 +199,7 @@ from toy import toy_corpus
 from vfjax.config import get_config, override
 from vfjax.sweep import run_sweep
 from vfjax.sweeps import Group, Sweep
-cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+cfg = override(get_config("tiny"), {train!r})
 corpus, anns = toy_corpus(n_episodes=16)
 sweep = Sweep("hosts", "two processes", (
     Group("two", members=({{"seed": 0}}, {{"seed": 1}})),
@@ -183,7 +212,8 @@ print(json.dumps({{"devices": jax.device_count(), "process": jax.process_index()
 
 
 @pytest.mark.slow
-def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp_path):
+@pytest.mark.parametrize("epochs", SHORT_LONG)
+def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp_path, epochs):
     """Two processes on this machine (one CPU device each, gloo collectives), as two hosts would
     run: the two-member group sharded over both, the three-member one replicated (3 does not
     divide over 2 devices); every process's results equal the single-process sweep's (validation
@@ -193,7 +223,9 @@ def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=path.rstrip(os.pathsep))
     env.pop("XLA_FLAGS", None)
     out = tmp_path / "hosts"
-    code = DISTRIBUTED.format(coordinator=f"127.0.0.1:{free_port()}", out=str(out))
+    code = DISTRIBUTED.format(
+        coordinator=f"127.0.0.1:{free_port()}", out=str(out), train=train_settings(epochs)
+    )
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", code, str(i)],
@@ -214,7 +246,7 @@ def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp
 
     from vfjax.sweeps import Group, Sweep
 
-    cfg = override(get_config("tiny"), ["train.max_epochs=2", "train.lr=0.001"])
+    cfg = override(get_config("tiny"), train_settings(epochs))
     corpus, anns = toy
     sweep = Sweep(
         "hosts",
@@ -238,7 +270,7 @@ def test_a_sweep_over_two_jax_processes_equals_the_single_process_sweep(toy, tmp
 
     for group, n, c in (("two", 2, cfg), ("three", 3, override(cfg, ["model.seq_len=4"]))):
         hist = (out / group / "chunk-0" / "history.csv").read_text().splitlines()
-        assert len(hist) == 1 + 2 * n  # two epochs of every member, written once
+        assert len(hist) == 1 + epochs * n  # every epoch of every member, written once
         a = load_best_params(out / group / "chunk-0", c, n)
         b = load_best_params(tmp_path / "one" / group / "chunk-0", c, n)
         for x, y in zip(jax_leaves(a), jax_leaves(b), strict=True):
