@@ -40,10 +40,16 @@ from vfjax.rundir import (
     ASSETS_FILE,
     CHECKPOINTS_DIR,
     CONFIG_FILE,
+    DAMAGED_DIR,
+    DIGESTS_FILE,
     HISTORY_COLUMNS,
     HISTORY_FILE,
     TENSORBOARD_DIR,
     WANDB_DIR,
+    checkpoint_damage,
+    checkpoint_steps,
+    record_digests,
+    set_aside,
     write_run_files,
 )
 from vfjax.train import HParams, make_train, member_records
@@ -61,8 +67,9 @@ _ORBAX = threading.RLock()
 
 # What a run directory holds before its first checkpoint (and the atomic writes' temporaries).
 RUN_FILES = {
-    *(n + s for n in (CONFIG_FILE, ASSETS_FILE, HISTORY_FILE) for s in ("", atomic.TMP_SUFFIX)),
-    CHECKPOINTS_DIR, TENSORBOARD_DIR, WANDB_DIR,
+    *(n + s for n in (CONFIG_FILE, ASSETS_FILE, HISTORY_FILE, DIGESTS_FILE)
+      for s in ("", atomic.TMP_SUFFIX)),
+    CHECKPOINTS_DIR, TENSORBOARD_DIR, WANDB_DIR, DAMAGED_DIR,
 }  # fmt: skip
 
 
@@ -388,9 +395,10 @@ def fit(
         jax.eval_shape(init, members),
     )
     if resuming:
+        step = _newest_intact(out, manager, log)
         with _ORBAX:
             restored = manager.restore(
-                manager.latest_step(),
+                step,
                 args=ocp.args.Composite(
                     state=ocp.args.StandardRestore(abstract_state),
                     best=ocp.args.StandardRestore(abstract_state.params),
@@ -478,6 +486,7 @@ def fit(
                 )
                 manager.wait_until_finished()
             if primary:
+                record_digests(out)  # what tells this checkpoint damaged later from intact
                 atomic.write_text(out / HISTORY_FILE, _history_csv(meta["history"]))
                 curves.log(rows)  # the rows just written to history.csv, nothing recomputed
             i = int(np.argmin(meta["best_score"]))
@@ -499,6 +508,26 @@ def fit(
         with _ORBAX:
             manager.close()
     return _result(out, meta, traces[0], select_on)
+
+
+def _newest_intact(out: Path, manager, log) -> int:
+    """The newest checkpoint of `out` whose files are those that were saved; each damaged one
+    newer than it is set aside (damaged-checkpoints/, kept) and said so."""
+    for step in checkpoint_steps(out):
+        damage = checkpoint_damage(out, step)
+        if damage is None:
+            return step
+        _agree(f"setting aside checkpoint {step}", lambda s=step: bool(set_aside(out, s)))
+        log(
+            f"warning: {out}'s checkpoint of epoch {step} is damaged ({damage}); it is set "
+            f"aside in {out / DAMAGED_DIR}, and the run resumes from the one before it"
+        )
+        with _ORBAX:
+            manager.reload()
+    raise VfError(
+        f"{out}: no intact checkpoint to resume from (each was damaged on disk and is set aside "
+        f"in {out / DAMAGED_DIR}); start the run over with --force"
+    )
 
 
 def _catch_up(out: Path, cfg: Config, records: list, history: list, logs: Logs) -> None:
@@ -540,9 +569,19 @@ def load_best_params(run_dir: Path, cfg: Config, n_members: int = 1):
         lambda x: jax.ShapeDtypeStruct((n_members, *x.shape), x.dtype, sharding=_one_device()),
         one,
     )
+    step = manager.latest_step()
+    damage = checkpoint_damage(run_dir, step) if step is not None else None
+    if damage is not None:
+        with _ORBAX:
+            manager.close()
+        raise VfError(
+            f"{run_dir}: its latest checkpoint (epoch {step}) is damaged: {damage}; "
+            f"`vf train ... --out {run_dir} --resume` sets it aside and resumes from the one "
+            "before it"
+        )
     with _ORBAX:
         restored = manager.restore(
-            manager.latest_step(), args=ocp.args.Composite(best=ocp.args.StandardRestore(abstract))
+            step, args=ocp.args.Composite(best=ocp.args.StandardRestore(abstract))
         )
         manager.close()
     return restored.best

@@ -7,6 +7,11 @@ weights: its files and their one reader (docs/training.md).
                         directories, the split, each member's hyperparameters
     history.csv         one line per member and epoch (`HISTORY_COLUMNS`)
     checkpoints/N/      Orbax: `state` (to resume), `best` (inference parameters), `meta`
+    checkpoint_digests.json   the sha256 of every file of each checkpoint, written once Orbax
+                        has finished it: what tells a checkpoint damaged on disk (a flipped
+                        byte, a truncated file) from an intact one (`checkpoint_damage`)
+    damaged-checkpoints/N/    a damaged checkpoint, set aside when `--resume` went back to the
+                        newest intact one
     tensorboard/member-K/   history.csv's numbers as TensorBoard event files (`vfjax.curves`)
     wandb/              W&B's runs, one per member, with `vf train --wandb`
 
@@ -16,7 +21,10 @@ run's records costs nothing; the checkpoint itself is restored by `vfjax.run.loa
 
 from __future__ import annotations
 
+import hashlib
 import json
+import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +39,8 @@ HISTORY_FILE = "history.csv"
 CHECKPOINTS_DIR = "checkpoints"
 TENSORBOARD_DIR = "tensorboard"
 WANDB_DIR = "wandb"  # wandb's own name for the folder it makes in the directory it is given
+DIGESTS_FILE = "checkpoint_digests.json"
+DAMAGED_DIR = "damaged-checkpoints"
 HISTORY_COLUMNS = (
     "epoch", "member", "loss", "loss_mc", "loss_bin",
     "val_mse", "val_mae", "val_loss_mc", "val_loss_bin", "windows_per_s",
@@ -138,3 +148,89 @@ def load_run(run_dir: str | Path, *, need_checkpoint: bool = True) -> RunInfo:
     if not isinstance(assets, dict):
         raise RunDirError(f"{run_dir}/{ASSETS_FILE}: not a JSON object")
     return RunInfo(run_dir, cfg, assets)
+
+
+# ------------------------------------------------------------------ checkpoints' integrity
+# Orbax checks a checkpoint's structure but not its bytes: a flipped byte in an array's chunk is
+# read back as another number. So once a checkpoint is finished, the sha256 of each of its files
+# goes into checkpoint_digests.json (each checkpoint's digests written once, never recomputed,
+# so damage after the save is never taken in), and a checkpoint is checked against them before
+# it is restored. A checkpoint without digests (one from a version before them, or one whose
+# digests a kill prevented) cannot be checked and is trusted; a file missing, added or
+# different is damage.
+
+
+def checkpoint_steps(run_dir: Path) -> list[int]:
+    """The finished checkpoints of a run, newest first."""
+    ckpt = Path(run_dir) / CHECKPOINTS_DIR
+    if not ckpt.is_dir():
+        return []
+    return sorted(
+        (int(p.name) for p in ckpt.iterdir() if p.is_dir() and p.name.isdigit()), reverse=True
+    )
+
+
+def _file_digests(step_dir: Path) -> dict[str, str]:
+    out = {}
+    for path in sorted(step_dir.rglob("*")):
+        if path.is_file():
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            out[path.relative_to(step_dir).as_posix()] = h.hexdigest()
+    return out
+
+
+def _read_digests(run_dir: Path) -> dict[str, dict[str, str]]:
+    try:
+        digests = json.loads((Path(run_dir) / DIGESTS_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+    return digests if isinstance(digests, dict) else {}
+
+
+def record_digests(run_dir: Path) -> None:
+    """Digests of each finished checkpoint that has none yet; those of checkpoints Orbax has
+    since deleted are dropped."""
+    run_dir = Path(run_dir)
+    old = _read_digests(run_dir)
+    steps = checkpoint_steps(run_dir)
+    new = {
+        str(s): old.get(str(s)) or _file_digests(run_dir / CHECKPOINTS_DIR / str(s)) for s in steps
+    }
+    if new != old:
+        atomic.write_json(run_dir / DIGESTS_FILE, new)
+
+
+def checkpoint_damage(run_dir: Path, step: int) -> str | None:
+    """None for an intact checkpoint (or one without digests); else what is wrong with it, in
+    words that name the file."""
+    run_dir = Path(run_dir)
+    want = _read_digests(run_dir).get(str(step))
+    if not want:
+        return None
+    step_dir = run_dir / CHECKPOINTS_DIR / str(step)
+    have = _file_digests(step_dir)
+    for name in sorted(set(want) | set(have)):
+        where = step_dir / name
+        if name not in have:
+            return f"{where} is missing"
+        if name not in want:
+            return f"{where} was not in it when it was saved"
+        if have[name] != want[name]:
+            return f"{where} is not the file that was saved (its sha256 differs: damaged on disk)"
+    return None
+
+
+def set_aside(run_dir: Path, step: int) -> Path:
+    """Move a damaged checkpoint out of Orbax's way, into damaged-checkpoints/ (kept, not
+    deleted: nothing written is lost); returns where it went."""
+    run_dir = Path(run_dir)
+    dest = run_dir / DAMAGED_DIR / f"{step}-{time.strftime('%Y%m%d-%H%M%S')}"
+    dest.parent.mkdir(exist_ok=True)
+    shutil.move(str(run_dir / CHECKPOINTS_DIR / str(step)), dest)
+    digests = _read_digests(run_dir)
+    if digests.pop(str(step), None) is not None:
+        atomic.write_json(run_dir / DIGESTS_FILE, digests)
+    return dest
