@@ -37,6 +37,7 @@ from vfjax.formats.atomic import fsync_dir
 from vfjax.formats.store import (
     EPISODE_COLUMNS,
     EPISODE_MARKERS,
+    EVERY_CHUNK,
     JOURNAL_PREFIX,
     META_KEY,
     PLAN_KEY,
@@ -60,6 +61,8 @@ class ArrayDef:
         chunk = self.shape(self.chunk_rows)
         return {
             **array_spec(url, name),
+            # every chunk on disk, zeros included, so that a reader can refuse a missing one
+            "store_data_equal_to_fill_value": True,
             "metadata": {
                 "shape": self.shape(rows),
                 "data_type": self.dtype,
@@ -177,7 +180,10 @@ class StoreWriter:
             self.markers: dict[int, dict] = {}
         else:
             self._stores = {
-                name: ts.open(array_spec(where, name), open=True).result() for name in arrays
+                name: ts.open(
+                    {**array_spec(where, name), "store_data_equal_to_fill_value": True}, open=True
+                ).result()
+                for name in arrays
             }
             self.markers = self._read_markers()
 
@@ -257,6 +263,7 @@ class StoreWriter:
             **self.plan,
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "n_rows": n_rows,
+            EVERY_CHUNK: True,
             "arrays": {
                 name: {"dtype": d.dtype, "shape": d.shape(n_rows), "chunk_rows": d.chunk_rows}
                 for name, d in self.arrays.items()

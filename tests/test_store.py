@@ -7,6 +7,7 @@ no torch) and read them back with `vfjax.formats.store`.
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -200,3 +201,45 @@ def test_the_reader_imports_neither_torch_nor_jax():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
     assert out.stdout.strip() == "[]"
+
+
+def _chunk_files(url, name):
+    return sorted(p for p in (Path(url) / name / "c").rglob("*") if p.is_file())
+
+
+def test_a_chunk_deleted_or_cut_off_from_outside_is_refused_never_read_as_zeros(tmp_path):
+    """TensorStore stores no chunk equal to the fill value and reads an absent one as zeros:
+    the writer stores every chunk (a zero one included) and says so in the header, so a chunk
+    lost after the store was written is refused by name."""
+    url = str(tmp_path / "store")
+    w = StoreWriter(url, plan(), ARRAYS, sum(LENGTHS), False)
+    for e, n in enumerate(LENGTHS):
+        r = rows(e, n)
+        r["state"][:] = 0  # whole chunks of zeros: stored all the same
+        w.write_episode(e, r, record(e, n))
+    w.finalize()
+    assert S.open_store(url).meta[S.EVERY_CHUNK] is True
+    n_chunks = -(-sum(LENGTHS) // 8)  # state's 8-row chunks
+    assert len(_chunk_files(url, "state")) == n_chunks
+    np.testing.assert_array_equal(S.open_store(url).read("state"), 0)
+
+    _chunk_files(url, "state")[1].unlink()
+    with pytest.raises(S.StoreError, match=r"array 'state' cannot be read whole \(.*missing"):
+        S.open_store(url).load()
+    with pytest.raises(S.StoreError, match="extract it again"):
+        S.open_store(url).read("state", np.array([9]))
+
+    cut = _chunk_files(url, "features")[0]
+    cut.write_bytes(cut.read_bytes()[:10])
+    with pytest.raises(S.StoreError, match=r"array 'features' cannot be read whole"):
+        S.open_store(url).read("features")
+
+
+def test_a_store_from_before_every_chunk_was_stored_reads_as_before(tmp_path):
+    url = str(tmp_path / "store")
+    write(url).finalize()
+    meta_path = Path(url) / S.META_KEY
+    meta = json.loads(meta_path.read_text())
+    del meta[S.EVERY_CHUNK]
+    meta_path.write_text(json.dumps(meta))
+    assert S.open_store(url).load()["episode"].tolist() == [0] * 5 + [1] * 3 + [2] * 7

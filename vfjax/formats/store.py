@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import tensorstore as ts
 
-from vfjax.formats.errors import VfError
+from vfjax.formats.errors import VfError, reason
 
 FORMAT = "vfjax-feature-store"
 FORMAT_VERSION = 1
@@ -82,9 +82,22 @@ def kvstore_spec(url: str | Path) -> ts.KvStore.Spec:
     return ts.KvStore.Spec({"driver": "file", "path": str(Path(text).expanduser().resolve()) + "/"})
 
 
-def array_spec(url: str | Path, name: str) -> dict[str, Any]:
-    """The zarr3 TensorStore spec of one array of a store."""
-    return {"driver": "zarr3", "kvstore": (kvstore_spec(url) / f"{name}/").to_json()}
+def array_spec(url: str | Path, name: str, every_chunk: bool = False) -> dict[str, Any]:
+    """The zarr3 TensorStore spec of one array of a store.
+
+    `every_chunk`: the array's every chunk is on disk (EVERY_CHUNK in its header), so a missing
+    one is an error, not zeros. TensorStore by default stores no chunk equal to the fill value
+    (zeros) and reads an absent chunk as zeros: a chunk deleted from outside (a copy cut off, a
+    file lost) would read as zero features without a word. The writer stores every chunk."""
+    spec = {"driver": "zarr3", "kvstore": (kvstore_spec(url) / f"{name}/").to_json()}
+    if every_chunk:
+        spec["fill_missing_data_reads"] = False
+    return spec
+
+
+# In meta.json: the writer stored every chunk of every array (zeros included), so a reader can
+# refuse a missing one. Stores written before it lack the key and are read as before.
+EVERY_CHUNK = "every_chunk_stored"
 
 
 def read_json(kv: ts.KvStore, key: str) -> dict[str, Any] | None:
@@ -148,19 +161,36 @@ class FeatureStore:
     def _open(self, name: str) -> ts.TensorStore:
         if name not in self.meta["arrays"]:
             raise KeyError(f"{self.url} has no array {name!r} (it has {', '.join(self.arrays)})")
-        return ts.open(array_spec(self.url, name), open=True, read=True).result()
+        spec = array_spec(self.url, name, every_chunk=bool(self.meta.get(EVERY_CHUNK)))
+        return ts.open(spec, open=True, read=True).result()
+
+    def _damaged(self, name: str, e: Exception) -> StoreError:
+        return StoreError(
+            f"{self.url}: array {name!r} cannot be read whole ({reason(e)}); the store was "
+            "damaged after it was written (a file cut off or missing): extract it again with "
+            "`vf extract ... --force`"
+        )
 
     def read(self, name: str, rows: slice | np.ndarray | None = None) -> np.ndarray:
         """One array, whole or the given rows (a slice or an integer index array)."""
         array = self._open(name)
         if rows is not None:
             array = array[rows]
-        return array.read().result()
+        try:
+            return array.read().result()
+        except ValueError as e:  # TensorStore's: a chunk cut off, or missing where none may be
+            raise self._damaged(name, e) from None
 
     def load(self) -> dict[str, np.ndarray]:
         """Every array of the store, in host memory."""
         futures = {name: self._open(name).read() for name in self.arrays}
-        return {name: f.result() for name, f in futures.items()}
+        out = {}
+        for name, f in futures.items():
+            try:
+                out[name] = f.result()
+            except ValueError as e:
+                raise self._damaged(name, e) from None
+        return out
 
 
 def open_store(url: str | Path) -> FeatureStore:
