@@ -92,6 +92,28 @@ if "jax" in sys.modules:  # imported already (by a plugin): the variables came t
         "jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"])
     )
 
+
+def mend_jax_cache(folder: Path) -> int:
+    """Delete every entry of JAX's cache that has no access-time file; returns how many.
+
+    JAX writes an entry (`KEY-cache`, not atomically) and then its `KEY-atime`; with a size
+    limit it reads every entry's `KEY-atime` before each write. An entry whose process was
+    killed between the two (the kill tests do that) is perhaps cut off, and makes every later
+    write fail, so that nothing new is cached again: it once went five hours that way, every run
+    compiling afresh. Run by the controlling pytest process before its workers start."""
+    mended = 0
+    with contextlib.suppress(OSError):
+        for entry in folder.glob("*-cache"):
+            if not entry.with_name(entry.name.removesuffix("-cache") + "-atime").exists():
+                with contextlib.suppress(OSError):
+                    entry.unlink()
+                    mended += 1
+    return mended
+
+
+if os.environ["JAX_COMPILATION_CACHE_DIR"] and "PYTEST_XDIST_WORKER" not in os.environ:
+    mend_jax_cache(Path(os.environ["JAX_COMPILATION_CACHE_DIR"]))
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("VFJAX_SHARED", ROOT.parent / "shared"))
 

@@ -82,3 +82,21 @@ def test_a_second_identical_vf_train_loads_every_program_from_the_cache(
     assert _entries(cache) == first  # nothing new written, nothing rewritten
     # Loaded executables train exactly as compiled ones: history, checkpoint and parameters.
     assert K.compare_run(tmp_path / "first", tmp_path / "second") == []
+
+
+def test_an_entry_left_without_its_access_time_is_removed_so_the_cache_takes_new_ones(tmp_path):
+    """JAX's size-limited cache (the suite's) fails every write once one entry lacks its
+    `-atime` file (a process killed between the entry's two writes); the suite deletes such
+    entries before it starts (tests/conftest.py)."""
+    from conftest import mend_jax_cache
+    from jax._src.lru_cache import LRUCache
+
+    cache = LRUCache(str(tmp_path), max_size=1 << 20)
+    cache.put("killed", b"half an executable")
+    (tmp_path / "killed-atime").unlink()  # what a kill between the two writes leaves
+    with pytest.raises(FileNotFoundError):
+        cache.put("next", b"another program")
+    assert mend_jax_cache(tmp_path) == 1
+    cache.put("next", b"another program")
+    assert cache.get("next") == b"another program" and cache.get("killed") is None
+    assert mend_jax_cache(tmp_path) == 0
