@@ -216,9 +216,24 @@ def pytest_testnodedown(node, error):
         WORKERS.append(spent)
 
 
+# Each module's time (setup, call and teardown of its tests, summed), from the reports the
+# controller receives (its own, or its workers'): what LONGEST_FIRST below is ordered by.
+MODULE_S: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report):
+    module = report.nodeid.split("::")[0]
+    MODULE_S[module] = MODULE_S.get(module, 0.0) + report.duration
+
+
 def pytest_terminal_summary(terminalreporter):
     if getattr(terminalreporter.config, "workeroutput", None) is not None:
         return  # a worker: the controller reports
+    if MODULE_S:
+        slowest = sorted(MODULE_S.items(), key=lambda kv: -kv[1])[:15]
+        terminalreporter.write_line(
+            "slowest modules: " + ", ".join(f"{Path(m).name} {t:.0f} s" for m, t in slowest)
+        )
     where, parts = "the pytest process", [SPENT]
     if WORKERS:
         where, parts = f"the {len(WORKERS)} pytest worker processes", WORKERS
@@ -239,29 +254,32 @@ def pytest_terminal_summary(terminalreporter):
     )
 
 
-# The modules that take longest, in the order of their time in a full run (`make test`'s
-# --durations), collected first: pytest-xdist's `--dist loadfile` hands whole modules to the
+# The modules that take longest, in the order of their time in a full run (the summary's
+# "slowest modules" line and --durations), collected first: pytest-xdist's `--dist loadfile` hands whole modules to the
 # workers in collection order, so the long ones start at once and the many short ones fill in
 # around them, and the two workers finish together. A module not named keeps its place after
 # these; the order changes when a test runs, never what it checks.
 LONGEST_FIRST = (
     "test_demo.py",
-    "test_bench_gpu.py",
     "test_sweep.py",
-    "test_extract_cli.py",
-    "test_exp_bf16_encoder.py",
     "test_extract_ray.py",
-    "test_sim_dataset.py",
-    "test_compile_cache.py",
-    "test_determinism.py",
+    "test_exp_bf16_encoder.py",
     "test_own_robot.py",
-    "test_train.py",
-    "test_sim_scene.py",
+    "test_train_cli.py",
+    "test_packaging.py",
+    "test_compile_cache.py",
+    "test_sim_dataset.py",
+    "test_determinism.py",
+    "test_extract_cli.py",
     "test_encoders.py",
-    "test_model.py",
+    "test_train.py",
     "test_exp_label_ablation.py",
+    "test_exp_hil.py",
     "test_exp_binary_only.py",
+    "test_serve.py",
     "test_monitor.py",
+    "test_sim_scene.py",
+    "test_bench_gpu.py",
 )
 
 
