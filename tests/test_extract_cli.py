@@ -183,12 +183,19 @@ def killed(tmp_path_factory, vf_exe):
     assert res.exit_code == 0, res.output
 
     store = tmp / "killed"
+    maps = _kill_after(vf_exe, [*args, "--out", str(store)], store, 1)
+    return {"args": args, "store": store, "whole": whole, "done": _markers(store), "maps": maps}
+
+
+def _kill_after(vf_exe, args, store, episodes: int) -> str:
+    """Start `vf extract ARGS`, SIGKILL it once `store` has `episodes` finished episodes; returns
+    the process's /proc maps read just before the kill."""
+    cmd = [vf_exe, "extract", *args]
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    cmd = [vf_exe, "extract", *args, "--out", str(store)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 300
-        while _markers(store) < 1 and proc.poll() is None and time.monotonic() < deadline:
+        while _markers(store) < episodes and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
         assert proc.poll() is None, "the extraction finished before it could be killed"
         maps = Path(f"/proc/{proc.pid}/maps").read_text()
@@ -196,7 +203,7 @@ def killed(tmp_path_factory, vf_exe):
         proc.wait(timeout=30)
     finally:
         proc.kill()
-    return {"args": args, "store": store, "whole": whole, "done": _markers(store), "maps": maps}
+    return maps
 
 
 @pytest.mark.slow
@@ -232,23 +239,14 @@ def test_killed_g1_extraction_resumes_to_the_same_store(
     whole = g1_store  # the same command, uninterrupted (tests/g1.py)
 
     killed = tmp_path / "killed"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     cmd = [vf_exe, "extract", *args, "--out", str(killed)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 300
-        while _markers(killed) < 3 and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert proc.poll() is None, "the extraction finished before it could be killed"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        proc.kill()
+    _kill_after(vf_exe, cmd[2:], killed, 3)
     done = _markers(killed)
     assert 3 <= done < 12
     with pytest.raises(IncompleteStoreError):
         open_store(killed)
 
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     resumed = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert f"resumed: {done} episodes were finished by an earlier run" in resumed.stdout
