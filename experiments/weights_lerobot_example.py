@@ -6,7 +6,7 @@
 The sidecar is joined on LeRobot's global frame `index`, which every LeRobotDataset item
 carries. Two ways to use it, same expected gradient: (a) a weighted loss, each frame's loss
 times its weight; (b) torch's WeightedRandomSampler, frames drawn in proportion to their weight
-with a plain loss. The demo builds a tiny dataset (no cameras) with lerobot's own writer in which
+with a plain loss; both through `features.lerobot_weights.SidecarWeights`. The demo builds a tiny dataset (no cameras) with lerobot's own writer in which
 the autonomous frames the critic flags carry a wrong action, writes hand-made predictions of a
 critic in `vf eval`'s format (`vfjax.formats.predictions.write_predictions`), runs
 `vf weights --scheme vf-mask`, and shows that both weighted trainings fit the good action where
@@ -19,11 +19,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from torch.utils.data import DataLoader, WeightedRandomSampler
+from torch.utils.data import DataLoader
 
+from features.lerobot_weights import SidecarWeights
 from vfjax.formats.predictions import PREDICTIONS_FILE, write_predictions
 
 FPS, N_EP, N_FRAMES, DIM = 10, 8, 60, 4
@@ -31,21 +31,18 @@ GOOD = np.random.default_rng(1).standard_normal((DIM, DIM)).astype(np.float32)
 GOOD_T = torch.from_numpy(GOOD)
 
 
-def sidecar_weights(sidecar: Path, ds: LeRobotDataset) -> tuple[torch.Tensor, torch.Tensor]:
-    """(weight by global index, weight by dataset position), checking the join is one to one."""
-    side = pq.read_table(sidecar, columns=["index", "weight"])
-    index = side["index"].to_numpy().copy()
-    by_index = torch.full((int(index.max()) + 1,), float("nan"))
-    by_index[torch.from_numpy(index)] = torch.from_numpy(side["weight"].to_numpy().copy())
-    positions = torch.as_tensor(np.asarray(ds.hf_dataset["index"]))
-    per_item = by_index[positions]
-    if len(index) != len(positions) or torch.isnan(per_item).any():
+def sidecar_weights(sidecar: Path, ds: LeRobotDataset) -> tuple[SidecarWeights, torch.Tensor]:
+    """(the sidecar's weights by frame index, weight by dataset position); `of` refuses frames
+    the sidecar lacks, so the join is one to one."""
+    side = SidecarWeights(sidecar)
+    per_item = side.of(np.asarray(ds.hf_dataset["index"]))
+    if len(side.index) != len(per_item):
         raise SystemExit(f"{sidecar} does not cover the dataset's frames one to one")
-    return by_index, per_item
+    return side, per_item
 
 
-def train(ds, by_index, sampler=None, weighted_loss=False, epochs=12, seed=0):
-    """A tiny state -> action MLP; `by_index` gives each frame's weight by its global index."""
+def train(ds, side, sampler=None, weighted_loss=False, epochs=12, seed=0):
+    """A tiny state -> action MLP; `side` gives each frame's weight by its global index."""
     torch.manual_seed(seed)
     d_in, d_out = (ds.meta.features[k]["shape"][0] for k in ("observation.state", "action"))
     policy = torch.nn.Sequential(
@@ -53,14 +50,15 @@ def train(ds, by_index, sampler=None, weighted_loss=False, epochs=12, seed=0):
     )
     opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
     loader = DataLoader(ds, batch_size=64, shuffle=sampler is None, sampler=sampler)
-    mean_w = float(by_index.nan_to_num(0).sum() / (~by_index.isnan()).sum())
     for _ in range(epochs):
         for batch in loader:
             per_frame = ((policy(batch["observation.state"]) - batch["action"]) ** 2).mean(-1)
-            if weighted_loss:  # the per-frame weight, looked up by the frame's global index
-                per_frame = per_frame * by_index[batch["index"]] / mean_w
+            # the per-frame weight, looked up by the frame's global index
+            loss = (
+                side.weighted_mean(per_frame, batch["index"]) if weighted_loss else per_frame.mean()
+            )
             opt.zero_grad()
-            per_frame.mean().backward()
+            loss.backward()
             opt.step()
     return policy
 
@@ -112,13 +110,11 @@ def main():
         tmp = tempfile.TemporaryDirectory()
         root, sidecar = demo(Path(tmp.name))
     ds = LeRobotDataset(f"local/{root.name}", root=root)
-    by_index, per_item = sidecar_weights(sidecar, ds)
-    n = len(ds)
-    sampler = WeightedRandomSampler(per_item.double(), num_samples=n, replacement=True)
+    side, per_item = sidecar_weights(sidecar, ds)
     policies = {
-        "unweighted": train(ds, by_index),
-        "weighted loss": train(ds, by_index, weighted_loss=True),
-        "weighted sampler": train(ds, by_index, sampler=sampler),
+        "unweighted": train(ds, side),
+        "weighted loss": train(ds, side, weighted_loss=True),
+        "weighted sampler": train(ds, side, sampler=side.sampler(ds)),
     }
     state = torch.as_tensor(np.asarray(ds.hf_dataset["observation.state"]), dtype=torch.float32)
     action = torch.as_tensor(np.asarray(ds.hf_dataset["action"]), dtype=torch.float32)

@@ -15,6 +15,28 @@ import typer
 
 from vfjax.cli.errors import fail as _fail
 
+# The policies of the pinned lerobot (0.4.4) whose `forward` takes `reduction`, which
+# `lerobot-train --use_rabc=true` calls (tests/test_lerobot_train.py checks the installed
+# lerobot against this list, and docs/weights.md names the same); ACT and Diffusion do not.
+RABC_POLICIES = ("pi0", "pi05", "smolvla")
+# ACT with a per-sample loss, a lerobot policy plugin of this project (features/lerobot_policy).
+PLUGIN_ARGS = "--policy.discover_packages_path=features.lerobot_policy --policy.type=act_weighted"
+
+
+def rabc_hint(progress_file: Path | str) -> list[str]:
+    """The lines `vf progress` closes with: the RA-BC command in both of lerobot's flag forms,
+    and the policies that can take it."""
+    return [
+        "  RA-BC in lerobot-train, lerobot 0.4.x (the pinned 0.4.4):",
+        f"    lerobot-train ... --use_rabc=true --rabc_progress_path={progress_file} "
+        "--rabc_head_mode=sparse",
+        "  lerobot >= 0.6:",
+        f"    lerobot-train ... --sample_weighting.type=rabc "
+        f"--sample_weighting.progress_path={progress_file} --sample_weighting.head_mode=sparse",
+        f"  the policy's forward must take reduction: {', '.join(RABC_POLICIES)} in lerobot 0.4.4, "
+        f"or ACT as this project's plugin ({PLUGIN_ARGS}); docs/weights.md",
+    ]
+
 
 def _join(run: Path, dataset: Path, dataset_index: int | None):
     """(predictions file, run directory or None, frame table, dataset index, Joined): a run's
@@ -223,8 +245,8 @@ def progress(
         _fail(f"{out} exists; pass --force to overwrite it")
     predictions, run_dir, frames, dataset_index, joined = _join(run, dataset, dataset_index)
     provenance = {
-        "format": "vfjax-progress",
-        "format_version": 1,
+        "format": P.PROGRESS_FORMAT,
+        "format_version": P.PROGRESS_VERSION,
         "what": "ValueFormer V_mc (0 to 1, stage-aware progress) at every frame",
         "columns": {
             "progress_sparse": "the last answer at or before the frame (causal, as live)",
@@ -242,10 +264,15 @@ def progress(
         info = load_run(run_dir, need_checkpoint=False)
         provenance |= {"run": info.run_dir.name, "config": info.cfg.name, "task": info.task}
         provenance["encoder"] = info.encoder
+    # LeRobot's own scoring scripts read the model's path from this key (SARM's
+    # compute_rabc_weights.py: `reward_model_path` in the parquet's schema metadata)
+    model = run_dir if run_dir is not None and (run_dir / CONFIG_FILE).is_file() else predictions
+    provenance["reward_model_path"] = str(Path(model).resolve())
     P.write_progress(S.build_progress(joined), provenance, out)
     covered = int(joined.covered.sum())
     typer.echo(
         f"wrote {out}: {len(frames['index'])} frames, {covered} with the critic's progress"
         + (f", {len(joined.missing)} episode(s) without (NaN)" if joined.missing else "")
     )
-    typer.echo(f"  lerobot-train ... --use_rabc=true --rabc_progress_path={out}")
+    for line in rabc_hint(out):
+        typer.echo(line)

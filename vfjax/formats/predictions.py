@@ -116,25 +116,38 @@ PROGRESS_SCHEMA = pa.schema(
 )
 
 
+PROGRESS_FORMAT = "vfjax-progress"
+PROGRESS_VERSION = 1
+# The metadata key LeRobot's own scoring scripts read for the model that made the progress
+# (lerobot 0.4.4, policies/sarm/compute_rabc_weights.py), written beside vfjax.progress.
+REWARD_MODEL_KEY = b"reward_model_path"
+
+
 def write_progress(columns: dict[str, Any], provenance: dict[str, Any], out: str | Path) -> Path:
-    """Write the progress file atomically, `provenance` as JSON in its parquet metadata."""
+    """Write the progress file atomically, `provenance` as JSON in its parquet metadata (and its
+    `reward_model_path`, when it has one, also under LeRobot's own key)."""
     text = json.dumps(provenance, indent=2, default=_json_default)
-    return _write_table(PROGRESS_SCHEMA, columns, PROGRESS_METADATA_KEY, text, out)
+    extra = {}
+    if provenance.get("reward_model_path"):
+        extra[REWARD_MODEL_KEY] = str(provenance["reward_model_path"]).encode()
+    return _write_table(PROGRESS_SCHEMA, columns, PROGRESS_METADATA_KEY, text, out, extra)
 
 
-def _table(schema: pa.Schema, columns, key: bytes, text: str) -> pa.Table:
-    """`columns` as a table of `schema`, `text` in its metadata under `key`."""
+def _table(schema: pa.Schema, columns, key: bytes, text: str, extra=None) -> pa.Table:
+    """`columns` as a table of `schema`, `text` in its metadata under `key` (and `extra`)."""
     return pa.table(
         {f.name: pa.array(columns[f.name], f.type) for f in schema},
-        schema=schema.with_metadata({key: text.encode()}),
+        schema=schema.with_metadata({key: text.encode(), **(extra or {})}),
     )
 
 
-def _write_table(schema: pa.Schema, columns, key: bytes, text: str, out: str | Path) -> Path:
+def _write_table(
+    schema: pa.Schema, columns, key: bytes, text: str, out: str | Path, extra=None
+) -> Path:
     """`columns` as `schema`'s parquet file, `text` in its metadata under `key`, atomically."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    return atomic.write_parquet(out, _table(schema, columns, key, text))
+    return atomic.write_parquet(out, _table(schema, columns, key, text, extra))
 
 
 def read_progress_provenance(path: str | Path) -> dict[str, Any]:
