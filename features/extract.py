@@ -11,7 +11,7 @@ marks it done. A rerun with the same arguments resumes after the last finished e
 from __future__ import annotations
 
 import sys
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -24,6 +24,11 @@ from features.encoders import ViewEncoder
 from features.store_writer import AlreadyComplete, ArrayDef, StoreWriter
 from features.video import VideoMismatch, decode_episode, video_duration
 from features.views import ViewSet
+from vfjax.formats.annotations import (
+    ANNOTATIONS_DIR,
+    EPISODE_SOURCES_CSV,
+    read_episode_sources,
+)
 from vfjax.formats.lerobot import (
     STATE_KEY,
     TOLERANCE_S,
@@ -78,8 +83,16 @@ class Options:
     progress: bool = True  # a progress bar on stderr, when stderr is a terminal
     prefetch: int = 1  # episodes decoded ahead of the encoder in a thread; 0: in line
     tolerance_s: float = TOLERANCE_S
+    # where each episode's source comes from: "dataset" (the dataset's own record,
+    # annotations/episodes.csv as vf sim writes it, the PATH=SOURCE tag for episodes it does not
+    # list) or "tag" (the tag for every episode)
+    source_from: str = "dataset"
 
     def __post_init__(self):
+        if self.source_from not in SOURCE_FROM:
+            raise ValueError(
+                f"source_from must be one of {', '.join(SOURCE_FROM)}, got {self.source_from!r}"
+            )
         if not self.stride_s > 0:
             raise ValueError(f"stride_s must be > 0, got {self.stride_s}")
         if self.prefetch < 0:
@@ -92,6 +105,9 @@ class Options:
             )
 
 
+SOURCE_FROM = ("dataset", "tag")
+
+
 @dataclass(frozen=True)
 class PlannedEpisode:
     ordinal: int  # position in the plan, the journal's key
@@ -99,6 +115,15 @@ class PlannedEpisode:
     ref: EpisodeRef
     samples: np.ndarray | None  # frame indices to encode; None when the plan found a problem
     problem: EpisodeError | None = None
+    source: str = "expert"  # expert | rollout | hil: the dataset's record, else the tag
+
+
+def episode_sources(root: Path, options: Options) -> dict[int, str]:
+    """The sources a dataset records for its episodes (`annotations/episodes.csv`'s `source`
+    column), or none when `options.source_from` is "tag" or the dataset records none."""
+    if options.source_from == "tag":
+        return {}
+    return read_episode_sources(root / ANNOTATIONS_DIR) or {}
 
 
 @dataclass
@@ -140,6 +165,7 @@ def plan(
     durations: dict[Path, float] = {}  # a v3.0 video file holds many episodes: opened once
     for d, ds in enumerate(datasets):
         tables = FrameTables(ds)
+        recorded = episode_sources(ds.root, options)
         for ref in ds.episodes:
             samples, problem = None, None
             try:
@@ -148,7 +174,8 @@ def plan(
                 if not options.skip_bad_episodes:
                     raise
                 problem = e
-            planned.append(PlannedEpisode(len(planned), d, ref, samples, problem))
+            source = recorded.get(ref.episode_index, specs[d].source)
+            planned.append(PlannedEpisode(len(planned), d, ref, samples, problem, source))
     if planned and all(p.problem for p in planned):
         e = planned[0].problem
         raise DatasetError(
@@ -245,7 +272,8 @@ def _header(
                 "root": str(ds.root),
                 "codebase_version": ds.version,
                 "fingerprint": fingerprint(ds.root),
-                "source": spec.source,
+                "source": spec.source,  # the tag: the source of episodes the dataset does not record
+                "episode_sources": _sources_record(ds, options),
                 "fps": ds.fps,
                 "robot_type": ds.robot_type,
                 "takeover_key": ds.takeover_key,
@@ -254,6 +282,13 @@ def _header(
             for ds, spec in zip(datasets, specs, strict=True)
         ],
     }
+
+
+def _sources_record(ds: LocalDataset, options: Options) -> str | None:
+    """Where the dataset's own episode sources were read, as the header records it."""
+    if episode_sources(ds.root, options):
+        return f"{ANNOTATIONS_DIR}/{EPISODE_SOURCES_CSV}"
+    return None
 
 
 def _arrays(
@@ -337,7 +372,7 @@ def _record(
     return {
         "dataset": p.dataset,
         "episode_index": p.ref.episode_index,
-        "source": spec.source,
+        "source": p.source,
         "n_frames": p.ref.length,
         "fps": ds.fps,
         "duration_s": p.ref.length / ds.fps,
@@ -528,8 +563,12 @@ def _summary(meta: dict) -> list[str]:
     for d, src in enumerate(meta["sources"]):
         n_rows = sum(n for ds, n in zip(eps["dataset"], eps["n_rows"], strict=True) if ds == d)
         n_eps = sum(ds == d for ds in eps["dataset"])
+        counts = Counter(s for ds, s in zip(eps["dataset"], eps["source"], strict=True) if ds == d)
+        where = src.get("episode_sources")
+        by_source = ", ".join(f"{counts[s]} {s}" for s in SOURCE_TAGS if counts[s])
         lines.append(
             f"  {src['source']:8s} {src['root']} ({src['codebase_version']}): {n_eps} episodes, {n_rows} rows"
+            f"; sources {by_source} ({f'from {where}, else the tag' if where else 'the tag'})"
         )
     lines.append(f"  encoder: {encoder_provenance(meta['encoder'])}")
     if meta["skipped"]:

@@ -143,6 +143,60 @@ def test_v30_datasets_into_one_store_with_source_tags(v30, tmp_path):
         np.testing.assert_array_equal(data["intervention"][rows], np.asarray(expected, np.uint8))
 
 
+def test_each_episode_takes_the_source_its_dataset_records(v30, tmp_path):
+    """A dataset tagged `rollout` whose annotations/episodes.csv (vf sim's table: episode,
+    outcome, source, kind) says which episodes are expert demonstrations and which HIL: the
+    store records each episode's own source, the summary counts them, and training sees the
+    paper's three sampler groups (expert, rollout success, rollout failure), not two."""
+    from vfjax.config import get_config
+    from vfjax.data import GROUPS, build_train_data, describe_groups, load_corpus, store_annotations
+    from vfjax.formats.annotations import AnnotationError
+    from vfjax.formats.stages import get_task
+
+    rollouts, _ = v30
+    root = tmp_path / "mixed"
+    shutil.copytree(rollouts, root)
+    (root / "annotations").mkdir()
+    (root / "annotations" / "episodes.csv").write_text(
+        "episode,outcome,source,kind\n0,success,expert,expert\n1,success,hil,takeover\n"
+        "2,failure,rollout,collapse\n"
+    )
+    (root / "annotations" / "intervals.csv").write_text(
+        "episode,outcome,stages_done\n1,success,\n2,failure,1\n"
+    )
+    spec = [DatasetSpec.parse(f"{root}=rollout")]
+    report = extract(str(tmp_path / "store"), spec, TINY_VIEWS, encoder(TINY_VIEWS), OPTS)
+    store = open_store(tmp_path / "store")
+    assert list(store.episodes["source"]) == ["expert", "hil", "rollout"]
+    assert store.meta["sources"][0]["episode_sources"] == "annotations/episodes.csv"
+    assert store.meta["sources"][0]["source"] == "rollout"  # the tag, for unlisted episodes
+    assert "sources 1 expert, 1 rollout, 1 hil (from annotations/episodes.csv, else the tag)" in (
+        "\n".join(report.lines)
+    )
+    cfg = get_config("tiny")
+    task = get_task(cfg.data.task)
+    anns, unknown = store_annotations(store, task)
+    assert not unknown  # the expert episode's outcome: success, by its source
+    corpus = load_corpus(store)
+    data, _ = build_train_data(corpus, anns, cfg, task.n_stages)
+    groups = {GROUPS[g] for g in np.unique(np.asarray(data.group))}
+    assert groups == {"expert-success", "rollout-success", "rollout-fail"}
+    assert describe_groups(corpus, anns).endswith(
+        "expert-success 1, rollout-success 1, rollout-fail 1"
+    )
+    # --source-from tag: the tag for every episode, as before the dataset's record was read
+    tagged = Options(progress=False, batch_size=8, source_from="tag")
+    extract(str(tmp_path / "tagged"), spec, TINY_VIEWS, encoder(TINY_VIEWS), tagged)
+    assert list(open_store(tmp_path / "tagged").episodes["source"]) == ["rollout"] * 3
+    # a bad row is refused naming the file and line, before anything is written
+    (root / "annotations" / "episodes.csv").write_text(
+        "episode,outcome,source,kind\n0,success,demo,expert\n"
+    )
+    with pytest.raises(AnnotationError, match=r"episodes.csv:2: episode 0: source 'demo' is not"):
+        extract(str(tmp_path / "bad"), spec, TINY_VIEWS, encoder(TINY_VIEWS), OPTS)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_decoding_in_line_or_ahead_writes_the_same_store(v30, tmp_path):
     """`--decode-ahead 0` (in line) and the default 1 (the next episode in a thread)."""
     rollouts, demos = v30

@@ -174,11 +174,7 @@ def build_train_data(
                 length=length,
             )
         )
-        expert = ep.source == "expert"
-        failed = ann.outcome == "failure"
-        group[rows] = GROUPS.index(
-            f"{'expert' if expert else 'rollout'}-{'fail' if failed else 'success'}"
-        )
+        group[rows] = GROUPS.index(sampler_group(ep.source, ann.outcome))
         is_train[rows] = ep.episode in train_set
         is_val[rows] = ep.episode in val_set
     val = np.flatnonzero(is_val).astype(np.int32)
@@ -214,6 +210,24 @@ def row_labels(data: TrainData, params: L.LabelParams) -> L.Labels:
 
 def n_train_rows(data: TrainData) -> int:
     return int(np.asarray(data.is_train).sum())
+
+
+def sampler_group(source: str, outcome: str) -> str:
+    """The sampler group of an episode (paper: expert demonstrations, rollout successes and
+    rollout failures; HIL episodes are rollouts): `GROUPS`' name for (source, outcome)."""
+    kind = "expert" if source == "expert" else "rollout"
+    return f"{kind}-{'fail' if outcome == 'failure' else 'success'}"
+
+
+def describe_groups(corpus: Corpus, annotations: Mapping[int, object]) -> str:
+    """One line: the episodes of each non-empty sampler group (each gets an equal share of the
+    sampling mass), so that a store whose sources all read `rollout` shows it."""
+    counts = dict.fromkeys(GROUPS, 0)
+    for ep in corpus.episodes:
+        if ep.episode in annotations:
+            counts[sampler_group(ep.source, annotations[ep.episode].outcome)] += 1
+    said = ", ".join(f"{g} {n}" for g, n in counts.items() if n)
+    return f"sampler groups (annotated episodes; each an equal share of the sampling mass): {said}"
 
 
 def describe_supervision(cfg: Config, corpus: Corpus, annotations: Mapping[int, object]) -> str:

@@ -33,7 +33,8 @@ def extract(
         list[str],
         typer.Argument(
             help="Local LeRobot dataset roots (v2.0, v2.1, v3.0), each optionally tagged "
-            "PATH=expert, PATH=rollout or PATH=hil (untagged: expert).",
+            "PATH=expert, PATH=rollout or PATH=hil (untagged: expert): the source of the "
+            "episodes the dataset itself does not record (see --source-from).",
             show_default=False,
         ),
     ],
@@ -89,6 +90,15 @@ def extract(
             help="Skip episodes with bad or missing videos or frames, and list them in the report."
         ),
     ] = False,
+    source_from: Annotated[
+        str,
+        typer.Option(
+            help="Where each episode's source (expert, rollout, hil: the sampler's groups) comes "
+            "from: `dataset`, the dataset's own annotations/episodes.csv (vf sim writes one) "
+            "where it lists the episode, else the PATH=SOURCE tag; `tag`, the tag for every "
+            "episode."
+        ),
+    ] = "dataset",
     force: Annotated[
         bool, typer.Option(help="Overwrite a complete store, or restart an unfinished one.")
     ] = False,
@@ -139,6 +149,10 @@ def extract(
         "--encoder-weights and --random-init are exclusive",
     )
     check(decode_ahead >= 0, f"--decode-ahead must be >= 0, got {decode_ahead}")
+    check(
+        source_from in ("dataset", "tag"),
+        f"--source-from must be dataset or tag, got {source_from!r}",
+    )
     check(ray_workers >= 1, f"--ray-workers must be >= 1, got {ray_workers}")
     check(ray_cpus > 0 and ray_gpus >= 0, "--ray-cpus must be > 0 and --ray-gpus >= 0")
     offline()
@@ -168,6 +182,7 @@ def extract(
         skip_bad_episodes=skip_bad_episodes,
         force=force,
         prefetch=decode_ahead,
+        source_from=source_from,
     )
     view_set = load_views(views)
     # Every dataset and episode is checked before the encoder's weights are read (seconds to

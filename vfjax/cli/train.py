@@ -129,7 +129,13 @@ def train(
     matmul_env()  # a bad VFJAX_MATMUL is refused before any data is read
     logs = _logs(tensorboard, wandb)
     fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
-    from vfjax.data import build_train_data, describe, describe_supervision, load_corpus
+    from vfjax.data import (
+        build_train_data,
+        describe,
+        describe_groups,
+        describe_supervision,
+        load_corpus,
+    )
     from vfjax.run import fit
     from vfjax.rundir import run_assets
     from vfjax.train import HParams, stack_members
@@ -143,6 +149,7 @@ def train(
     )
     typer.echo(f"config {cfg.name}: {describe(split)}")
     typer.echo(describe_supervision(cfg, corpus, anns))
+    typer.echo(describe_groups(corpus, anns))
     result = fit(
         cfg,
         data,

@@ -51,6 +51,12 @@ _KNOWN = {
 }
 _PAIR = re.compile(r"(start|end)_([1-9]\d*)")
 DEFAULT_OUTCOME_BY_SOURCE: Mapping[str, str] = MappingProxyType({"expert": "success"})
+# Where an episode came from: the sampler's groups and the default outcome depend on it.
+SOURCES = ("expert", "rollout", "hil")
+ANNOTATIONS_DIR = "annotations"  # a dataset's annotation tables, beside meta/ and data/
+# The per-episode table `vf sim` writes beside the annotation tables (episode, outcome, source,
+# kind); extraction takes each episode's source from it (read_episode_sources).
+EPISODE_SOURCES_CSV = "episodes.csv"
 
 
 @dataclass(frozen=True)
@@ -741,3 +747,40 @@ def takeover_segments(flag, t, end_s: float) -> list[tuple[float, float]]:
     starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     times = np.append(t, end_s)
     return [(float(t[a]), float(times[b])) for a, b in zip(starts, stops, strict=True)]
+
+
+def read_episode_sources(directory: str | Path) -> dict[int, str] | None:
+    """Each episode's source (expert, rollout or hil) as the dataset records it: the `source`
+    column of `DIRECTORY/episodes.csv` (`vf sim` writes one), keyed by its `episode` column
+    (LeRobot's episode_index). None when there is no such table or it has no `source` column.
+    A bad row raises AnnotationError naming the file, the line and the problem."""
+    path = Path(directory) / EPISODE_SOURCES_CSV
+    if not path.is_file():
+        return None
+    problems: list[Problem] = []
+    sources: dict[int, str] = {}
+    with path.open(newline="", encoding="utf-8-sig") as f:
+        reader = csv.DictReader(f, skipinitialspace=True)
+        if not reader.fieldnames or "source" not in reader.fieldnames:
+            return None
+        if "episode" not in reader.fieldnames:
+            raise AnnotationError([Problem(str(path), 1, None, "has no 'episode' column")])
+        for row in reader:
+            line = reader.line_num
+            text, source = (row.get("episode") or "").strip(), (row.get("source") or "").strip()
+            if not re.fullmatch(r"\d+", text):
+                problems.append(Problem(str(path), line, None, f"episode {text!r} is not an index"))
+                continue
+            episode = int(text)
+            if source.lower() not in SOURCES:
+                problems.append(
+                    Problem(str(path), line, episode,
+                            f"source {source!r} is not one of {', '.join(SOURCES)}")
+                )  # fmt: skip
+            elif episode in sources:
+                problems.append(Problem(str(path), line, episode, "listed twice"))
+            else:
+                sources[episode] = source.lower()
+    if problems:
+        raise AnnotationError(problems)
+    return sources

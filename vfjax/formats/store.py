@@ -2,7 +2,8 @@
 
 This module is the one definition of the format, shared by both sides: `features/` (the writer)
 imports the names and layout from here, and `vfjax/` reads through `open_store`. It imports only
-the standard library, numpy and tensorstore (never jax or torch), so the PyTorch side can use it.
+the standard library, numpy, tensorstore and the formats layer (never jax or torch), so the
+PyTorch side can use it.
 
 A store is a tensorstore key-value prefix (a local directory or a cloud URL such as
 `gs://bucket/path`) holding one zarr3 array per per-row quantity and a JSON header, `meta.json`,
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 import tensorstore as ts
 
+from vfjax.formats.annotations import SOURCES
 from vfjax.formats.errors import VfError, reason
 
 FORMAT = "vfjax-feature-store"
@@ -30,7 +32,7 @@ JOURNAL_PREFIX = "journal/"
 PLAN_KEY = JOURNAL_PREFIX + "plan.json"
 EPISODE_MARKERS = JOURNAL_PREFIX + "episodes/"
 
-SOURCE_TAGS = ("expert", "rollout", "hil")
+SOURCE_TAGS = SOURCES  # an episode's source: one definition, vfjax.formats.annotations
 FEATURE_DTYPES = ("float16", "float32")
 
 # Per-row arrays besides `features`, with their dtypes. `intervention` exists only in stores
