@@ -13,7 +13,7 @@ from toy import toy_corpus, toy_store
 from vfjax.config import get_config, override
 from vfjax.data import build_train_data
 from vfjax.eval_run import write_metrics
-from vfjax.evaluate import EvaluatedRun, Metrics, evaluate, read_metrics
+from vfjax.evaluate import EvaluatedRun, Metrics, evaluate, onset_episodes, read_metrics
 from vfjax.formats.predictions import PREDICTION_COLUMNS
 from vfjax.predict import EpisodeInfo, Predictions, members_subset, mistake_segments, predict
 from vfjax.report import Extras, write_report
@@ -101,6 +101,8 @@ def golden_trace():
 
 
 PAPER_KEYS = ["paper_detected_before_takeover_share", "paper_median_takeover_lead_s"]
+EPISODE_KEYS = ["onset_episodes", "onset_episodes_detected_before_share"]  # newer still
+NEWER_KEYS = PAPER_KEYS + EPISODE_KEYS
 GOLDEN_HPARAMS = [
     {"seed": 0, "lr": 0.001, "label_shape": 0},
     {"seed": 1, "lr": 0.001, "label_shape": 2},
@@ -126,16 +128,16 @@ def test_metrics_json_keeps_its_bytes(tmp_path):
     for name, metrics in (("run", m), ("member-1", mm),
                           ("one-episode", evaluate(one, fpr=0.01, n_boot=0))):  # fmt: skip
         write_metrics(tmp_path / f"{name}.json", metrics)
-        # The golden files predate the paper's takeover counting, the detection record's last
-        # two keys: without them the file is the same, byte for byte ...
+        # The golden files predate the paper's takeover counting and the per-episode count, the
+        # detection record's last four keys: without them the file is the same, byte for byte ...
         written = json.loads((tmp_path / f"{name}.json").read_text())
-        assert list(written["detection"])[-2:] == PAPER_KEYS
-        for key in PAPER_KEYS:
+        assert list(written["detection"])[-4:] == NEWER_KEYS
+        for key in NEWER_KEYS:
             del written["detection"][key]
         assert json.dumps(written, indent=2) + "\n" == (GOLDEN / f"{name}.json").read_text()
         assert read_metrics(tmp_path / f"{name}.json") == metrics
         # ... and an older file reads back to the same records, the new figures null.
-        older = replace(metrics.detection, **dict.fromkeys(PAPER_KEYS))
+        older = replace(metrics.detection, **dict.fromkeys(NEWER_KEYS))
         assert read_metrics(GOLDEN / f"{name}.json") == replace(metrics, detection=older)
     # The golden run's takeover (3.5 s) is flagged 1 s late: no detection either way.
     assert m.detection.median_takeover_lead_s == -1.0
@@ -252,6 +254,25 @@ def test_the_papers_median_lead_is_over_the_detected_takeovers(tmp_path):
     report = write_report(tmp_path, pred, m, run_dir=tmp_path).read_text()
     assert "| flagged before takeover, the paper's way | 0.500 |" in report
     assert "| median lead before takeover, the paper's way | 2.000 s |" in report
+
+
+def test_onset_episodes_are_counted_once_each_by_their_first_onset(tmp_path):
+    # Two episodes of 40 samples (0 to 19.5 s): the first with onsets at 6 s and 14 s, its alert
+    # raised at 12.0 s (2 s before the second onset, 6 s after the first: late for it); the
+    # second with one onset at 14 s and the same alert (2 s before it). Per onset: 2 of 3
+    # flagged before; per onset episode, by its first onset: 1 of 2.
+    pred = alerting((11.5, 14.0), (11.5, 14.0))
+    pred.episodes[0].segments = [(6.0, 8.0), (14.0, 16.0)]
+    pred.episodes[1].segments = [(14.0, 16.0)]
+    m = evaluate(pred, sustain=2, window_s=10.0, n_boot=0)
+    d = m.detection
+    assert d.onsets == 3 and d.detected_before_share == pytest.approx(2 / 3)
+    assert d.onset_episodes == 2 and d.onset_episodes_detected_before_share == 0.5
+    firsts = onset_episodes(pred, split="val", threshold=d.threshold, window_s=10.0)
+    assert [(o.episode, o.onset, o.before) for o in firsts] == [(0, 6.0, False), (1, 14.0, True)]
+    report = write_report(tmp_path, pred, m, run_dir=tmp_path).read_text()
+    assert "| onset episodes flagged before onset | 0.500 | counted per episode" in report
+    assert "share of the 2 episodes with a mistake" in report
 
 
 def test_the_report_of_a_run_without_v_mc_says_its_v_mc_figures_mean_nothing(tmp_path):

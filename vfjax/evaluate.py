@@ -132,6 +132,12 @@ class DetectionMetrics(_Record):
     # and defaulted so that a metrics.json written before them still loads.
     paper_detected_before_takeover_share: float | None = None
     paper_median_takeover_lead_s: float | None = None
+    # Counted per episode, as the paper's "one of twenty onset episodes": the episodes with a
+    # mistake onset, and the share whose first onset had a sustained alert begin before it
+    # (within the window), as `onset_episodes` matches it. The counts above are per onset or
+    # per takeover: an episode with two takeovers counts twice there, once here.
+    onset_episodes: int | None = None
+    onset_episodes_detected_before_share: float | None = None
 
 
 @dataclass(frozen=True)
@@ -502,6 +508,10 @@ def evaluate(
         if o.alert_index >= 0:
             matched.setdefault(episode, set()).add(o.alert_index)
     alarms, minutes = _false_alarms(eps, cols, p_fail, threshold, sustain, matched)
+    first: dict[int, M.OnsetMatch] = {}  # each episode's first onset, as onset_episodes has it
+    for episode, o in onsets:
+        if episode not in first or o.onset < first[episode].onset:
+            first[episode] = o
     detection = DetectionMetrics.of(
         frames=int(scored.sum()),
         positive_frames=int(y.sum()),
@@ -531,6 +541,10 @@ def evaluate(
             float(np.mean([o.detected for o in paper])) if paper else math.nan
         ),
         paper_median_takeover_lead_s=float(np.median(p_leads)) if p_leads else math.nan,
+        onset_episodes=len(first),
+        onset_episodes_detected_before_share=(
+            float(np.mean([o.before for o in first.values()])) if first else math.nan
+        ),
     )
 
     # Episode level, as SAFE reports failure detection: is a failed rollout flagged at all, and

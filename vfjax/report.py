@@ -302,6 +302,10 @@ def write_report(
         "either side |",
         f"| median lead | {fmt(d.median_lead_s)} s | onset time minus the first sustained "
         "alert that began within the window (positive: the alert came first) |",
+        f"| onset episodes flagged before onset | {fmt(d.onset_episodes_detected_before_share)} "
+        f"| counted per episode (the paper's \"one of twenty onset episodes\"): share of the "
+        f"{d.onset_episodes} episodes with a mistake whose first onset had a sustained alert "
+        "before it, within the window; the rows above count every onset or takeover |",
         f"| flagged before takeover | {fmt(d.detected_before_takeover_share)} | Table IV's "
         f"question, counted as above: share of the {d.takeovers} operator takeovers whose "
         f"first sustained alert beginning within {d.window_s:.0f} s either side came before "
