@@ -23,8 +23,8 @@ floor the takeover frames at w = 9 whatever the value does. This script takes a 
 
     python experiments/exp_rabc_hil.py --demo DIR [--out OUT]     # OUT: DIR/rabc-hil
 
-CPU, about a minute on the demo's 32 episodes (most of it starting `vf` five times and
-importing lerobot and its policy configurations).
+CPU: 27 s on the demo's 32 episodes (9,135 frames) on a 2-core AMD EPYC shared with other
+work, most of it starting `vf` five times and importing lerobot and its policy configurations.
 """
 
 from __future__ import annotations
