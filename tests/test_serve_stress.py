@@ -3,7 +3,8 @@
 A real `vf serve` process on loopback with an export of random weights, K well-formed sessions at
 2 Hz in their own process, hypothesis-driven fuzzing connections (each its own process), a
 reconnect storm and a client that never reads, all at once. The short form (`make test`) runs
-about 15 s of it; the long form (`make test-long`) ten minutes, with the memory check.
+about 15 s of it; the long forms (`make test-long`) ten minutes and an hour, with the memory
+check.
 """
 
 import pytest
@@ -89,4 +90,19 @@ def test_ten_minutes_of_load_and_fuzz_leave_memory_flat_and_every_tick_on_time(e
     m = r["memory"]
     assert m["slope_mb_per_min_2nd_half"] < 2.0 and m["end_mb"] - m["start_mb"] < 32, m
     # The reader that never reads was dropped by the server (its keepalive), not kept.
+    assert r["fuzz"]["slow reader: dropped by the server"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.long  # one hour: `make test-long`
+def test_an_hour_of_load_and_fuzz_levels_memory_off_and_keeps_every_tick_on_time(export, tmp_path):
+    """The soak: the ten-minute run's load for an hour. Does the server's memory level off,
+    or keep the ten minutes' 0.91 MiB a minute (55 MiB an hour)? Asserted before the first
+    hour-long run: over the second half under 1 MiB a minute, every tick on time, no session
+    left (docs/reliability.md has the run's figures)."""
+    r = run_stress(export, tmp_path, sessions=2, duration_s=3600, fuzzers=2, storm_hz=5, seed=2)
+    check_common(r)
+    assert r["ticks"]["late"] == 0, r["ticks"]
+    m = r["memory"]
+    assert m["slope_mb_per_min_2nd_half"] < 1.0, m
     assert r["fuzz"]["slow reader: dropped by the server"] > 0
