@@ -11,9 +11,13 @@ training episodes, whose only labels are their outcome and their takeover flag (
 intervals on them are removed: the flag is their only record of those mistakes), the takeover
 segments added to the binary target (`labels.use_takeovers`) and the HIL episodes given a share
 of the sampler's mass (`train.takeover_share_of=hil-episodes`, the paper's intervention share).
-Every member is evaluated on the held-out HIL episodes against the full truth (every interval
-and every takeover), at a matched 5 % per-frame false-positive rate; manual-val MSE on the
-manual validation set.
+Every member is evaluated on the held-out HIL episodes against the paper's truth, derived from
+the interventions alone (`paper_truth`: the held-out episodes' annotated intervals removed, the
+binary target positive on `[t_s - labels.lead_s, t_e)` of each takeover, 1.5 s, and its run-up
+`labels.ambiguous_s` masked, as the manual + intervention arm is trained), at a matched 5 %
+per-frame false-positive rate; and, as a second named row, against the full truth the simulator
+knows (every interval and every takeover, the protocol before 2026-12-25); manual-val MSE on
+the manual validation set.
 
 The grid (one program per window length and arm): manual-only x 2 seeds; manual + intervention
 at intervention share {0.1, 0.2, 0.3} (beta 1, seed 0), at binary-head weight beta 0.5 (share
@@ -106,6 +110,16 @@ GRIDS = {
     "paper": (PAPER_MANUAL, PAPER_HIL, PAPER_DEPLOYED),
 }
 PAPER_HELDOUT = 24 / 129  # the paper's held-out share of its HIL episodes
+
+
+def paper_truth(run, manual: dict):
+    """(the run with its labels as the paper's held-out truth is derived, those annotations):
+    the takeover segments in the binary target (`labels.use_takeovers`, positives from
+    `lead_s` before each takeover to its end, the run-up masked) and the HIL episodes'
+    annotated intervals removed (`manual`), whatever the arm trained on. Only the labels the
+    predictions are scored against change; the model and its inputs are the run's."""
+    cfg = override(run.cfg, ["labels.use_takeovers=true"])
+    return dataclasses.replace(run, cfg=cfg), manual
 
 
 def hil_episodes(fs, corpus, anns) -> set[int]:
@@ -309,6 +323,7 @@ def main(argv=None):
         )  # fmt: skip
 
     detail, grid, headline, held, curves, ens_pred = [], [], {}, {}, {}, {}
+    full_headline = {}
     for n in args.seq_lens:
         for arm, (members, _) in arms.items():
             run = load_run(out / f"sweep-{arm}" / f"seq_len-{n}" / "chunk-0")
@@ -319,9 +334,14 @@ def main(argv=None):
             assert arm != "manual" or not trained & hil, f"{run.run_dir}: a HIL episode trained"
             assert set(run.assets["split"]["val"]) == set(val)
             store, st, anns = run_inputs(run)  # the full truth: every interval and takeover
-            pred = with_split(predict(run, store, anns, st.n_stages), heldout, "heldout")
+            full_pred = with_split(predict(run, store, anns, st.n_stages), heldout, "heldout")
+            truth_run, truth_anns = paper_truth(run, manual)
+            pred = with_split(
+                predict(truth_run, store, truth_anns, st.n_stages), heldout, "heldout"
+            )
             for i, m in enumerate(members):
                 one = members_subset(pred, [i])
+                full = evaluate(members_subset(full_pred, [i]), n_boot=0, split="heldout")
                 # The paper grid's last member only completes the deployed ensemble.
                 grid.append(not (args.grid == "paper" and arm == "hil" and i == len(members) - 1))
                 od = evaluate(one, n_boot=0, split="heldout").detection
@@ -334,12 +354,16 @@ def main(argv=None):
                     od.average_precision, od.auroc, od.detected_before_takeover_share,
                     od.median_takeover_lead_s, evaluate(one, n_boot=0, split="val").value.mse,
                     od.paper_detected_before_takeover_share, od.paper_median_takeover_lead_s,
+                    full.detection.average_precision, full.detection.auroc,
                 ])  # fmt: skip
             if arm == "hil":
                 ens = members_subset(pred, deployed)
                 if n == args.seq_lens[0]:
                     curves[("hil", "ensemble")] = detection_frames(ens, "heldout")
                 headline[n] = evaluate(ens, n_boot=args.n_boot, split="heldout")
+                full_headline[n] = evaluate(
+                    members_subset(full_pred, deployed), n_boot=0, split="heldout"
+                )
                 ens_pred[n] = ens
                 held[n] = evaluate(ens, n_boot=0, split="val").value.mse
     n0 = args.seq_lens[0]  # the side-by-side table is for the first window length
@@ -380,9 +404,15 @@ def main(argv=None):
             ["seq_len", "labels", "label shape", "intervention share", "beta", "seed", "AP",
              "AUROC",
              "before takeover", "median lead (s)", "val MSE",
-             "before takeover (paper's count)", "median lead (paper's, s)"],
+             "before takeover (paper's count)", "median lead (paper's, s)",
+             "AP (full truth)", "AUROC (full truth)"],
             detail,
         ),
+        "",
+        "Detection is scored against the paper's held-out truth, derived from the interventions "
+        f"alone (positives from {cfg.labels.lead_s:g} s before each takeover to its end, the "
+        f"{cfg.labels.ambiguous_s:g} s run-up masked); the last two columns score the same "
+        "predictions against the full truth the simulator knows (every interval and takeover).",
         "",
         f"Over the grid ({len(all_manual)} manual-only, {len(all_hil)} manual + intervention "
         f"members): best manual-only AP {max(all_manual):.3f}; manual + intervention AP from "
@@ -402,6 +432,10 @@ def main(argv=None):
                 ["average precision", best_manual[6], best_hil[6], ed.average_precision,
                  *PAPER["average_precision"]],
                 ["AUROC", best_manual[7], best_hil[7], ed.auroc, *PAPER["auroc"]],
+                ["average precision, full truth (not the paper's)", best_manual[13],
+                 best_hil[13], full_headline[n0].detection.average_precision, "", "", ""],
+                ["AUROC, full truth (not the paper's)", best_manual[14], best_hil[14],
+                 full_headline[n0].detection.auroc, "", "", ""],
                 ["detected before takeover (the paper's count)", best_manual[11], best_hil[11],
                  ed.paper_detected_before_takeover_share,
                  *PAPER["detected_before_takeover_share"]],
@@ -435,6 +469,8 @@ def main(argv=None):
         "detail": detail, "paper": PAPER, "heldout": heldout, "val": val,
         "hil": sorted(hil), "share_of": args.share_of,
         "ensemble": {str(k): v.to_dict() for k, v in headline.items()},
+        "truth": "paper: intervention-derived (labels.use_takeovers, HIL intervals removed)",
+        "ensemble_full_truth": {str(k): v.to_dict() for k, v in full_headline.items()},
         "onset_episodes": [dataclasses.asdict(o) for o in per_onset],
         "onset_summary": onset_summary,
     }  # fmt: skip

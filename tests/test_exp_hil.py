@@ -71,12 +71,23 @@ def test_table_iv_under_the_papers_protocol_end_to_end(tmp_path):
     detail = summary["detail"]
     assert [r[1] for r in detail] == ["manual only"] * 2 + ["manual + intervention"] * 5
     assert all(np.isfinite(r[6]) and np.isfinite(r[10]) for r in detail)  # AP, val MSE
+    assert all(np.isfinite(r[13]) and np.isfinite(r[14]) for r in detail)  # full truth AP, AUROC
     ens = summary["ensemble"]["8"]
     assert ens["episodes"]["evaluated"] == 2 and ens["split"] == "heldout"
     assert ens["detection"]["takeovers"] == 2  # one per held-out toy HIL episode
-    # Each held-out HIL episode counted once, at its first onset (its interval's start, 5 s).
+    # The paper's held-out truth, from the interventions alone: each toy takeover (4 samples,
+    # 2 s) positive from 1.5 s before it (3 samples more); the annotator's interval at 5-7 s
+    # is not part of it. The full truth (the second row) scores other frames.
+    assert summary["truth"].startswith("paper: intervention-derived")
+    assert ens["detection"]["positive_frames"] == 2 * (4 + 3)
+    full = summary["ensemble_full_truth"]["8"]["detection"]
+    assert full["positive_frames"] != ens["detection"]["positive_frames"]
+    # Each held-out HIL episode counted once, at its first onset: under the paper's truth its
+    # takeover's start (the annotator's interval at 5 s is not part of that truth).
     per_onset = summary["onset_episodes"]
-    assert {o["episode"] for o in per_onset} == heldout and {o["onset"] for o in per_onset} == {5.0}
+    starts = {r.episode: (r.n_rows // 2) * 0.5 for r in corpus.episodes}  # toy: takeover at n/2
+    assert {o["episode"] for o in per_onset} == heldout
+    assert {o["onset"] for o in per_onset} == {starts[e] for e in heldout}
     onset_summary = summary["onset_summary"]
     assert onset_summary["episodes"] == 2
     before = np.mean([o["before"] for o in per_onset])
@@ -88,6 +99,7 @@ def test_table_iv_under_the_papers_protocol_end_to_end(tmp_path):
     assert all(o["before"] == (o["lead_s"] in flagged and o["lead_s"] > 0) for o in per_onset)
     report = (out / "report.md").read_text()
     assert "Table IV, side by side" in report and "paper's count" in report
+    assert "average precision, full truth (not the paper's)" in report
     assert "## Per onset episode (the deployed ensemble)" in report
     assert (out / "hil_sweep.png").stat().st_size > 0 and (out / "hil_prroc.png").stat().st_size
 
