@@ -2,9 +2,12 @@
 
 The five failure shapes (MC-smooth, A outcome-scaled, B cliff, C-linear, C-late) train as one
 vmapped program from the same initialisation (seed 0); every member keeps its checkpoint of
-best validation MSE on its own target; all are then evaluated against the MC-smooth target on a
-held-out rollout set that neither trains nor selects a model (the paper's 12 successes and 9
-failures; here `--heldout-fraction` of each rollout kind), as the paper does.
+best validation MSE on the MC-smooth target (`train.select_on=val_mse_mc_smooth`: the paper keeps
+"the checkpoint with the best validation MSE on the original target", which we read as the
+MC-smooth label the other four shapes are alternatives to; before 2026-12-25 each member kept
+its checkpoint by the MSE on its own target); all are then evaluated against the MC-smooth
+target on a held-out rollout set that neither trains nor selects a model (the paper's 12
+successes and 9 failures; here `--heldout-fraction` of each rollout kind), as the paper does.
 
 Two recipes (`--recipe`, default both):
 - `paper`: the paper's legacy single-head recipe (the `paper-label-ablation` configuration's
@@ -61,8 +64,9 @@ def recipe_overrides(recipe: str) -> list[str]:
     recipe is `paper-label-ablation`'s labels (the episode-level target, the single point, no
     takeovers: nothing but the label shape and the outcome), beta and window; the dual head
     changes nothing."""
+    select = ["train.select_on=val_mse_mc_smooth"]  # both: the paper's "original target"
     if recipe == "dual":
-        return []
+        return select
     legacy = get_config("paper-label-ablation")
     return [
         f"labels.bin_target={legacy.labels.bin_target}",
@@ -70,6 +74,7 @@ def recipe_overrides(recipe: str) -> list[str]:
         f"labels.use_takeovers={str(legacy.labels.use_takeovers).lower()}",
         f"train.beta={legacy.train.beta}",
         f"model.seq_len={legacy.model.seq_len}",
+        *select,
     ]
 
 
@@ -107,7 +112,7 @@ def main(argv=None):
             v = evaluate(members_subset(pred, [t["member"]]), n_boot=0, split="heldout").value
             rows.append([
                 shape, t["best_val_mse"], t["val_loss_mc"], v.mae, v.mean_v_success,
-                v.mean_v_fail, v.delta_v, t["best_epoch"],
+                v.mean_v_fail, v.delta_v, t["best_epoch"], t["best_score"],
             ])  # fmt: skip
         meta["recipes"][recipe] = {"overrides": recipe_overrides(recipe), "measured": rows}
         what = (
@@ -121,9 +126,10 @@ def main(argv=None):
             f"Configuration `{cfg.name}` with {' '.join(recipe_overrides(recipe)) or 'nothing'} "
             f"over it (d_model {rcfg.model.d_model}, seq_len {rcfg.model.seq_len}, "
             f"{rcfg.model.n_views} views), at most {rcfg.train.max_epochs} epochs, patience "
-            f"{rcfg.train.patience}. Validation MSE and BCE are on each scheme's own target "
-            "(the checkpoint criterion); the other columns are on the held-out rollouts "
-            "against the MC-smooth target.",
+            f"{rcfg.train.patience}. Each scheme's checkpoint is the one of best validation "
+            "MSE on the MC-smooth target (the last column, the criterion); validation MSE and "
+            "BCE are on each scheme's own target at that checkpoint; the other columns are on "
+            "the held-out rollouts against the MC-smooth target.",
             "",
             *table(
                 [
@@ -135,6 +141,7 @@ def main(argv=None):
                     "mean V fail",
                     "Delta V",
                     "best epoch",
+                    "val MSE (MC-smooth)",
                 ],
                 rows,
             ),

@@ -15,8 +15,10 @@ def test_the_legacy_recipe_is_paper_label_ablations_settings():
     assert X.recipe_overrides("paper") == [
         "labels.bin_target=episode", "labels.vbin_route=single-point",
         "labels.use_takeovers=false", "train.beta=0.1", "model.seq_len=32",
+        "train.select_on=val_mse_mc_smooth",
     ]  # fmt: skip
-    assert X.recipe_overrides("dual") == []
+    # both recipes keep checkpoints by the MSE on the MC-smooth target, the paper's original one
+    assert X.recipe_overrides("dual") == ["train.select_on=val_mse_mc_smooth"]
 
 
 @pytest.mark.slow
@@ -44,5 +46,9 @@ def test_both_recipes_on_held_out_rollouts(tmp_path):
         rows = summary["recipes"][recipe]["measured"]
         assert [r[0] for r in rows] == list(X.PAPER)
         assert all(np.isfinite(r[3]) and 0 <= r[4] <= 1 for r in rows)  # rollout MAE, mean V
+        assert cfg["train"]["select_on"] == "val_mse_mc_smooth"
+        smooth = rows[0]  # MC-smooth: its own target is the criterion's
+        assert smooth[8] == pytest.approx(smooth[1], rel=1e-6)
+        assert all(np.isfinite(r[8]) for r in rows)
     report = (out / "report.md").read_text()
     assert "legacy single-head recipe" in report and "dual-head recipe" in report

@@ -180,6 +180,35 @@ def test_checkpoints_are_kept_by_the_figure_select_on_names(tmp_path):
         fit(other, data, split, members(0), tmp_path / "b", resume=True, log=lambda s: None)
 
 
+@pytest.mark.slow
+def test_a_label_shapes_checkpoint_can_be_kept_by_its_mse_on_the_mc_smooth_target(toy, tmp_path):
+    """train.select_on=val_mse_mc_smooth (the label-shape ablation's selection, the paper's
+    "best validation MSE on the original target"): V_mc's MSE against MC-smooth labels whatever
+    the member's own shape; for an MC-smooth member it is its val_mse, for a cliff member the
+    MSE of the same predictions against the MC-smooth labels."""
+    from vfjax.config import shape_index
+    from vfjax.data import row_labels
+
+    data, split = toy
+    cfg = override(CFG, ["train.select_on=val_mse_mc_smooth", "train.max_epochs=3"])
+    cliff = HParams.from_config(cfg, seed=0, shape=shape_index("cliff"))
+    res = fit(cfg, data, split, stack_members([cliff]), tmp_path / "c", log=lambda s: None)
+    scores = [h["val_mse_mc_smooth"] for h in res.history]
+    assert res.select_on == "val_mse_mc_smooth"
+    assert res.best_score[0] == pytest.approx(min(scores), rel=1e-6)
+    assert res.best_epoch[0] == int(np.argmin(scores)) + 1
+    one = jax.tree.map(lambda x: x[0], load_best_params(tmp_path / "c", cfg))
+    trainer = make_train(cfg, data)
+    got = trainer.evaluate(one, cliff, data)
+    smooth = HParams.from_config(cfg, seed=0)  # the same member with the MC-smooth shape
+    same = trainer.evaluate(one, smooth, data)
+    assert float(same["val_mse_mc_smooth"]) == pytest.approx(float(same["val_mse"]), rel=1e-6)
+    assert float(got["val_mse_mc_smooth"]) == pytest.approx(float(same["val_mse"]), rel=1e-6)
+    assert float(got["val_mse"]) != pytest.approx(float(got["val_mse_mc_smooth"]), rel=1e-3)
+    ref = row_labels(data, smooth.labels).v_mc[data.val_rows][np.asarray(data.val_valid)]
+    assert ref.shape[0] > 0  # the MC-smooth labels the figure is scored against
+
+
 def test_the_trace_counter_counts_the_programs_jit_compiles():
     f, traces = traced(lambda x: 2 * x)
     f = jax.jit(f)

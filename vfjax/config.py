@@ -96,7 +96,10 @@ class LabelConfig:
 
 MATMULS = ("auto", "float32", "bfloat16")  # model.matmul's values
 TAKEOVER_SHARES_OF = ("takeover-frames", "hil-episodes")  # train.takeover_share_of's values
-SELECT_ON = ("val_mse", "val_loss_bin")  # train.select_on's values
+# train.select_on's values: V_mc's validation MSE on the member's own target, the V_bin head's
+# validation BCE, or V_mc's validation MSE on the MC-smooth target whatever the member's label
+# shape (the paper's Table III: "the best validation MSE on the original target").
+SELECT_ON = ("val_mse", "val_loss_bin", "val_mse_mc_smooth")
 # What `model.matmul=auto` picks on this machine, when set (float32 or bfloat16): for a user who
 # wants one precision on every machine, and for the tests, whose tolerances must not depend on
 # which CPU runs them (`vfjax.ops.machine_matmul`).
@@ -180,8 +183,10 @@ class TrainConfig:
     # ablation (V_bin alone: the V_mc head is left untrained and its output means nothing).
     mc_weight: float = 1.0
     # The validation figure that picks each member's kept checkpoint and drives early stopping:
-    # "val_mse" (V_mc's MSE on its own target, the paper's) or "val_loss_bin" (the V_bin head's
-    # BCE on the validation rows, for a run that does not learn V_mc).
+    # "val_mse" (V_mc's MSE on its own target, the paper's), "val_loss_bin" (the V_bin head's
+    # BCE on the validation rows, for a run that does not learn V_mc) or "val_mse_mc_smooth"
+    # (V_mc's MSE on the MC-smooth target, whatever the member's label shape: the label-shape
+    # ablation's selection).
     select_on: str = "val_mse"
     pos_weight_clip: tuple[float, float] = (0.1, 10.0)  # alpha_+ = clip(n_0 / n_1, lo, hi)
     takeover_share: float = 0.2  # the sampler's mass for takeovers, read per takeover_share_of
@@ -230,7 +235,7 @@ class TrainConfig:
             f"train.select_on must be one of {', '.join(SELECT_ON)}, got {self.select_on!r}",
         )
         _check(
-            self.mc_weight > 0.0 or self.select_on != "val_mse",
+            self.mc_weight > 0.0 or self.select_on == "val_loss_bin",
             "train.mc_weight=0 leaves V_mc untrained, so its validation MSE cannot choose the "
             "checkpoint: set train.select_on=val_loss_bin (or use --config paper-binary-only)",
         )

@@ -30,7 +30,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from tqdm import tqdm
 
-from vfjax.config import Config
+from vfjax.config import SELECT_ON, Config
 from vfjax.curves import DEFAULT_LOGS, Curves, Logs
 from vfjax.data import Split, TrainData
 from vfjax.formats import atomic
@@ -87,9 +87,11 @@ class RunResult:
 
 def _history_csv(history: list[dict[str, Any]]) -> str:
     buf = io.StringIO()
-    # a row also keeps the time it was written (`wall_time`), which is no column
+    # a row also keeps the time it was written (`wall_time`), which is no column; a selection
+    # figure outside the usual columns (train.select_on=val_mse_mc_smooth) is one, last
+    extra = [k for k in SELECT_ON if k not in HISTORY_COLUMNS and history and k in history[0]]
     writer = csv.DictWriter(
-        buf, fieldnames=HISTORY_COLUMNS, lineterminator="\n", extrasaction="ignore"
+        buf, fieldnames=(*HISTORY_COLUMNS, *extra), lineterminator="\n", extrasaction="ignore"
     )
     writer.writeheader()
     writer.writerows(history)
@@ -470,6 +472,7 @@ def fit(
                 else:
                     meta["since_best"][m] += 1
                 row = {k: float(np.asarray(metrics[k])[m]) for k in HISTORY_COLUMNS[2:-1]}
+                row[select_on] = float(score[m])  # the figure that keeps checkpoints
                 rows.append(
                     {"epoch": epoch, "member": m, **row, "windows_per_s": rate, "wall_time": now}
                 )

@@ -24,7 +24,7 @@ import numpy as np
 import optax
 
 from vfjax import labels as L
-from vfjax.config import Config
+from vfjax.config import Config, shape_index
 from vfjax.data import EVAL_CHUNK, TrainData, features_for, row_labels
 from vfjax.data import n_train_rows as count_train_rows
 from vfjax.losses import bce_with_logits, bin_loss, mc_loss
@@ -177,6 +177,7 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
     n_val = int(data.val_rows.shape[0])
     clip = cfg.train.pos_weight_clip
     mc_weight = cfg.train.mc_weight
+    select_on = cfg.train.select_on
     K = cfg.train.windows_per_draw
 
     def gather(data: TrainData, rows: jax.Array, model_cfg=cfg.model):
@@ -272,12 +273,18 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
         n = jnp.maximum(valid.sum(), 1.0)
         err = jax.nn.sigmoid(v_mc) - lab.v_mc
         bin_mask = lab.bin_mask * valid
-        return {
+        out = {
             "val_mse": jnp.sum(valid * err**2) / n,
             "val_mae": jnp.sum(valid * jnp.abs(err)) / n,
             "val_loss_mc": jnp.sum(valid * bce_with_logits(v_mc, lab.v_mc)) / n,
             "val_loss_bin": bin_loss(v_bin, lab.v_bin, bin_mask, clip),
         }
+        if select_on == "val_mse_mc_smooth":  # static: other runs compile the program as before
+            smooth = jnp.full_like(hp.labels.shape, shape_index("mc-smooth"))
+            mc_smooth = hp.labels.replace(shape=smooth)
+            ref = row_labels(data, mc_smooth).v_mc[data.val_rows]
+            out["val_mse_mc_smooth"] = jnp.sum(valid * (jax.nn.sigmoid(v_mc) - ref) ** 2) / n
+        return out
 
     return Trainer(
         init=init,
