@@ -43,8 +43,8 @@ from vfjax.evaluate import detection_frames, evaluate, onset_episodes
 from vfjax.metrics import bootstrap_ci
 from vfjax.pipeline import (
     Clock,
-    episode_kinds,
     fresh,
+    hil_episodes,
     inputs,
     parser,
     run_assets,
@@ -120,19 +120,6 @@ def paper_truth(run, manual: dict):
     predictions are scored against change; the model and its inputs are the run's."""
     cfg = override(run.cfg, ["labels.use_takeovers=true"])
     return dataclasses.replace(run, cfg=cfg), manual
-
-
-def hil_episodes(fs, corpus, anns) -> set[int]:
-    """Store episode ids of the human-in-the-loop episodes among `anns`: vf sim's `hil` source
-    (its episodes.csv, else the store's source tag, `vfjax.pipeline.episode_kinds`), and any
-    episode whose takeover flag is set anywhere."""
-    flagged = {
-        rec.episode
-        for rec in corpus.episodes
-        if corpus.takeover[rec.first_row : rec.first_row + rec.n_rows].any()
-    }
-    kinds = episode_kinds(fs, anns)
-    return {e for e, (source, _) in kinds.items() if source == "hil" or e in flagged}
 
 
 def protocol(manual: dict, hil: set[int], val: list[int], heldout_fraction: float, seed: int = 0):

@@ -15,8 +15,13 @@ Two recipes (`--recipe`, default both):
   every frame (`labels.bin_target=episode`) as a regulariser at beta 0.1, a 32-sample window.
   The paper also used four views (3 cameras + the cam_high ROI); the store's views are used
   here (a four-view store: `vf extract --views` with those four).
-- `dual`: the project's dual-head recipe of every other experiment (the per-frame `V_bin` at
-  beta 1, the configuration's window).
+- `dual`: the dual head (the per-frame `V_bin` at beta 1), with the legacy recipe's labels and
+  window (the single point, no takeovers, 32 samples), so that the recipe (the second head's
+  target and its weight) is the one variable between the two.
+
+The paper's Table III data had no human-in-the-loop episodes: the HIL episodes (vf sim's `hil`
+source, or a takeover flag anywhere; `vfjax.pipeline.hil_episodes`) are left out of training,
+validation and the held-out set (`--include-hil` keeps them, as the runs before 2026-12-25 did).
 
 Writes OUT/report.md beside the paper's numbers.
 
@@ -37,6 +42,7 @@ from vfjax.pipeline import (
     fmt,
     fresh,
     heldout_rollouts,
+    hil_episodes,
     inputs,
     parser,
     run_assets,
@@ -65,9 +71,14 @@ def recipe_overrides(recipe: str) -> list[str]:
     takeovers: nothing but the label shape and the outcome), beta and window; the dual head
     changes nothing."""
     select = ["train.select_on=val_mse_mc_smooth"]  # both: the paper's "original target"
-    if recipe == "dual":
-        return select
     legacy = get_config("paper-label-ablation")
+    if recipe == "dual":  # the legacy labels and window: only the second head's recipe differs
+        return [
+            f"labels.vbin_route={legacy.labels.vbin_route}",
+            f"labels.use_takeovers={str(legacy.labels.use_takeovers).lower()}",
+            f"model.seq_len={legacy.model.seq_len}",
+            *select,
+        ]
     return [
         f"labels.bin_target={legacy.labels.bin_target}",
         f"labels.vbin_route={legacy.labels.vbin_route}",
@@ -82,17 +93,25 @@ def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--recipe", default="both", choices=("both", "paper", "dual"))
     add_heldout_fraction(p, "the rollout metrics")
+    p.add_argument(
+        "--include-hil",
+        action="store_true",
+        help="keep the human-in-the-loop episodes (the paper's Table III data had none)",
+    )
     args = p.parse_args(argv)
     clock = Clock()
     out = fresh(args.out)
     fs, cfg, stages, anns = inputs(args)
+    corpus = load_corpus(fs)
+    hil = set() if args.include_hil else hil_episodes(fs, corpus, anns)
+    anns = {e: a for e, a in anns.items() if e not in hil}
     heldout, train_anns, val = heldout_rollouts(fs, anns, args)
     spec = SWEEPS["label-ablation"]
-    corpus = load_corpus(fs)
     recipes = ["paper", "dual"] if args.recipe == "both" else [args.recipe]
     n_success = sum(anns[e].outcome == "success" for e in heldout)
     body = []
-    meta = {"paper": PAPER, "heldout": heldout, "val": val, "recipes": {}}
+    meta = {"paper": PAPER, "heldout": heldout, "val": val, "hil_left_out": sorted(hil),
+            "recipes": {}}  # fmt: skip
     for recipe in recipes:
         rcfg = override(cfg, recipe_overrides(recipe))
         sweep_dir = out / f"sweep-{recipe}"
@@ -118,7 +137,7 @@ def main(argv=None):
         what = (
             "the paper's legacy single-head recipe (episode-level auxiliary classifier, beta 0.1)"
             if recipe == "paper"
-            else "the project's dual-head recipe (per-frame V_bin, beta 1)"
+            else "the dual-head recipe (per-frame V_bin, beta 1) on the legacy labels and window"
         )
         body += [
             f"## Measured here: {what}",
@@ -163,6 +182,8 @@ def main(argv=None):
         f"Held-out rollout set: {len(heldout)} episodes ({n_success} successes, "
         f"{len(heldout) - n_success} failures), in neither training nor model selection; "
         f"validation (model selection): {len(val)} episodes; wall time {clock}.",
+        f"Human-in-the-loop episodes left out (the paper's Table III data had none): "
+        f"{len(hil)}" + (" (--include-hil keeps them)" if hil else "") + ".",
         "",
         *body,
     ]

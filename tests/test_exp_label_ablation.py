@@ -17,8 +17,12 @@ def test_the_legacy_recipe_is_paper_label_ablations_settings():
         "labels.use_takeovers=false", "train.beta=0.1", "model.seq_len=32",
         "train.select_on=val_mse_mc_smooth",
     ]  # fmt: skip
-    # both recipes keep checkpoints by the MSE on the MC-smooth target, the paper's original one
-    assert X.recipe_overrides("dual") == ["train.select_on=val_mse_mc_smooth"]
+    # both recipes keep checkpoints by the MSE on the MC-smooth target, the paper's original one;
+    # the dual head on the legacy labels and window: the second head's recipe is the one variable
+    assert X.recipe_overrides("dual") == [
+        "labels.vbin_route=single-point", "labels.use_takeovers=false", "model.seq_len=32",
+        "train.select_on=val_mse_mc_smooth",
+    ]  # fmt: skip
 
 
 @pytest.mark.slow
@@ -35,14 +39,20 @@ def test_both_recipes_on_held_out_rollouts(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     heldout, val = set(summary["heldout"]), set(summary["val"])
     rollouts = {r.episode for r in corpus.episodes if r.source == "rollout"}
-    assert heldout <= rollouts and len(heldout) == 5 and not heldout & val  # 3 + 2, by outcome
+    # the toy's takeover episodes (every fourth) are HIL episodes: in no split at all
+    hil = {r.episode for r in corpus.episodes if r.episode % 4 == 3}
+    assert set(summary["hil_left_out"]) == hil
+    rollouts -= hil
+    assert heldout <= rollouts and len(heldout) == 4 and not heldout & val  # 2 + 2, by outcome
     for recipe, beta, target in (("paper", 0.1, "episode"), ("dual", 1.0, "frames")):
         run = out / f"sweep-{recipe}" / "shapes" / "chunk-0"
         cfg = json.loads((run / "config.json").read_text())
         assert (cfg["train"]["beta"], cfg["labels"]["bin_target"]) == (beta, target)
-        assert cfg["model"]["seq_len"] == (32 if recipe == "paper" else 8)
+        assert cfg["model"]["seq_len"] == 32  # the legacy window, both recipes
+        assert cfg["labels"]["vbin_route"] == "single-point" and not cfg["labels"]["use_takeovers"]
         split = json.loads((run / "assets.json").read_text())["split"]
         assert not set(split["train"]) & heldout and set(split["val"]) == val
+        assert not (set(split["train"]) | set(split["val"]) | heldout) & hil
         rows = summary["recipes"][recipe]["measured"]
         assert [r[0] for r in rows] == list(X.PAPER)
         assert all(np.isfinite(r[3]) and 0 <= r[4] <= 1 for r in rows)  # rollout MAE, mean V

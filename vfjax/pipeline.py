@@ -54,6 +54,19 @@ def episode_kinds(fs, anns) -> dict[int, tuple[str, str]]:
     return out
 
 
+def hil_episodes(fs, corpus, anns) -> set[int]:
+    """Store episode ids of the human-in-the-loop episodes among `anns`: vf sim's `hil` source
+    (its episodes.csv, else the store's source tag, `episode_kinds`), and any
+    episode whose takeover flag is set anywhere."""
+    flagged = {
+        rec.episode
+        for rec in corpus.episodes
+        if corpus.takeover[rec.first_row : rec.first_row + rec.n_rows].any()
+    }
+    kinds = episode_kinds(fs, anns)
+    return {e for e, (source, _) in kinds.items() if source == "hil" or e in flagged}
+
+
 def stratified_val(
     fs, anns, fraction: float, seed: int = 0, sources: tuple[str, ...] | None = None
 ) -> list[int]:
