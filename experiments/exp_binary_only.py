@@ -88,6 +88,30 @@ def paired_difference(a, b, episodes, score, n_boot: int, seed: int = 0):
     return M.bootstrap_ci(items, stat, n_boot=n_boot, seed=seed)
 
 
+def seed_tests(member_rows, column: int = 2) -> dict:
+    """The arms compared over seeds (member rows: arm, seed, AP, ...): binary-only minus dual of
+    the same seed, its mean, the paired t-test over the seeds (scipy's `ttest_rel`) and, with
+    the pairing ignored, Welch's unequal-variance t-test (`ttest_ind(equal_var=False)`). These
+    take in the seed-to-seed spread that the paired bootstrap over episodes holds fixed."""
+    from scipy import stats
+
+    by = {arm: {r[1]: r[column] for r in member_rows if r[0] == arm} for arm in ARMS}
+    seeds = sorted(set(by["dual"]) & set(by["binary-only"]))
+    a = np.array([by["binary-only"][s] for s in seeds], float)
+    b = np.array([by["dual"][s] for s in seeds], float)
+    out = {
+        "seeds": seeds,
+        "differences": (a - b).tolist(),
+        "mean_difference": float(np.mean(a - b)),
+    }
+    if len(seeds) >= 2:
+        paired, welch = stats.ttest_rel(a, b), stats.ttest_ind(a, b, equal_var=False)
+        out |= {"paired_t": float(paired.statistic), "paired_p": float(paired.pvalue),
+                "paired_df": len(seeds) - 1, "welch_t": float(welch.statistic),
+                "welch_p": float(welch.pvalue)}  # fmt: skip
+    return out
+
+
 def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--seeds", type=int, default=3, help="members per arm (seeds 0..n-1)")
@@ -137,7 +161,9 @@ def main(argv=None):
     diff_auc = paired_difference(
         preds["dual"], preds["binary-only"], held_eps, M.auroc, args.n_boot
     )
-    meta.update(members=member_rows, diff_ap=diff_ap, diff_auroc=diff_auc, wall_s=str(clock))
+    by_seed = seed_tests(member_rows)
+    meta.update(members=member_rows, diff_ap=diff_ap, diff_auroc=diff_auc, wall_s=str(clock),
+                seed_tests_ap=by_seed)  # fmt: skip
 
     def ens_row(arm):
         d, ci = ensembles[arm].detection, ensembles[arm].ci
@@ -193,6 +219,16 @@ def main(argv=None):
         "",
         "- " + verdict("AP", *diff_ap),
         "- " + verdict("AUROC", *diff_auc),
+        "",
+        (
+            f"Over the {len(by_seed['seeds'])} seeds, each member's AP, binary-only minus dual: "
+            + ", ".join(f"{d:+.4f}" for d in by_seed["differences"])
+            + f" (mean {by_seed['mean_difference']:+.4f}); paired t-test t = "
+            f"{by_seed['paired_t']:.2f}, df {by_seed['paired_df']}, p = {by_seed['paired_p']:.3f}; "
+            f"unpaired (Welch) p = {by_seed['welch_p']:.3f}."
+            if "paired_p" in by_seed
+            else "One seed per arm: no test over seeds."
+        ),
         "",
         f"The intervals resample the held-out episodes with the {args.seeds} trained members "
         "of each arm fixed: they leave out how much another set of seeds would move the "

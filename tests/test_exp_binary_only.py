@@ -61,3 +61,24 @@ def test_both_arms_on_held_out_rollouts(tmp_path):
         assert np.isnan(lo) or lo <= hi
     report = (out / "report.md").read_text()
     assert report.count("dual minus binary-only") == 2
+    by_seed = summary["seed_tests_ap"]
+    ap = {(r[0], r[1]): r[2] for r in summary["members"]}
+    assert by_seed["differences"] == pytest.approx(
+        [ap[("binary-only", s)] - ap[("dual", s)] for s in (0, 1)]
+    )
+    assert f"paired t-test t = {by_seed['paired_t']:.2f}, df 1" in report
+
+
+def test_the_seed_tests_are_students_paired_t_and_welchs():
+    # The page's rounded differences (binary-only minus dual AP: +0.009, +0.008, +0.004): mean
+    # 0.007, sd 0.002646, t = 0.007 / (0.002646 / sqrt 3) = 4.583, df 2, two-sided p = 0.0445.
+    rows = [["dual", s, a, 0.5] for s, a in enumerate((0.950, 0.940, 0.930))]
+    rows += [["binary-only", s, a, 0.5] for s, a in enumerate((0.959, 0.948, 0.934))]
+    t = X.seed_tests(rows)
+    assert t["differences"] == pytest.approx([0.009, 0.008, 0.004])
+    assert t["paired_t"] == pytest.approx(4.583, abs=1e-3) and t["paired_df"] == 2
+    assert t["paired_p"] == pytest.approx(0.0445, abs=5e-4)
+    # Welch, unpaired: means 0.947 vs 0.940, variances 1.63e-4 and 1e-4 over 3 each
+    se = np.sqrt((np.var([0.959, 0.948, 0.934], ddof=1) + np.var([0.95, 0.94, 0.93], ddof=1)) / 3)
+    assert t["welch_t"] == pytest.approx(0.007 / se, rel=1e-6)
+    assert 0.4 < t["welch_p"] < 0.6
