@@ -269,6 +269,7 @@ LONGEST_FIRST = (
     "test_packaging.py",
     "test_compile_cache.py",
     "test_sim_dataset.py",
+    "test_disk_full.py",
     "test_lerobot_train.py",
     "test_determinism.py",
     "test_extract_cli.py",

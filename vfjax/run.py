@@ -34,7 +34,7 @@ from vfjax.config import SELECT_ON, Config
 from vfjax.curves import DEFAULT_LOGS, Curves, Logs
 from vfjax.data import Split, TrainData
 from vfjax.formats import atomic
-from vfjax.formats.errors import VfError
+from vfjax.formats.errors import VfError, disk_full
 from vfjax.ops import training_config
 from vfjax.rundir import (
     ASSETS_FILE,
@@ -508,8 +508,11 @@ def fit(
         bar.close()
         if curves is not None:
             curves.close(failed)
-        with _ORBAX:
-            manager.close()
+        # After a full disk, closing the manager waits on Orbax's failed background writes,
+        # whose threads then print a traceback each: the caller is about to stop (vf exits).
+        if not disk_full(sys.exc_info()[1]):
+            with _ORBAX:
+                manager.close()
     return _result(out, meta, traces[0], select_on)
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import functools
 import inspect
+import os
+import sys
 
 import typer
 from typer.core import TyperGroup
@@ -19,7 +21,8 @@ from vfjax.cli import annotate as annotate_cli
 from vfjax.cli import annotations, config, demo, evaluate, extract, hub, labels, serve, sim, train
 from vfjax.cli import filter as filter_cli
 from vfjax.cli import weights as weights_cli
-from vfjax.cli.errors import handle
+from vfjax.cli.errors import EXIT_ERROR, DiskFullError, handle
+from vfjax.formats.errors import disk_full
 from vfjax.formats.lock import writing
 
 # The steps of the job, in order, in the panels of `vf --help`: each a command function or a
@@ -74,8 +77,13 @@ def _holds(command: str, fn):
         primary = not kwargs.get("distributed") or kwargs.get("process_id") == 0
         if out is None or not primary:
             return fn(*args, **kwargs)
-        with writing(out, f"vf {command}"):
-            return fn(*args, **kwargs)
+        try:
+            with writing(out, f"vf {command}"):
+                return fn(*args, **kwargs)
+        except Exception as e:
+            if disk_full(e):  # one line that names the output and says how to go on
+                raise DiskFullError(out, command) from e
+            raise
 
     return held
 
@@ -87,6 +95,15 @@ class _Vf(TyperGroup):
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except DiskFullError as e:
+            if not _HARD_EXIT:  # in process (tests, CliRunner): the usual handler
+                handle(e, EXTRAS.get(ctx.invoked_subcommand, ()))
+            # Orbax's and tensorstore's background threads, whose writes failed too, would
+            # print their own tracebacks while the interpreter shuts down: the line, then out.
+            typer.secho(f"error: {e.cli_message()}", fg=typer.colors.RED, err=True)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(EXIT_ERROR)
         except Exception as e:  # a user's error becomes one line; a bug keeps its traceback
             handle(e, EXTRAS.get(ctx.invoked_subcommand, ()))
 
@@ -129,5 +146,10 @@ for _name, _target, _, _panel in COMMANDS:
         )(_holds(_name, _target) if _name in WRITES else _target)
 
 
+_HARD_EXIT = False  # set by the `vf` console script, never by a caller of `app` in process
+
+
 def main() -> None:
+    global _HARD_EXIT
+    _HARD_EXIT = True
     app()

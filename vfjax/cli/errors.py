@@ -9,6 +9,8 @@ its traceback.
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
 from typing import NoReturn
 
 import typer
@@ -32,6 +34,41 @@ def check(ok: bool, message: str) -> None:
     """`fail(message)` unless `ok`."""
     if not ok:
         fail(message)
+
+
+# What each writing command leaves when its disk fills, and how to go on (each tested on a full
+# filesystem: tests/test_disk_full.py; docs/reliability.md).
+AFTER_DISK_FULL = {
+    "extract": "rerun the same command: it resumes after the last finished episode",
+    "train": "rerun it with --resume: it continues from the last complete checkpoint",
+    "sweep": "rerun it with --resume: it continues from the last complete checkpoint",
+}
+AFTER_WRITTEN_WHOLE = (
+    "rerun it: the output is written whole or not at all, and one already there is not "
+    "replaced until the new one is complete"
+)
+
+
+class DiskFullError(VfError):
+    """The disk holding a command's output filled up while the command wrote it."""
+
+    def __init__(self, out, command: str):
+        self.out, self.command = Path(out), command
+        free = _free(self.out)
+        after = AFTER_DISK_FULL.get(command, AFTER_WRITTEN_WHOLE)
+        super().__init__(
+            f"{out}: no space left on its disk while `vf {command}` wrote it"
+            + (f" ({free} free now)" if free else "")
+            + f"; free some space and {after}"
+        )
+
+
+def _free(path: Path) -> str | None:
+    for p in (path, *path.parents):
+        if p.exists():
+            n = shutil.disk_usage(p).free
+            return f"{n / 2**20:.1f} MiB" if n < 2**30 else f"{n / 2**30:.1f} GiB"
+    return None
 
 
 def message(e: BaseException, extras: tuple[str, ...] = ()) -> str | None:

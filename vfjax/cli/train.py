@@ -96,6 +96,15 @@ def _store_inputs(store, config, set_, task_file, annotations):
     return fs, cfg, stages, anns
 
 
+def _quiet_orbax() -> None:
+    """Orbax reports a failed background write (a full disk) on absl's ERROR log, a traceback
+    per thread, and raises it too: the command prints it once, as one line
+    (`vfjax.cli.errors`), so the log's copies are not shown."""
+    import logging
+
+    logging.getLogger("absl").setLevel(logging.CRITICAL)
+
+
 def train(
     store: Annotated[
         str, typer.Argument(help="Feature store written by `vf extract` (path or URL).")
@@ -127,6 +136,7 @@ def train(
         vf train STORE --out runs/main --config paper-live --task-file task.toml
     """
     matmul_env()  # a bad VFJAX_MATMUL is refused before any data is read
+    _quiet_orbax()
     logs = _logs(tensorboard, wandb)
     fs, cfg, stages, anns = _store_inputs(store, config, set_, task_file, annotations)
     from vfjax.data import (
@@ -252,6 +262,7 @@ def sweep(
     """
     spec = _named_sweep(sweep_name, sweep_file)  # before the JAX core loads
     matmul_env()
+    _quiet_orbax()
     logs = _logs(tensorboard, wandb)
     explicit = (coordinator, num_processes, process_id)
     check(

@@ -42,3 +42,20 @@ def reason(e: BaseException) -> str:
         AttributeError: "a value of the wrong kind",
     }
     return next((w for kind, w in words.items() if isinstance(e, kind)), type(e).__name__)
+
+
+def disk_full(e: BaseException | None) -> bool:
+    """Whether `e`, or an exception it was raised from, is a write that found its disk full
+    (ENOSPC as an OSError, or in the text of tensorstore's and Orbax's own errors)."""
+    import errno
+
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            return True
+        text = str(e)
+        if "No space left on device" in text or "os_error_code='28'" in text:
+            return True
+        e = e.__cause__ or e.__context__
+    return False

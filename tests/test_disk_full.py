@@ -1,0 +1,113 @@
+"""A disk that fills up while `vf` writes: one line that names the output and says how to go on
+(exit 2), what was written before kept, and the same command finishing once there is space.
+
+The disk is a real filesystem of a few MiB (a tmpfs mounted for the test; it needs root, or the
+capability to mount, which the CI machine and this one have), the commands the `vf` console
+script in its own process, as a user runs them:
+
+- `vf train` whose third checkpoint does not fit: refused naming the run and `--resume`; the two
+  complete checkpoints are kept, and `--resume` on a larger disk finishes the run from them.
+- `vf export --force` over an existing export, on a disk with room for one export only: refused
+  by name, the existing export byte for byte as it was; with room, the same command replaces it.
+"""
+
+import contextlib
+import hashlib
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from toy import toy_annotations, toy_corpus, toy_store
+
+VF = str(Path(sys.executable).with_name("vf"))
+
+
+@contextlib.contextmanager
+def small_disk(path: Path, size: str):
+    """A tmpfs of `size` mounted at `path` (remount it larger with `grow`)."""
+    path.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                         capture_output=True, text=True)  # fmt: skip
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {res.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def grow(path: Path, size: str) -> None:
+    subprocess.run(["mount", "-o", f"remount,size={size}", str(path)], check=True)
+
+
+def vf(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([VF, *map(str, args)], capture_output=True, text=True, timeout=600)
+
+
+def refused_by_name(res, out: Path, *fragments: str) -> None:
+    """Exit 2 and, as the last line on stderr, the one-line error naming `out`."""
+    assert res.returncode == 2, res.stdout + res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {out}: no space left on its disk while `vf "), last
+    for text in fragments:
+        assert text in last, last
+
+
+def digests(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    base = tmp_path_factory.mktemp("disk-full")
+    corpus, anns = toy_corpus()
+    toy_store(base / "store", corpus)
+    return base, base / "store", toy_annotations(base / "annotations", corpus, anns)
+
+
+def test_training_on_a_full_disk_resumes_from_its_last_checkpoint(toy, tmp_path):
+    _, store, ann = toy
+    train = ("train", store, "--config", "tiny", "--annotations", ann,
+             "--set", "train.max_epochs=4", "--set", "train.patience=8")  # fmt: skip
+    # A checkpoint of the tiny model is about 2.8 MiB: two fit in 7 MiB, the third does not.
+    with small_disk(tmp_path / "disk", "7m") as disk:
+        out = disk / "run"
+        res = vf(*train, "--out", out)
+        refused_by_name(res, out, "vf train", "--resume", "the last complete checkpoint")
+        steps = sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
+        assert steps and steps[-1] < 4, steps  # the complete ones, kept
+        grow(disk, "64m")
+        res = vf(*train, "--out", out, "--resume")
+        assert res.returncode == 0, res.stdout + res.stderr
+        history = (out / "history.csv").read_text().splitlines()
+        assert [int(r.split(",")[0]) for r in history[1:]] == [1, 2, 3, 4]
+
+
+def test_an_export_that_does_not_fit_leaves_the_existing_one_as_it_was(toy, tmp_path):
+    base, store, ann = toy
+    run = base / "run-for-export"
+    res = vf("train", store, "--out", run, "--config", "tiny", "--annotations", ann,
+             "--set", "train.max_epochs=2")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    first = tmp_path / "critic"
+    assert vf("export", run, "--out", first).returncode == 0
+    size = sum(p.stat().st_size for p in first.rglob("*") if p.is_file())
+    # room for the existing export and a little more, not for a second one beside it
+    with small_disk(tmp_path / "disk", f"{size + size // 4 + 64 * 1024}") as disk:
+        out = disk / "critic"
+        shutil.copytree(first, out)
+        before = digests(out)
+        res = vf("export", run, "--out", out, "--force")
+        refused_by_name(res, out, "vf export", "written whole or not at all")
+        assert "Traceback" not in res.stderr
+        assert digests(out) == before  # the export that was there, byte for byte
+        grow(disk, "64m")
+        res = vf("export", run, "--out", out, "--force")
+        assert res.returncode == 0, res.stderr
+        assert digests(out).keys() == before.keys()
