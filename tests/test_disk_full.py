@@ -9,6 +9,8 @@ script in its own process, as a user runs them:
   complete checkpoints are kept, and `--resume` on a larger disk finishes the run from them.
 - `vf export --force` over an existing export, on a disk with room for one export only: refused
   by name, the existing export byte for byte as it was; with room, the same command replaces it.
+- `vf extract` whose store does not fit: refused by name; rerun on a larger disk, the same
+  command writes a store equal to one extracted without the fault.
 """
 
 import contextlib
@@ -111,3 +113,31 @@ def test_an_export_that_does_not_fit_leaves_the_existing_one_as_it_was(toy, tmp_
         res = vf("export", run, "--out", out, "--force")
         assert res.returncode == 0, res.stderr
         assert digests(out).keys() == before.keys()
+
+
+def test_an_extraction_that_fills_its_disk_finishes_when_rerun(tmp_path):
+    pytest.importorskip("lerobot")
+    import numpy as np
+    import tiny_lerobot as tiny
+
+    from vfjax.formats.store import open_store
+
+    root = tiny.write_v30(tmp_path / "ds", lengths=(20, 30), cameras=("cam_high",), size=(32, 32))
+    views = tmp_path / "views.toml"
+    views.write_text('[[views]]\nname = "top"\ncamera = "observation.images.cam_high"\n')
+    extract = ("extract", f"{root}=rollout", "--random-init", "--encoder-size", "vit-s16",
+               "--resolution", "32", "--views", views)  # fmt: skip
+    assert vf(*extract, "--out", tmp_path / "reference").returncode == 0
+    # the whole store is about 200 KiB in 4 KiB blocks: 120 KiB holds part of it
+    with small_disk(tmp_path / "disk", "120k") as disk:
+        out = disk / "store"
+        res = vf(*extract, "--out", out)
+        refused_by_name(res, out, "vf extract", "rerun the same command")
+        assert "Traceback" not in res.stderr
+        grow(disk, "8m")
+        res = vf(*extract, "--out", out)
+        assert res.returncode == 0, res.stderr
+        got, want = open_store(out).load(), open_store(tmp_path / "reference").load()
+        assert got.keys() == want.keys()
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
