@@ -9,6 +9,8 @@ script in its own process, as a user runs them:
   complete checkpoints are kept, and `--resume` on a larger disk finishes the run from them.
 - `vf export --force` over an existing export, on a disk with room for one export only: refused
   by name, the existing export byte for byte as it was; with room, the same command replaces it.
+- `vf weights --force` over an existing sidecar that leaves no room for the new one: refused by
+  name, the old sidecar and summary byte for byte as they were; with room, replaced.
 - `vf extract` whose store does not fit: refused by name; rerun on a larger disk, the same
   command writes a store equal to one extracted without the fault.
 """
@@ -141,3 +143,30 @@ def test_an_extraction_that_fills_its_disk_finishes_when_rerun(tmp_path):
         assert got.keys() == want.keys()
         for name in want:
             np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+def test_a_sidecar_that_does_not_fit_leaves_the_existing_one_as_it_was(tmp_path):
+    pytest.importorskip("lerobot")
+    import tiny_lerobot as tiny
+    from toy import write_predictions
+
+    lengths = (20, 30, 40)
+    root = tiny.write_v30(tmp_path / "ds", lengths=lengths, cameras=("cam_high",), size=(16, 16))
+    run = tmp_path / "run"
+    write_predictions(run / "eval" / "predictions.parquet", lengths, tiny.takeover)
+    first = tmp_path / "first"
+    weights = ("weights", run, "--dataset", root, "--scheme")
+    assert vf(*weights, "awr", "--out", first / "w.parquet").returncode == 0
+    size = sum(p.stat().st_size for p in first.iterdir())
+    with small_disk(tmp_path / "disk", f"{size + 8 * 1024}") as disk:
+        for p in first.iterdir():
+            shutil.copy(p, disk / p.name)
+        before = digests(disk)
+        res = vf(*weights, "vf-mask", "--out", disk / "w.parquet", "--force")
+        refused_by_name(res, disk / "w.parquet", "vf weights", "written whole or not at all")
+        assert "Traceback" not in res.stderr
+        assert digests(disk) == before  # the awr sidecar and its summary, as they were
+        grow(disk, "4m")
+        res = vf(*weights, "vf-mask", "--out", disk / "w.parquet", "--force")
+        assert res.returncode == 0, res.stderr
+        assert digests(disk) != before
