@@ -11,6 +11,7 @@ script in its own process, as a user runs them:
   by name, the existing export byte for byte as it was; with room, the same command replaces it.
 - `vf weights --force` over an existing sidecar that leaves no room for the new one: refused by
   name, the old sidecar and summary byte for byte as they were; with room, replaced.
+- `vf sweep` (the long form) whose third checkpoint does not fit: as `vf train`.
 - `vf extract` whose store does not fit: refused by name; rerun on a larger disk, the same
   command writes a store equal to one extracted without the fault.
 """
@@ -170,3 +171,22 @@ def test_a_sidecar_that_does_not_fit_leaves_the_existing_one_as_it_was(tmp_path)
         res = vf(*weights, "vf-mask", "--out", disk / "w.parquet", "--force")
         assert res.returncode == 0, res.stderr
         assert digests(disk) != before
+
+
+@pytest.mark.long  # the training path again, five members a checkpoint: `make test-long`
+def test_a_sweep_on_a_full_disk_resumes_from_its_last_checkpoint(toy, tmp_path):
+    _, store, ann = toy
+    sweep = ("sweep", store, "--sweep", "label-ablation", "--config", "tiny", "--annotations",
+             ann, "--set", "train.max_epochs=4", "--set", "train.patience=8")  # fmt: skip
+    # five members a checkpoint, about 14 MiB: two fit in 35 MiB, the third does not
+    with small_disk(tmp_path / "disk", "35m") as disk:
+        out = disk / "sweep"
+        res = vf(*sweep, "--out", out)
+        refused_by_name(res, out, "vf sweep", "--resume")
+        grow(disk, "256m")
+        res = vf(*sweep, "--out", out, "--resume")
+        assert res.returncode == 0, res.stdout + res.stderr
+        (run,) = [p.parent for p in out.rglob("history.csv")]
+        epochs = {int(r.split(",")[0]) for r in (run / "history.csv").read_text().splitlines()[1:]}
+        assert epochs == {1, 2, 3, 4}
+        assert len((out / "results.csv").read_text().splitlines()) == 1 + 5  # the five shapes
