@@ -298,7 +298,9 @@ def test_progress_file_is_what_lerobots_rabc_reads(v30, tmp_path):
     # the key LeRobot's scoring scripts read (compute_rabc_weights.get_reward_model_path_from_
     # parquet, which needs the sarm extra to import): the predictions file, no run config here
     meta = pq.read_schema(out).metadata
-    assert meta[b"reward_model_path"].decode() == str((run / "eval" / "predictions.parquet").resolve())
+    assert meta[b"reward_model_path"].decode() == str(
+        (run / "eval" / "predictions.parquet").resolve()
+    )
     assert provenance["reward_model_path"] == meta[b"reward_model_path"].decode()
     # LeRobot's own reader: V_mc rises 0.01 a frame, so a chunk of 5 frames ahead gains 0.05,
     # above RA-BC's kappa 0.01: weight 1 at every frame well inside an episode, either head.
