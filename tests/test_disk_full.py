@@ -52,12 +52,14 @@ def vf(*args) -> subprocess.CompletedProcess:
 
 
 def refused_by_name(res, out: Path, *fragments: str) -> None:
-    """Exit 2 and, as the last line on stderr, the one-line error naming `out`."""
+    """Exit 2 and one line `error: ...` on stderr naming `out` (Orbax's background threads may
+    print tracebacks around it while training's process ends: docs/reliability.md)."""
     assert res.returncode == 2, res.stdout + res.stderr
-    last = res.stderr.strip().splitlines()[-1]
-    assert last.startswith(f"error: {out}: no space left on its disk while `vf "), last
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("error: ")]
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith(f"error: {out}: no space left on its disk while `vf "), lines[0]
     for text in fragments:
-        assert text in last, last
+        assert text in lines[0], lines[0]
 
 
 def digests(root: Path) -> dict[str, str]:
