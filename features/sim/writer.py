@@ -36,11 +36,12 @@ import numpy as np
 from features.scheduling import normal_scheduling
 from features.sim import scene
 from features.sim.episodes import KINDS, Episode
+from vfjax.formats.annotations import ANNOTATIONS_DIR, EPISODE_SOURCES_CSV
 
 FORMAT = "vfjax-sim"
 FORMAT_VERSION = 1
-ANNOTATIONS = "annotations"
-EPISODES_CSV = "episodes.csv"
+# the table extraction reads each episode's source from: its names are the formats layer's
+ANNOTATIONS, EPISODES_CSV = ANNOTATIONS_DIR, EPISODE_SOURCES_CSV
 SIM_JSON = "sim.json"
 ROBOT_TYPE = "aloha"
 JOINT_NAMES = [

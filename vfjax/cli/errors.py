@@ -36,8 +36,9 @@ def check(ok: bool, message: str) -> None:
         fail(message)
 
 
-# What each writing command leaves when its disk fills, and how to go on (each tested on a full
-# filesystem: tests/test_disk_full.py; docs/reliability.md).
+# What each writing command leaves when its disk fills, and how to go on (tests/test_disk_full.py
+# runs extract, train, sweep, weights and export on a full filesystem; docs/reliability.md says
+# which rest on their atomic writes alone).
 AFTER_DISK_FULL = {
     "extract": "rerun the same command: it resumes after the last finished episode",
     "train": "rerun it with --resume: it continues from the last complete checkpoint",
