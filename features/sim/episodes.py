@@ -17,6 +17,7 @@ from features.sim import physics, scene, truth
 from features.sim.policies import (
     Drift,
     EarlyRelease,
+    Freeze,
     GraspMiss,
     HandoverMiss,
     Misalign,
@@ -52,8 +53,20 @@ KINDS: dict[str, Kind] = {
             "hil",
             "an operator takes over from a slow drift or hesitation and hands back",
         ),
+        # Not in DEFAULT_MIX: a systematic, harmful mistake (docs/sim.md). Where the cube starts
+        # in the freeze region the policy freezes after the lift for 5 to 7 s and the operator
+        # carries it; elsewhere the episode is a clean rollout the operator had no need to touch.
+        Kind(
+            "freeze",
+            "hil",
+            "where the cube starts at x >= 0.10 m the policy freezes after the lift; "
+            "an operator carries it to the handover and hands back",
+        ),
     )
 }
+# The freeze kind's trigger: the cube's initial x (m) at least this (half of its 0 to 0.2 range).
+FREEZE_REGION_X = 0.10
+FREEZE_S = (5.0, 7.0)  # how long the policy stays frozen before the operator takes over
 DEFAULT_MIX = {"expert": 2, "clean": 2, "retry": 2, "collapse": 2, "stuck": 1, "takeover": 2}
 MAX_S = 36.0  # the time limit: a stuck episode runs this long
 
@@ -111,8 +124,17 @@ def _takeover(rng) -> Takeover:
     return Takeover(reaction_s=_u(rng, 0.8, 2.0))
 
 
-def perturbations(task: str, kind: str, rng: np.random.Generator) -> tuple:
-    """Draw the perturbations of one episode of `kind`."""
+def freeze_region(objects: np.ndarray) -> bool:
+    """Whether a transfer-cube episode starting from these object poses is in the freeze kind's
+    region (the cube's initial x >= FREEZE_REGION_X)."""
+    return bool(objects[0] >= FREEZE_REGION_X - 1e-12)
+
+
+def perturbations(
+    task: str, kind: str, rng: np.random.Generator, objects: np.ndarray | None = None
+) -> tuple:
+    """Draw the perturbations of one episode of `kind`; `objects` (the plan's initial object
+    poses) decides those that depend on where the objects start (the freeze kind's)."""
     arms = ("right",) if task == "transfer-cube" else ("left", "right")
     if kind in ("expert", "clean"):
         return ()
@@ -164,6 +186,14 @@ def perturbations(task: str, kind: str, rng: np.random.Generator) -> tuple:
             off = (0.0, _u(rng, 0.05, 0.08) * _sign(rng), _u(rng, -0.03, 0.0))
             return (SlowDrift(off, grow, onset, takeover, phase),)
         return (SlowStall(grow, onset, takeover, phase),)
+    if kind == "freeze":
+        if task != "transfer-cube":
+            raise ValueError("the freeze kind is defined for transfer-cube only")
+        if objects is None:
+            raise ValueError("the freeze kind needs the plan's object poses")
+        # drawn wherever the cube is, so that the rest of the stream does not depend on it
+        frozen = Takeover(reaction_s=_u(rng, *FREEZE_S))
+        return (Freeze(frozen),) if freeze_region(objects) else ()
     raise ValueError(f"unknown episode kind {kind!r} (known: {', '.join(KINDS)})")
 
 
@@ -185,7 +215,7 @@ def make_plan(task: str, kind: str, seed: int, index: int, max_s: float = MAX_S)
     return Plan(
         task=task,
         objects=objects,
-        perturbations=perturbations(task, kind, rng),
+        perturbations=perturbations(task, kind, rng, objects),
         expert=kind == "expert",
         style_seed=int(rng.integers(2**31)),
         max_s=max_s,

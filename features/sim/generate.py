@@ -77,6 +77,8 @@ def generate(
         raise ValueError(f"fps {fps} does not divide the 50 Hz control rate")
     frame_steps = 50 // fps
     mix = mix or dict(E.DEFAULT_MIX)
+    if task != "transfer-cube" and mix.get("freeze", 0) > 0:
+        raise ValueError(f"the freeze kind is defined for transfer-cube only, not {task}")
     kinds = E.assign_kinds(episodes, mix, E.kinds_rng(seed))
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")

@@ -6,7 +6,8 @@ duration. Waypoints are computed from the object poses like the ACT repository's
 `scripted_policy.py` (same grasp heights and gripper orientations), with slower motions, a lift to
 check each grasp, and the closed-loop branches the episode kinds need: re-grasping after a miss,
 an operator who takes over and hands back, and perturbations (grasp offsets, early gripper
-release, pushes on an object, stalls, drift) whose outcome the physics decides.
+release, pushes on an object, stalls, a long freeze after the lift, drift) whose outcome the
+physics decides.
 """
 
 from __future__ import annotations
@@ -146,6 +147,17 @@ class Stall:
 
 
 @dataclass(frozen=True)
+class Freeze:
+    """The policy freezes after the lift, before the carry, for `takeover.reaction_s` (5 to 7 s,
+    far longer than a Stall's 0.8 to 2 s and than a 1 s action chunk); then the operator carries
+    the cube to the handover and hands back. The episode kind draws it only when the cube starts
+    in one region of the workspace (episodes.FREEZE_REGION_X), so the mistake is systematic: a
+    policy that imitates it freezes at the same states, and a state-only one deadlocks there."""
+
+    takeover: Takeover
+
+
+@dataclass(frozen=True)
 class Drift:
     """The policy heads `offset` away from its target until the operator corrects it: during the
     first approach to the objects (phase "approach") or the carry ("carry")."""
@@ -189,6 +201,7 @@ Perturbation = (
     | HandoverMiss
     | Misalign
     | Stall
+    | Freeze
     | Drift
     | SlowDrift
     | SlowStall
@@ -481,6 +494,15 @@ def _carry(
     if slow is not None and isinstance(slow, perturbed_by):
         yield from _developing(world, slow, targets, duration_s, duration_s, frame_steps)
         return
+    freeze = plan.find(Freeze) if Freeze in perturbed_by else None
+    if freeze is not None:  # motionless, holding the lifted cube, until the operator acts
+        world.note("freeze")
+        yield Move(freeze.takeover.reaction_s, tag="freeze")
+        yield from _align_to_frame(world, frame_steps)
+        world.note("takeover")
+        yield _operator(duration_s * 1.2, frame_steps, **targets)
+        world.note("handback")
+        return
     stall = plan.find(Stall, phase="carry") if Stall in perturbed_by else None
     if stall is not None:
         world.note("stall")
@@ -548,7 +570,7 @@ def transfer_cube(world: World, plan: Plan, frame_steps: int = 5) -> Iterator[Mo
         3.0,
         {"right": 0},
         frame_steps,
-        (Stall, Drift, EarlyRelease, Push, SlowDrift, SlowStall),
+        (Stall, Freeze, Drift, EarlyRelease, Push, SlowDrift, SlowStall),
     )
     yield style.move(1.5, right=right_meet, tag="meet")
     miss = plan.find(HandoverMiss)

@@ -75,8 +75,8 @@ def stage_times(stage: np.ndarray) -> list[float | None]:
 
 @dataclass
 class Mistake:
-    cause: str  # miss, drop, push, push-held, release-held, misalign, stall, drift, slow-stall,
-    # slow-drift (the last two start when they start developing, not when they are evident)
+    cause: str  # miss, drop, push, push-held, release-held, misalign, stall, freeze, drift,
+    # slow-stall, slow-drift (the last two start when they start developing, not when evident)
     start: int  # control step at which it is evident
     arm: str | None = None
     obj: int | None = None
@@ -155,7 +155,7 @@ def find_mistakes(plan: Plan, ee: EEPass, rp: Replay) -> list[Mistake]:
                     start, obj = closes[arm]
                     open_[arm] = Mistake("miss", start, arm, obj)
                     out.append(open_[arm])
-        elif event in ("stall", "drift", "slow-stall", "slow-drift"):
+        elif event in ("stall", "freeze", "drift", "slow-stall", "slow-drift"):
             pending = Mistake(event, step)
             out.append(pending)
         elif event == "takeover":
@@ -239,6 +239,8 @@ def _success_reason(task: str, repaired: list[Mistake]) -> str:
             parts.append(f"operator took over after the {m.arm} gripper missed the {obj}")
         elif m.cause == "stall":
             parts.append("operator took over after the policy stalled")
+        elif m.cause == "freeze":
+            parts.append("operator took over after the policy froze holding the lifted cube")
         elif m.cause == "drift":
             parts.append("operator took over after the arm drifted off course")
         elif m.cause == "slow-stall":
