@@ -14,7 +14,9 @@ The policy sees what the dataset recorded (state and object pose at the frame's 
 action is the frame's joint target, reached by linear interpolation over the frame's control
 steps as the recorded trajectories approach theirs. Scores come from the stage reward that
 truth.py debounces: stages reached and when, success (stage 4), catastrophic (at most stage
-1), and repeat-grasps (a gripper closing again on an object it had already held).
+1), repeat-grasps (a gripper closing again after it had held an object; and those of them in
+which the closing fingers touch the object within CLOSE_S), and the longest motionless stretch
+after the lift (every arm joint moving less than STILL_RAD a frame): a deadlock.
 """
 
 from __future__ import annotations
@@ -39,6 +41,9 @@ from features.sim.writer import ANNOTATIONS, ROBOT_TYPE, SIM_JSON
 
 ENV_STATE = "observation.environment_state"
 GRIP_CLOSED = 0.5  # a gripper command below this is closing (commands are 0 closed .. 1 open)
+CLOSE_S = 1.5  # a closing gripper that touches an object within this long closed on it
+STILL_RAD = 2e-3  # a frame in which no arm joint moves more than this is motionless
+ARM_JOINTS = [*range(6), *range(7, 13)]  # observation.state without the two grippers
 
 
 def env_state_names(task: scene.TaskSpec) -> list[str]:
@@ -195,6 +200,8 @@ class Trial:
     catastrophic: bool  # nothing after the first stage
     repeat_grasps: int  # closings of a gripper on an object it had already held
     closes: int  # gripper closings, both arms
+    repeat_grasps_on_object: int = 0  # those of repeat_grasps whose fingers then touch it
+    still_after_lift_s: float = 0.0  # longest motionless stretch after stage 2 (lifted), s
 
 
 # policy(state [B, 14], environment_state [B, 7 * n_objects]) -> action [B, 14]
@@ -218,6 +225,9 @@ class _Env:
         self.held_before = np.zeros((2, len(task.objects)), dtype=bool)
         self.closes = 0
         self.repeats = 0
+        self.repeats_on_object = 0
+        self.closing = np.zeros(2, dtype=np.int64)  # per arm, frames left to touch the object
+        self.joints: list[np.ndarray] = []  # the arm joints at each frame's start
         self.done = False
         self.kept: dict[str, list] = {"qpos": [], "action": []}
 
@@ -227,10 +237,15 @@ class _Env:
 
     def step_frame(self, action: np.ndarray, frame_steps: int, enter: int) -> None:
         action = np.asarray(action, dtype=np.float64)
+        self.joints.append(scene.joint_obs(self.data)[ARM_JOINTS])
+        frame_s = frame_steps * scene.DT
         for a, g in enumerate((6, 13)):  # a closing command: open before, closed now
             if self.target[g] >= GRIP_CLOSED > action[g]:
                 self.closes += 1
-                self.repeats += int(self.held_before[a].any())
+                repeat = bool(self.held_before[a].any())
+                self.repeats += int(repeat)
+                if repeat:
+                    self.closing[a] = max(1, round(CLOSE_S / frame_s))
         start = self.target
         for j in range(frame_steps):
             u = (j + 1) / frame_steps
@@ -238,9 +253,29 @@ class _Env:
             mujoco.mj_step(self.model, self.data, physics.SUBSTEPS)
             self.rewards.append(self.reward_fn(self.data))
         self.held_before |= self.contacts.held(self.data)  # once a frame: held for 0.1 s at least
+        if self.closing.any():
+            touch = self.contacts.touch(self.data)[0].any(axis=1)
+            self.repeats_on_object += int((touch & (self.closing > 0)).sum())
+            self.closing = np.where(touch, 0, np.maximum(self.closing - 1, 0))
         self.target = action
         tail = self.rewards[-enter:]
         self.done = len(tail) == enter and min(tail) >= truth.N_STAGES
+
+
+def still_after(joints: Sequence[np.ndarray], lifted_s: float | None, frame_s: float) -> float:
+    """The longest run of motionless frames (no joint moving more than STILL_RAD from one
+    frame's start to the next) that starts at or after `lifted_s`, in seconds; 0 if never
+    lifted."""
+    if lifted_s is None or len(joints) < 2:
+        return 0.0
+    q = np.asarray(joints)
+    still = np.abs(np.diff(q, axis=0)).max(axis=1) < STILL_RAD  # frame k -> k + 1
+    still[: int(np.ceil(lifted_s / frame_s - 1e-9))] = False
+    best = run = 0
+    for s in still:
+        run = run + 1 if s else 0
+        best = max(best, run)
+    return round(best * frame_s, 3)
 
 
 def run_trials(
@@ -290,6 +325,8 @@ def run_trials(
                 catastrophic=reached <= 1,
                 repeat_grasps=e.repeats,
                 closes=e.closes,
+                repeat_grasps_on_object=e.repeats_on_object,
+                still_after_lift_s=still_after(e.joints, times[1], 1 / fps),
             )
         )
     kept = {}
@@ -400,5 +437,6 @@ __all__ = [
     "policy_features",
     "render_qpos",
     "run_trials",
+    "still_after",
     "write_rollouts",
 ]
