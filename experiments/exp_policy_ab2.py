@@ -51,7 +51,14 @@ VF_SCHEMES = ("vf-mask", "soft", "awr")  # vf weights' schemes among the scored 
 SECONDARY = ("soft", "awr", "oracle-late50")
 CRITIC_MIX = "expert=2,clean=2,retry=2,collapse=2,stuck=1,takeover=2,freeze=2"
 # What the pre-registration fixes: every argument but where the run goes and how fast.
-NOT_REGISTERED = {"out", "force", "jobs", "threads", "device", "sim_workers"}
+NOT_REGISTERED = {"out", "force", "jobs", "threads", "device", "sim_workers", "pilot"}
+# The pilot before registration: it may choose only the step count, the smallest of these at
+# which the oracle arm completes PILOT_TARGET of its trials, with seeds and a pose stream of its
+# own (trial seed + PILOT_POSES), the oracle arm alone.
+PILOT_STEPS = (6000, 10000, 20000)
+PILOT_SEEDS = (100, 101)
+PILOT_POSES = 1000
+PILOT_TARGET = 0.85
 
 
 def parse(argv):
@@ -82,6 +89,8 @@ def parse(argv):
     a("--threads", type=int, default=1, help="torch CPU threads per policy")
     a("--jobs", type=int, default=2, help="policies trained and tried at once")
     a("--sim-workers", type=int, default=2, help="processes simulating the post set")
+    a("--pilot", action="store_true", help="only the pilot (before registration): choose the "
+      "step count with the oracle arm, write OUT/pilot.json")  # fmt: skip
     a("--force", action="store_true", help="delete OUT first")
     args = p.parse_args(argv)
     if len(args.seeds) != len(set(args.seeds)) or args.trials < 1 or args.policy_steps < 1:
@@ -110,9 +119,39 @@ def prereg(args) -> dict:
         "primary": f"{G.PRIMARY} vs {G.CONTROL}: completion, exact McNemar on the pooled pairs "
                    "at alpha 0.05, a win only if the seed sign-flip test also gives p < 0.05",
         "secondary": f"{', '.join(SECONDARY)} vs {G.CONTROL}: exact McNemar, Holm-adjusted",
+        "pilot": _pilot_record(args),
         "endpoints": ["completion", "time to success", "deadlock (motionless >= 5 s after the "
                       "lift)", "catastrophic (at most stage 1)", "repeat grasps on the cube"],
     }  # fmt: skip
+
+
+def _pilot_record(args) -> dict | None:
+    path = args.out / "pilot.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def run_pilot(args, steps: V1.Steps, data, sidecars) -> dict:
+    """The oracle arm at each of PILOT_STEPS (ascending, stopping at the first that reaches
+    PILOT_TARGET) on the pilot's seeds and pose stream; OUT/pilot.json."""
+    from features.sim.closed_loop import initial_conditions
+
+    objects = initial_conditions(TASK, args.trials, args.trial_seed + PILOT_POSES)
+    runs, chosen = [], None
+    for n in PILOT_STEPS:
+        sub = argparse.Namespace(**{**vars(args), "policy_steps": n, "seeds": list(PILOT_SEEDS),
+                                    "out": args.out / "pilot" / f"steps{n}"})  # fmt: skip
+        recs = run_arms(sub, data["state"], sidecars, ("oracle",), objects)["oracle"]
+        ok = [t["success"] for r in recs for t in r["trials"]]
+        runs.append({"steps": n, "completed": int(sum(ok)), "trials": len(ok),
+                     "train_s": [r["train_s"] for r in recs]})  # fmt: skip
+        print(f"[pilot] oracle at {n} steps: {sum(ok)}/{len(ok)}", flush=True)
+        if sum(ok) >= PILOT_TARGET * len(ok):
+            chosen = n
+            break
+    rec = {"arm": "oracle", "seeds": list(PILOT_SEEDS), "trial_seed": args.trial_seed + PILOT_POSES,
+           "target": PILOT_TARGET, "runs": runs, "chosen_steps": chosen}  # fmt: skip
+    (args.out / "pilot.json").write_text(json.dumps(rec, indent=1) + "\n")
+    return rec
 
 
 # -- data and weights -------------------------------------------------------------------------
@@ -236,8 +275,10 @@ def run_arm(args, state_root: Path, sidecar: Path, arm: str, seed: int, objects)
         "arm": arm, "seed": seed, "train_s": round(seconds, 1),
         "trials_s": round(time.perf_counter() - t0, 1), "loss": loss, "policy": size_rec,
         "mean_weight": float(w.mean()), "trials": [t.__dict__ for t in trials],
+        # a uniform batch's effective sample size under these weights: (sum w)^2 / sum w^2
+        "batch_ess": float(args.batch_size * w.sum() ** 2 / (len(w) * (w**2).sum())),
     }  # fmt: skip
-    path.parent.mkdir(exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rec) + "\n")
     ok = sum(t.success for t in trials)
     print(f"[policy] {arm} seed {seed}: {ok}/{len(trials)} completed (train {seconds:.0f} s, "
@@ -281,7 +322,8 @@ def arm_rows(records: dict[str, list[dict]], deadlock_s: float) -> list[list]:
         rows.append([arm, f"{k}/{n}", k / n, f"[{lo:.2f}, {hi:.2f}]",
                      float(dur[ok].mean()) if k else float("nan"), int(dead.sum()),
                      int(sum(t["catastrophic"] for t in ts)),
-                     int(sum(t["repeat_grasps_on_object"] > 0 for t in ts))])  # fmt: skip
+                     int(sum(t["repeat_grasps_on_object"] > 0 for t in ts)),
+                     float(np.mean([r["batch_ess"] for r in rs]))])  # fmt: skip
     return rows
 
 
@@ -324,18 +366,35 @@ def main(argv=None):
         shutil.rmtree(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    steps = V1.Steps(args.out)
+
+    def data_and_weights():
+        data = make_data(args, steps)
+        frames = V1.frame_table(data["state"])
+        masks = V1.truth_masks(data["post"], frames)
+        fmasks = freeze_masks(data["post"], frames)
+        return data, frames, masks, fmasks, gate_weights(args, frames, masks, fmasks)
+
     try:
+        if args.pilot:
+            if (args.out / "prereg.json").exists():
+                raise ValueError(
+                    f"{args.out / 'prereg.json'} exists: the pilot comes before registration"
+                )
+            data, *_, sidecars = data_and_weights()
+            rec = run_pilot(args, steps, data, sidecars)
+            print(f"pilot: {json.dumps(rec)}")
+            return args.out / "pilot.json"
+        pilot = _pilot_record(args)
+        if pilot is not None and pilot["chosen_steps"] not in (None, args.policy_steps):
+            raise ValueError(f"{args.out / 'pilot.json'} chose {pilot['chosen_steps']} steps, "
+                             f"not --policy-steps {args.policy_steps}")  # fmt: skip
         sha = G.register(args.out / "prereg.json", prereg(args))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     print(f"[prereg] {args.out / 'prereg.json'} sha256 {sha}", flush=True)
-    steps = V1.Steps(args.out)
-    data = make_data(args, steps)
-    frames = V1.frame_table(data["state"])
-    masks = V1.truth_masks(data["post"], frames)
-    fmasks = freeze_masks(data["post"], frames)
-    sidecars = gate_weights(args, frames, masks, fmasks)
+    data, frames, masks, fmasks, sidecars = data_and_weights()
 
     from features.sim.closed_loop import initial_conditions
 
@@ -394,8 +453,17 @@ def _recall(vf_mask: Path, masks, fmasks) -> dict:
 def _body(args, sha, frames, masks, fmasks, gate, records, results, test_rows, recall, steps,
           wall) -> list[str]:  # fmt: skip
     n_hil = len(np.unique(frames["episode_index"][masks["takeover"]]))
+    pilot = _pilot_record(args)
+    ran = (
+        ", ".join(f"{r['steps']} steps {r['completed']}/{r['trials']}" for r in pilot["runs"])
+        if pilot
+        else ""
+    )
     lines = [
         f"Pre-registration: `prereg.json`, SHA-256 `{sha}` (written before any gate trial).", "",
+        (f"Pilot (before registration; the oracle arm, seeds {pilot['seeds']}, pose stream "
+         f"{pilot['trial_seed']}): {ran}; chosen: {pilot['chosen_steps']} steps."
+         if pilot else "No pilot was run."), "",
         "## Data", "",
         f"Post-training set: {args.post_episodes} episodes (`--mix {args.post_mix}`, seed "
         f"{args.data_seed + 1}), {len(frames['index'])} frames; {n_hil} episodes with a "
@@ -406,7 +474,8 @@ def _body(args, sha, frames, masks, fmasks, gate, records, results, test_rows, r
         *gate_lines(gate), "",
         *table(["arm", "completed", "rate", "Wilson 95 %", "mean s to success",
                 f"deadlocks (>= {G.Gates().deadlock_s:g} s still)", "catastrophic",
-                "repeat grasps on the cube"], arm_rows(records, G.Gates().deadlock_s)), "",
+                "repeat grasps on the cube", f"batch ESS (of {args.batch_size})"],
+               arm_rows(records, G.Gates().deadlock_s)), "",
     ]  # fmt: skip
     if results is None:
         lines += ["The gates failed: no critic was trained and no critic arm was scored.", ""]

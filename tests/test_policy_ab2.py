@@ -214,6 +214,10 @@ def test_a_miniature_ab2_stops_at_its_gates(tmp_path, capsys):
     hil = frames["episode_index"] == ep["episode"]
     assert np.array_equal(w["clean-only"] == 0, hil)
     assert np.all(w["iwr"][masks["takeover"]] == 9) and np.all(w["iwr"][~masks["takeover"]] == 1)
+    for arm in ("uniform", "iwr"):  # the batch's effective size under the arm's weights
+        rec = json.loads((out / "trials" / f"{arm}-seed0.json").read_text())
+        ess = 64 * w[arm].sum() ** 2 / (len(w[arm]) * (w[arm] ** 2).sum())
+        assert rec["batch_ess"] == pytest.approx(ess) and (ess == 64) == (arm == "uniform")
 
     # A second invocation reuses every step; a changed design is refused with exit 2.
     X.main(argv)
@@ -222,3 +226,7 @@ def test_a_miniature_ab2_stops_at_its_gates(tmp_path, capsys):
         X.main([*argv[: k + 1], "30", *argv[k + 2 :]])
     assert e.value.code == 2
     assert "registers a different design (fields design, policy_size)" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # the pilot may only come before registration
+        X.main([*argv, "--pilot"])
+    assert e.value.code == 2 and "the pilot comes before registration" in capsys.readouterr().err
+    assert "No pilot was run." in text
