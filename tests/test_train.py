@@ -393,6 +393,50 @@ def test_windows_sharing_frames_are_the_windows_of_their_label_rows(toy):
         override(CFG, ["train.windows_per_draw=3"])
 
 
+def test_a_store_smaller_than_a_batch_is_projected_once_per_step_to_the_same_training(toy):
+    # With fewer store rows than a batch has window samples (B x S), a step projects every row
+    # once and the windows read the projections: the same windows, labels and dropout draws as
+    # gathering the windows' features, so an epoch ends at the same parameters up to rounding.
+    from vfjax.data import features_for
+    from vfjax.windows import window_rows
+
+    data, _ = toy
+    n, B, S = data.features.shape[0], CFG.train.batch_size, CFG.model.seq_len
+    assert n > B * S  # the toy store: gathered windows by default, as every other toy test
+    assert not make_train(CFG, data).projects_store
+    small = override(CFG, ["train.batch_size=128"])  # 128 x 8 = 1024 samples > n rows
+    assert 128 * S > n and make_train(small, data).projects_store
+    once = make_train(CFG, data, project_store=True)
+    gathered = make_train(CFG, data, project_store=False)
+    assert once.projects_store and not gathered.projects_store
+    assert once.steps_per_epoch == gathered.steps_per_epoch == 20
+    cdf = jnp.cumsum(row_probabilities(data.group, data.is_train, data.takeover, jnp.float32(0.2)))
+    (feats, index, state, tfeat), rows = once.sample_batch(data, cdf, jax.random.key(5))
+    (feats_g, none, state_g, tfeat_g), rows_g = gathered.sample_batch(data, cdf, jax.random.key(5))
+    assert none is None and feats.shape[0] == n and index.shape == (B, S)
+    np.testing.assert_array_equal(rows, rows_g)
+    np.testing.assert_array_equal(index, window_rows(rows, data.first_row[rows], S))
+    np.testing.assert_array_equal(feats[index], feats_g)
+    np.testing.assert_array_equal(feats, features_for(data.features, CFG.model))
+    np.testing.assert_array_equal(state, state_g)
+    np.testing.assert_array_equal(tfeat, tfeat_g)
+    hp = HParams.from_config(CFG)
+    out = {}
+    for name, trainer in (("once", once), ("gathered", gathered)):
+        st = jax.jit(trainer.init)(hp)
+        epoch = jax.jit(trainer.epoch)
+        for _ in range(2):
+            st, metrics = epoch(st, hp, data)
+        out[name] = (st, metrics)
+    (st_o, m_o), (st_g, m_g) = out["once"], out["gathered"]
+    for k in ("loss", "loss_mc", "loss_bin", "val_mse", "val_loss_bin"):
+        np.testing.assert_allclose(float(m_o[k]), float(m_g[k]), rtol=2e-5, err_msg=k)
+    # AdamW normalises each gradient, so rounding in a near-zero one moves its parameter by
+    # up to a step's size: the parameters agree leaf by leaf in norm, not element by element.
+    for a, b in zip(jax.tree.leaves(st_o.params), jax.tree.leaves(st_g.params), strict=True):
+        assert np.linalg.norm(a - b) <= 1e-2 * np.linalg.norm(b)
+
+
 def test_an_epoch_with_windows_sharing_frames_trains_alike_mapped_and_vmapped(toy):
     data, _ = toy
     cfg = override(CFG, ["train.windows_per_draw=4"])

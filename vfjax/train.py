@@ -118,6 +118,7 @@ class Trainer:
     sample_batch: Any  # (data, cdf, key) -> (model inputs, label rows): what a step gathers
     steps_per_epoch: int
     n_val: int
+    projects_store: bool = False  # each step projects every store row once (`make_train`)
 
 
 def sampling_probabilities(
@@ -162,10 +163,23 @@ def _optimizer(cfg: Config, hp: HParams, steps_per_epoch: int) -> optax.Gradient
     return optax.adamw(lambda step: hp.lr * schedule(step), weight_decay=hp.weight_decay)
 
 
-def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) -> Trainer:
+def make_train(
+    cfg: Config,
+    data: TrainData,
+    n_train_rows: int | None = None,
+    project_store: bool | None = None,
+) -> Trainer:
     """The training program for `data`: an epoch is as many steps as `n_train_rows` (by
     default the data's training rows) fill batches. Training runs in `model.matmul` (auto
-    resolved), validation in float32 (`inference_config`)."""
+    resolved), validation in float32 (`inference_config`).
+
+    `project_store` (None: when the store has fewer rows than a batch has window samples,
+    B x S): each step projects every row of the store once and the windows read the
+    projections (the model's `frame_index`), instead of projecting the B x S samples of the
+    gathered windows, most of which repeat the same rows. The same windows, labels and dropout
+    draws; the vision projection's forward and weight-gradient matmuls shrink from B x S rows
+    to the store's (on the demo's 1,832-row store: 4,096 -> 1,832, 31 % of a step's FLOPs at
+    6 x 1280 features). Only float rounding differs (tests/test_train.py)."""
     cfg, _ = training_config(cfg)
     model = ValueFormer(cfg.model)
     infer_cfg = inference_config(cfg.model)
@@ -179,6 +193,9 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
     mc_weight = cfg.train.mc_weight
     select_on = cfg.train.select_on
     K = cfg.train.windows_per_draw
+    if project_store is None:
+        project_store = int(data.features.shape[0]) < B * S
+    project_store = bool(project_store) and K == 1
 
     def gather(data: TrainData, rows: jax.Array, model_cfg=cfg.model):
         win = window_rows(rows, data.first_row[rows], S)  # [B, S]
@@ -188,6 +205,10 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
         """((features, frame index or None, state, time), label rows) of one training batch."""
         if K == 1:
             rows = sample_rows(key, cdf, B)
+            if project_store:
+                win = window_rows(rows, data.first_row[rows], S)  # [B, S] store rows
+                feats = features_for(data.features, cfg.model)
+                return (feats, win, data.state[win], data.time[win]), rows
             feats, state, tfeat = gather(data, rows)
             return (feats, None, state, tfeat), rows
         draws = sample_rows(key, cdf, B // K)
@@ -292,5 +313,6 @@ def make_train(cfg: Config, data: TrainData, n_train_rows: int | None = None) ->
         evaluate=evaluate,
         sample_batch=sample_batch,
         steps_per_epoch=steps_per_epoch,
+        projects_store=project_store,
         n_val=n_val,
     )
