@@ -409,14 +409,9 @@ def main(argv=None):
 
     results, test_rows, critic_recall = None, [], None
     if gate["passed"]:
-        G.require_passed(gate_path)  # the one way into the critic's steps
-        held_out = V1.make_critic(args, steps, _critic_data(args, steps, data))
-        sidecars.update(critic_weights(args, steps, data, held_out))
-        t0 = time.perf_counter()
-        records.update(run_arms(args, data["state"], sidecars, G.SCORED_ARMS, objects))
-        steps.record("scored-policies", time.perf_counter() - t0)
-        results, test_rows = tests(records)
-        critic_recall = _recall(sidecars["vf-mask"], masks, fmasks)
+        results, test_rows, critic_recall = scored(
+            args, steps, data, sidecars, records, objects, masks, fmasks
+        )
 
     body = _body(args, sha, frames, masks, fmasks, gate, records, results, test_rows,
                  critic_recall, steps, time.perf_counter() - t_start)  # fmt: skip
@@ -427,6 +422,19 @@ def main(argv=None):
     path = write_report(args.out, "Policy A/B in simulation, second version", cmd, body, meta)
     print(f"report: {path}")
     return path
+
+
+def scored(args, steps: V1.Steps, data, sidecars, records, objects, masks, fmasks):
+    """The critic (vf sim, extract, train, eval), its weights and the scored arms' policies and
+    trials, then the tests; refused (GateError) unless OUT/gate.json says every gate passed."""
+    G.require_passed(args.out / "gate.json")  # the one way into the critic's steps
+    held_out = V1.make_critic(args, steps, _critic_data(args, steps, data))
+    sidecars.update(critic_weights(args, steps, data, held_out))
+    t0 = time.perf_counter()
+    records.update(run_arms(args, data["state"], sidecars, G.SCORED_ARMS, objects))
+    steps.record("scored-policies", time.perf_counter() - t0)
+    results, rows = tests(records)
+    return results, rows, _recall(sidecars["vf-mask"], masks, fmasks)
 
 
 def _critic_data(args, steps: V1.Steps, data: dict[str, Path]) -> dict[str, Path]:

@@ -183,8 +183,9 @@ def test_a_miniature_ab2_stops_at_its_gates(tmp_path, capsys):
     assert not (out / "critic").exists() and not (out / "data" / "critic").exists()
     names = sorted(p.name for p in (out / "trials").glob("*.json"))
     assert names == sorted(f"{a}-seed{s}.json" for a in G.GATE_ARMS for s in (0, 1))
-    with pytest.raises(G.GateError):
-        G.require_passed(out / "gate.json")
+    with pytest.raises(G.GateError, match="G1"):  # the critic's step refuses to start
+        X.scored(X.parse(argv), None, None, {}, {}, None, None, None)
+    assert not (out / "critic").exists() and not (out / "stores").exists()
 
     # Paired: every policy ran the registered pose stream.
     expected = C.initial_conditions(X.TASK, 2, 2026).round(6).tolist()
@@ -230,3 +231,47 @@ def test_a_miniature_ab2_stops_at_its_gates(tmp_path, capsys):
         X.main([*argv, "--pilot"])
     assert e.value.code == 2 and "the pilot comes before registration" in capsys.readouterr().err
     assert "No pilot was run." in text
+
+
+@pytest.mark.slow
+@pytest.mark.long  # several CPU-minutes (vf sim, extract, train, eval, weights): make test-long
+@pytest.mark.torch
+def test_once_the_gates_pass_the_critic_arms_are_trained_and_tested(tmp_path):
+    """The steps after the gates, on the miniature's data: a gate.json that passed (from the
+    passing outcomes above; no policy here is competent) lets the critic and its arms run."""
+    from experiments import exp_policy_ab as V1
+    from experiments import exp_policy_ab2 as X
+
+    out = tmp_path / "ab2"
+    argv = ["--out", str(out), "--post-episodes", "2", "--data-seed", "2", "--seeds", "0",
+            "--trials", "2", "--max-s", "3", "--policy-steps", "20", "--height", "32",
+            "--width", "40", "--fps", "5", "--vcodec", "h264", "--jobs", "1",
+            "--sim-workers", "1", "--critic-episodes", "4", "--critic-epochs", "2"]  # fmt: skip
+    X.main(argv)  # the gates fail: nothing of the critic yet
+    assert not (out / "critic").exists()
+    G.write_gate(out / "gate.json", G.evaluate_gates(_arms(PASSING)))
+    args = X.parse(argv)
+    steps = V1.Steps(out)
+    data = X.make_data(args, steps)
+    frames = V1.frame_table(data["state"])
+    masks = V1.truth_masks(data["post"], frames)
+    fmasks = X.freeze_masks(data["post"], frames)
+    sidecars = X.gate_weights(args, frames, masks, fmasks)
+    records = {a: [json.loads((out / "trials" / f"{a}-seed0.json").read_text())]
+               for a in G.GATE_ARMS}  # fmt: skip
+    objects = C.initial_conditions(X.TASK, 2, 2026)
+    results, rows, recall = X.scored(args, steps, data, sidecars, records, objects, masks, fmasks)
+    assert set(results) == set(G.SCORED_ARMS) and len(rows) == len(G.SCORED_ARMS)
+    assert results["vf-mask"]["holm_p"] is None
+    assert all(0 <= results[a]["holm_p"] <= 1 for a in X.SECONDARY)
+    import pyarrow.parquet as pq
+
+    for s in X.VF_SCHEMES:
+        side = pq.read_table(out / "weights" / f"{s}.parquet")
+        assert side["index"].to_numpy().tolist() == frames["index"].tolist()
+    assert all(0 <= recall[k] <= 1 for k in ("freeze", "bad"))
+    for a in G.SCORED_ARMS:
+        rec = json.loads((out / "trials" / f"{a}-seed0.json").read_text())
+        assert [t["objects"] for t in rec["trials"]] == objects.round(6).tolist()
+    sim = C.read_sim_record(out / "data" / "critic")
+    assert set(sim["mix"]) >= {"freeze"}
