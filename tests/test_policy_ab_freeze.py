@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from features.sim import episodes as E
 from features.sim import generate
-from features.sim.closed_loop import bad_frames
+from features.sim.closed_loop import ARM_JOINTS, bad_frames, still_after
 
 FPS = 2
 
@@ -36,9 +36,8 @@ def freeze_set(tmp_path_factory):
                       camera_hw=(32, 40), workers=1)  # fmt: skip
     sim = json.loads((out / "annotations" / "sim.json").read_text())
     table = pq.read_table(sorted((out / "data").rglob("*.parquet")))
-    cols = {
-        c: np.asarray(table[c].to_pylist()) for c in ("episode_index", "action", "intervention")
-    }
+    keys = ("episode_index", "action", "intervention", "observation.state")
+    cols = {c: np.asarray(table[c].to_pylist()) for c in keys}
     return sim, cols
 
 
@@ -87,6 +86,13 @@ def test_in_the_region_the_policy_freezes_after_the_lift_and_the_operator_carrie
     assert np.abs(held - held[0]).max() < 0.01  # rad; a carry moves the joints by tenths
     assert np.abs(action[last + 1 + 4] - held[0]).max() > 0.05  # the operator's carry, 2 s on
     assert not flag[bad].any() and flag[last + 1] and flag.sum() == round((t1 - t0) * FPS)
+    # the trials' deadlock measure sees the freeze: still from shortly after the lift (the arm
+    # settles) to the takeover; the clean episode's longest pause is far shorter
+    q = cols["observation.state"][rows][:, ARM_JOINTS]
+    still = still_after(list(q), frozen["stage_times"][1], 1 / FPS)
+    assert p["takeover"]["reaction_s"] - 1.0 <= still <= t0 - m["start_s"]
+    q = cols["observation.state"][~rows][:, ARM_JOINTS]
+    assert still_after(list(q), clean["stage_times"][1], 1 / FPS) < 3.0
     # outside the region: a clean rollout the operator never touched
     assert clean["plan"]["perturbations"] == [] and clean["takeovers"] == []
     assert clean["outcome"] == "success" and not cols["intervention"][~rows].any()
