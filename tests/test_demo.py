@@ -13,8 +13,8 @@ from vfjax.cli.demo import Demo, DemoError, DemoSize, Step, run_demo
 # The short form: 32 x 40 px frames at 2 frames/s (one frame per 0.5-s row), so that simulation,
 # AV1 encoding, decoding and the encoder's forward passes are small; eight episodes, the fewest
 # `vf demo` takes, so that every kind the validation split holds out has two. The long form:
-# 96 x 128 px at the simulator's 10 frames/s, the pretrained encoder at a resolution it sees
-# something at, and the extraction picking every fifth frame.
+# 96 x 128 px at the demo's 5 frames/s, the pretrained encoder at a resolution it sees
+# something at, and the extraction picking every other frame.
 SIZES = [
     pytest.param(DemoSize(episodes=8, height=32, width=40, fps=2, epochs=2, n_boot=20,
                           replay_speed=0), id="short"),

@@ -40,6 +40,7 @@ import typer
 
 from vfjax.cli.encoder import FAMILY_NAMES, SIZE_NAMES
 from vfjax.cli.errors import check
+from vfjax.cli.sim import FPS_CHOICES
 from vfjax.formats.errors import VfError
 
 WEIGHTS_ENV = "VF_DINOV3_WEIGHTS"
@@ -50,7 +51,10 @@ class DemoSize:
     episodes: int = 32
     height: int = 120
     width: int = 160
-    fps: int = 10  # the simulated dataset's frame rate (`vf sim --fps`; rows are every 0.5 s)
+    # The simulated dataset's frame rate (`vf sim --fps`): the critic's rows are every 0.5 s,
+    # so 5 fps keeps every other frame; rendering and video coding cost per frame (the demo
+    # took 17.4 min at 10 fps, docs/benchmarks.md).
+    fps: int = 5
     resolution: int | None = None  # None: `default_resolution` for the demo's encoder
     epochs: int = 40
     # A small dataset gives few steps per epoch (32 episodes: about 6), so the demo trains at a
@@ -503,6 +507,9 @@ def demo(
         "demo"
     ),
     episodes: Annotated[int, typer.Option(help="Simulated episodes to make.")] = DemoSize.episodes,
+    fps: Annotated[
+        int, typer.Option(help="Frame rate of the simulated dataset (vf sim --fps).")
+    ] = DemoSize.fps,
     epochs: Annotated[
         int, typer.Option(help="Training epochs (at most; early stopping).")
     ] = DemoSize.epochs,
@@ -548,6 +555,8 @@ def demo(
         vf demo --out demo --encoder-weights DINOV3_DIR
     """
     check(epochs >= 2, f"--epochs must be >= 2 (one of warm-up), got {epochs}")
+    rates = tuple(f for f in FPS_CHOICES if f >= 2)  # a frame at least every 0.5-s row
+    check(fps in rates, f"--fps must be one of {rates}, got {fps}")
     check(
         episodes >= 8,
         f"--episodes must be >= 8 (train and validation need several), got {episodes}",
@@ -577,7 +586,7 @@ def demo(
             "not the paper's DINOv3; the report says so.",
             fg="yellow",
         )
-    size = DemoSize(episodes=episodes, epochs=epochs, resolution=resolution)
+    size = DemoSize(episodes=episodes, fps=fps, epochs=epochs, resolution=resolution)
     demo = Demo(out, size, encoder=encoder, weights=w, random_init=random_init,
                 dinov3_size=encoder_size)  # fmt: skip
     report = run_demo(demo, force=force)
