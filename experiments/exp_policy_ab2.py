@@ -270,7 +270,9 @@ def run_arm(args, state_root: Path, sidecar: Path, arm: str, seed: int, objects)
         policy, loss, seconds, size_rec = (P.closed_loop_fn(trained), trained.history,
                                            trained.seconds, P.size_dict(size))  # fmt: skip
     t0 = time.perf_counter()
-    trials, _ = run_trials(TASK, objects, policy, fps=args.fps, max_s=args.max_s)
+    first = seed == args.seeds[0]  # its trial 0 is kept for the rollouts figure
+    trials, kept = run_trials(TASK, objects, policy, fps=args.fps, max_s=args.max_s,
+                              keep=[0] if first else [])  # fmt: skip
     rec = {
         "arm": arm, "seed": seed, "train_s": round(seconds, 1),
         "trials_s": round(time.perf_counter() - t0, 1), "loss": loss, "policy": size_rec,
@@ -279,6 +281,8 @@ def run_arm(args, state_root: Path, sidecar: Path, arm: str, seed: int, objects)
         "batch_ess": float(args.batch_size * w.sum() ** 2 / (len(w) * (w**2).sum())),
     }  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
+    if kept:
+        np.savez(path.with_suffix(".trial0.npz"), **kept[0])
     path.write_text(json.dumps(rec) + "\n")
     ok = sum(t.success for t in trials)
     print(f"[policy] {arm} seed {seed}: {ok}/{len(trials)} completed (train {seconds:.0f} s, "
@@ -331,6 +335,31 @@ def seed_rows(records: dict[str, list[dict]]) -> list[list]:
     return [[arm, r["seed"], f"{sum(t['success'] for t in r['trials'])}/{len(r['trials'])}",
              r["loss"][-1], r["train_s"], r["trials_s"]]
             for arm, rs in records.items() for r in sorted(rs, key=lambda r: r["seed"])]  # fmt: skip
+
+
+def figure(path: Path, rows: list[list]) -> None:
+    """Completion per arm with its Wilson interval, the paper's on-robot bars beside (Table VI)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [r[0] for r in rows]
+    rate = np.array([r[2] for r in rows])
+    ci = np.array([[float(v) for v in r[3].strip("[]").split(",")] for r in rows])
+    fig, ax = plt.subplots(figsize=(1.1 * len(rows) + 3, 3.6))
+    ax.bar(names, rate, yerr=[rate - ci[:, 0], ci[:, 1] - rate], capsize=4, color="tab:blue",
+           label="this run (Wilson 95 %)")  # fmt: skip
+    for v, p in V1.PAPER.items():
+        if v in names:
+            ax.plot(names.index(v), p["completion"], "k_", ms=26, mew=2)
+    ax.plot([], [], "k_", ms=12, mew=2, label="the paper, on robot (n = 20)")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("completion")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def gate_lines(gate: dict) -> list[str]:
@@ -415,6 +444,7 @@ def main(argv=None):
 
     body = _body(args, sha, frames, masks, fmasks, gate, records, results, test_rows,
                  critic_recall, steps, time.perf_counter() - t_start)  # fmt: skip
+    figure(args.out / "ab.png", arm_rows(records, G.Gates().deadlock_s))
     meta = {"prereg_sha256": sha, "gate": gate, "tests": results, "critic_recall": critic_recall,
             "arms": arm_rows(records, G.Gates().deadlock_s), "per_seed": seed_rows(records),
             "seconds": steps.seconds}  # fmt: skip
@@ -434,6 +464,11 @@ def scored(args, steps: V1.Steps, data, sidecars, records, objects, masks, fmask
     records.update(run_arms(args, data["state"], sidecars, G.SCORED_ARMS, objects))
     steps.record("scored-policies", time.perf_counter() - t0)
     results, rows = tests(records)
+    # trial 0 of the first seed per arm, rendered, through the critic: its live p_fail (the
+    # first version's renderer and figure, which write and read the rollouts at 10 fps)
+    curves = V1.rollouts(args, steps, list(ARMS)) if args.fps == 10 else {}
+    if curves:
+        V1.rollouts_figure(args.out / "rollouts.png", args, curves)
     return results, rows, _recall(sidecars["vf-mask"], masks, fmasks)
 
 
@@ -496,6 +531,9 @@ def _body(args, sha, frames, masks, fmasks, gate, records, results, test_rows, r
                     "only arm/only IWR", "McNemar p", "sign-flip p", "Holm p", "primary"],
                    test_rows), "",
         ]  # fmt: skip
+    lines += ["![completion per arm](ab.png)", ""]
+    if (args.out / "rollouts.png").exists():
+        lines += ["![one rollout per arm with the critic's p_fail](rollouts.png)", ""]
     lines += [
         "Per seed:", "",
         *table(["arm", "seed", "completed", "final loss", "train s", "trials s"],

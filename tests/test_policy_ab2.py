@@ -230,7 +230,7 @@ def test_a_miniature_ab2_stops_at_its_gates(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # the pilot may only come before registration
         X.main([*argv, "--pilot"])
     assert e.value.code == 2 and "the pilot comes before registration" in capsys.readouterr().err
-    assert "No pilot was run." in text
+    assert "No pilot was run." in text and (out / "ab.png").stat().st_size > 0
 
 
 @pytest.mark.slow
@@ -245,8 +245,8 @@ def test_once_the_gates_pass_the_critic_arms_are_trained_and_tested(tmp_path):
     out = tmp_path / "ab2"
     argv = ["--out", str(out), "--post-episodes", "2", "--data-seed", "2", "--seeds", "0",
             "--trials", "2", "--max-s", "3", "--policy-steps", "20", "--height", "32",
-            "--width", "40", "--fps", "5", "--vcodec", "h264", "--jobs", "1",
-            "--sim-workers", "1", "--critic-episodes", "4", "--critic-epochs", "2"]  # fmt: skip
+            "--width", "40", "--vcodec", "h264", "--jobs", "1", "--sim-workers", "1",
+            "--critic-episodes", "4", "--critic-epochs", "2"]  # fmt: skip
     X.main(argv)  # the gates fail: nothing of the critic yet
     assert not (out / "critic").exists()
     G.write_gate(out / "gate.json", G.evaluate_gates(_arms(PASSING)))
@@ -275,3 +275,4 @@ def test_once_the_gates_pass_the_critic_arms_are_trained_and_tested(tmp_path):
         assert [t["objects"] for t in rec["trials"]] == objects.round(6).tolist()
     sim = C.read_sim_record(out / "data" / "critic")
     assert set(sim["mix"]) >= {"freeze"}
+    assert (out / "rollouts.png").stat().st_size > 0  # one rollout per arm, the critic's p_fail
