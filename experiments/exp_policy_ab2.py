@@ -509,8 +509,8 @@ def _body(args, sha, frames, masks, fmasks, gate, records, results, test_rows, r
          if pilot else "No pilot was run."), "",
         "## Data", "",
         f"Post-training set: {args.post_episodes} episodes (`--mix {args.post_mix}`, seed "
-        f"{args.data_seed + 1}), {len(frames['index'])} frames; {n_hil} episodes with a "
-        f"takeover, {int(masks['takeover'].sum())} takeover frames, "
+        f"{args.data_seed + 1}), {len(frames['index'])} frames; episodes with a takeover: "
+        f"{n_hil}; {int(masks['takeover'].sum())} takeover frames, "
         f"{int(fmasks['freeze'].sum())} frozen frames (the oracle's zeros: "
         f"{int(masks['bad'].sum())} bad frames in all).", "",
         "## Gates (before any critic output)", "",
