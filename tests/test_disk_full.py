@@ -14,6 +14,9 @@ script in its own process, as a user runs them:
 - `vf sweep` (the long form) whose third checkpoint does not fit: as `vf train`.
 - `vf extract` whose store does not fit: refused by name; rerun on a larger disk, the same
   command writes a store equal to one extracted without the fault.
+- `vf progress --force` over an existing progress file: as `vf weights`.
+- `vf sim` (the long form) whose dataset does not fit: refused by name, nothing of it left on
+  the disk; rerun with room, the same dataset as one simulated without the fault.
 """
 
 import contextlib
@@ -173,6 +176,58 @@ def test_a_sidecar_that_does_not_fit_leaves_the_existing_one_as_it_was(tmp_path)
         res = vf(*weights, "vf-mask", "--out", disk / "w.parquet", "--force")
         assert res.returncode == 0, res.stderr
         assert digests(disk) != before
+
+
+def test_a_progress_file_that_does_not_fit_leaves_the_existing_one_as_it_was(tmp_path):
+    pytest.importorskip("lerobot")
+    import pyarrow.parquet as pq
+    import tiny_lerobot as tiny
+    from toy import write_predictions
+
+    lengths = (20, 30, 40)
+    root = tiny.write_v30(tmp_path / "ds", lengths=lengths, cameras=("cam_high",), size=(16, 16))
+    run = tmp_path / "run"
+    write_predictions(run / "eval" / "predictions.parquet", lengths, tiny.takeover)
+    first = tmp_path / "first" / "progress.parquet"
+    progress = ("progress", run, "--dataset", root)
+    assert vf(*progress, "--out", first).returncode == 0
+    size = sum(p.stat().st_size for p in first.parent.iterdir())
+    # room for the existing file and a little more, not for a second one beside it
+    with small_disk(tmp_path / "disk", f"{size + 8 * 1024}") as disk:
+        out = disk / "progress.parquet"
+        shutil.copy(first, out)
+        before = digests(disk)
+        res = vf(*progress, "--out", out, "--force")
+        refused_by_name(res, out, "vf progress", "written whole or not at all")
+        assert "Traceback" not in res.stderr
+        assert digests(disk) == before  # the file that was there, byte for byte
+        grow(disk, "4m")
+        res = vf(*progress, "--out", out, "--force")
+        assert res.returncode == 0, res.stderr
+        assert pq.read_table(out).num_rows == sum(lengths)  # every frame has its progress
+
+
+@pytest.mark.long  # two simulations: `make test-long`
+def test_a_simulation_that_fills_its_disk_leaves_nothing_and_finishes_when_rerun(tmp_path):
+    pytest.importorskip("mujoco")
+    sim = ("sim", "--task", "transfer-cube", "--episodes", "2", "--height", "32", "--width",
+           "40", "--fps", "2", "--workers", "1")  # fmt: skip
+    reference = tmp_path / "reference"
+    assert vf(*sim, "--out", reference).returncode == 0
+    size = sum(p.stat().st_size for p in reference.rglob("*") if p.is_file())
+    with small_disk(tmp_path / "disk", f"{size // 2}") as disk:
+        out = disk / "ds"
+        res = vf(*sim, "--out", out)
+        refused_by_name(res, out, "vf sim", "written whole or not at all")
+        assert "Traceback" not in res.stderr
+        assert sorted(p.name for p in disk.iterdir()) == []  # no partial dataset left behind
+        grow(disk, "64m")
+        res = vf(*sim, "--out", out)
+        assert res.returncode == 0, res.stderr
+        got, want = digests(out), digests(reference)
+        assert got.keys() == want.keys()
+        same = [k for k in want if k.startswith("data/") or k.endswith(".csv")]
+        assert same and all(got[k] == want[k] for k in same)  # frames and ground truth
 
 
 @pytest.mark.long  # the training path again, five members a checkpoint: `make test-long`

@@ -33,8 +33,9 @@ def sim(
         str,
         typer.Option(
             help="Weights of the episode kinds, kind=weight,... over expert, clean, retry, "
-            "collapse, stuck, takeover and slow-takeover (left out: 0; slow-takeover=1 makes a "
-            "HIL set like the paper's, docs/sim.md)."
+            "collapse, stuck, takeover, slow-takeover and freeze (left out: 0; slow-takeover=1 "
+            "makes a HIL set like the paper's; freeze, transfer-cube only, a post-lift freeze "
+            "where the cube starts at x >= 0.10 m, docs/sim.md)."
         ),
     ] = DEFAULT_MIX,
     fps: Annotated[
