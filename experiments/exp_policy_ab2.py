@@ -433,7 +433,7 @@ def main(argv=None):
     steps.record("gate-policies", time.perf_counter() - t0)
     gate = G.evaluate_gates(records, G.Gates())
     gate_path = args.out / "gate.json"
-    G.write_gate(gate_path, gate)
+    G.write_gate(gate_path, gate, sha)
     print(f"[gates] {G.gate_message(gate)}", flush=True)
 
     results, test_rows, critic_recall = None, [], None

@@ -144,13 +144,17 @@ def gate_message(gate: dict) -> str:
     )
 
 
-def write_gate(path: Path, gate: dict) -> None:
-    path.write_text(json.dumps(gate, indent=1) + "\n")
+def write_gate(path: Path, gate: dict, prereg_sha256: str) -> None:
+    """gate.json: the gates' record and the SHA-256 of the pre-registration it was computed
+    under (`register`'s return)."""
+    path.write_text(json.dumps({**gate, "prereg_sha256": prereg_sha256}, indent=1) + "\n")
 
 
-def require_passed(path: Path) -> dict:
-    """gate.json's content if every gate passed; GateError (naming the failed gates) if not, or
-    if the gates were never computed."""
+def require_passed(path: Path, prereg: Path | None = None) -> dict:
+    """gate.json's content if every gate passed under the pre-registration `prereg` (default:
+    prereg.json beside it); GateError (naming the failed gates) if not, if the gates were never
+    computed, or if they were computed under another pre-registration (or none)."""
+    prereg = path.parent / "prereg.json" if prereg is None else prereg
     if not path.exists():
         raise GateError(f"{path}: no gates computed; the gate arms come first")
     try:
@@ -158,6 +162,12 @@ def require_passed(path: Path) -> dict:
         passed = gate["passed"]
     except (ValueError, KeyError, TypeError) as e:
         raise GateError(f"{path}: not a gate record ({e})") from None
+    if not prereg.exists():
+        raise GateError(f"{prereg}: no pre-registration, so {path} cannot count; no critic arm")
+    sha = hashlib.sha256(prereg.read_bytes()).hexdigest()
+    if gate.get("prereg_sha256") != sha:
+        raise GateError(f"{path}: computed under pre-registration {gate.get('prereg_sha256')}, "
+                        f"not {prereg}'s {sha}; no critic arm is trained")  # fmt: skip
     if passed is not True:
         raise GateError(f"{path}: {gate_message(gate)}; no critic arm is trained")
     return gate

@@ -75,11 +75,25 @@ def test_gate_json_is_what_lets_critic_arms_run(tmp_path):
     path = tmp_path / "gate.json"
     with pytest.raises(G.GateError, match="no gates computed"):
         G.require_passed(path)
-    G.write_gate(path, G.evaluate_gates(_arms(PASSING, still=1.0)))
+    G.write_gate(path, G.evaluate_gates(_arms(PASSING)), "0" * 64)
+    with pytest.raises(G.GateError, match="no pre-registration"):
+        G.require_passed(path)
+    sha = G.register(tmp_path / "prereg.json", {"seeds": [0, 1]})
+    G.write_gate(path, G.evaluate_gates(_arms(PASSING, still=1.0)), sha)
     with pytest.raises(G.GateError, match=r"gate\(s\) failed: G3 .*no critic arm is trained"):
         G.require_passed(path)
-    G.write_gate(path, G.evaluate_gates(_arms(PASSING)))
+    G.write_gate(path, G.evaluate_gates(_arms(PASSING)), sha)
     assert G.require_passed(path)["passed"] is True
+    assert json.loads(path.read_text())["prereg_sha256"] == sha
+    # passed, but under another design than the one registered beside it
+    G.write_gate(path, G.evaluate_gates(_arms(PASSING)), "0" * 64)
+    with pytest.raises(G.GateError, match=f"under pre-registration 0{{64}}, not .*{sha}"):
+        G.require_passed(path)
+    other = G.register(tmp_path / "other.json", {"seeds": [0, 2]})
+    G.write_gate(path, G.evaluate_gates(_arms(PASSING)), other)
+    with pytest.raises(G.GateError, match="computed under pre-registration"):
+        G.require_passed(path)
+    assert G.require_passed(path, tmp_path / "other.json")["passed"] is True
     path.write_text("{")
     with pytest.raises(G.GateError, match="not a gate record"):
         G.require_passed(path)
@@ -173,11 +187,12 @@ def test_a_miniature_ab2_stops_at_its_gates(tmp_path, capsys):
     assert prereg["design"]["policy_steps"] == 20 and prereg["gate_arms"] == list(G.GATE_ARMS)
     import hashlib
 
-    assert hashlib.sha256((out / "prereg.json").read_bytes()).hexdigest() in text
+    sha = hashlib.sha256((out / "prereg.json").read_bytes()).hexdigest()
+    assert sha in text
 
     # Twenty steps make no competent policy: G1 fails, so no critic, no critic arm.
     gate = json.loads((out / "gate.json").read_text())
-    assert not gate["passed"] and "G1" in gate["failed"]
+    assert not gate["passed"] and "G1" in gate["failed"] and gate["prereg_sha256"] == sha
     assert "oracle completion 0, needs >= 0.8" in gate["gates"]["G1"]["why"]
     assert "The gates failed: no critic was trained" in text and "G1 (" in text
     assert not (out / "critic").exists() and not (out / "data" / "critic").exists()
@@ -239,6 +254,8 @@ def test_a_miniature_ab2_stops_at_its_gates(tmp_path, capsys):
 def test_once_the_gates_pass_the_critic_arms_are_trained_and_tested(tmp_path):
     """The steps after the gates, on the miniature's data: a gate.json that passed (from the
     passing outcomes above; no policy here is competent) lets the critic and its arms run."""
+    import hashlib
+
     from experiments import exp_policy_ab as V1
     from experiments import exp_policy_ab2 as X
 
@@ -249,7 +266,8 @@ def test_once_the_gates_pass_the_critic_arms_are_trained_and_tested(tmp_path):
             "--critic-episodes", "4", "--critic-epochs", "2"]  # fmt: skip
     X.main(argv)  # the gates fail: nothing of the critic yet
     assert not (out / "critic").exists()
-    G.write_gate(out / "gate.json", G.evaluate_gates(_arms(PASSING)))
+    sha = hashlib.sha256((out / "prereg.json").read_bytes()).hexdigest()
+    G.write_gate(out / "gate.json", G.evaluate_gates(_arms(PASSING)), sha)
     args = X.parse(argv)
     steps = V1.Steps(out)
     data = X.make_data(args, steps)
