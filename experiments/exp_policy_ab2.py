@@ -59,6 +59,10 @@ PILOT_STEPS = (6000, 10000, 20000)
 PILOT_SEEDS = (100, 101)
 PILOT_POSES = 1000
 PILOT_TARGET = 0.85
+# What the registered run must share with its pilot: the data (which it reuses from the pilot's
+# OUT), the policy but for its step count, the trials' count and time limit.
+PILOT_SHARED = ("policy", "post_episodes", "post_mix", "data_seed", "fps", "height", "width",
+                "vcodec", "batch_size", "trials", "max_s")  # fmt: skip
 
 
 def parse(argv):
@@ -130,6 +134,21 @@ def _pilot_record(args) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def pilot_conflicts(pilot: dict, args) -> list[str]:
+    """Why the registered run `args` may not follow this pilot (pilot.json): a shared setting
+    that differs, or a pose stream or policy seed the pilot used; empty if none."""
+    ran = pilot.get("design")
+    if not isinstance(ran, dict):
+        return ["the pilot records no design"]
+    out = [f"--{k.replace('_', '-')} {ran.get(k)} in the pilot, {getattr(args, k)} here"
+           for k in PILOT_SHARED if ran.get(k) != getattr(args, k)]  # fmt: skip
+    if pilot.get("trial_seed") == args.trial_seed:
+        out.append(f"the pose stream (--trial-seed {args.trial_seed}) is the pilot's")
+    if same := sorted(set(pilot.get("seeds", ())) & set(args.seeds)):
+        out.append(f"policy seed(s) {', '.join(map(str, same))} are the pilot's")
+    return out
+
+
 def run_pilot(args, steps: V1.Steps, data, sidecars) -> dict:
     """The oracle arm at each of PILOT_STEPS (ascending, stopping at the first that reaches
     PILOT_TARGET) on the pilot's seeds and pose stream; OUT/pilot.json."""
@@ -149,7 +168,8 @@ def run_pilot(args, steps: V1.Steps, data, sidecars) -> dict:
             chosen = n
             break
     rec = {"arm": "oracle", "seeds": list(PILOT_SEEDS), "trial_seed": args.trial_seed + PILOT_POSES,
-           "target": PILOT_TARGET, "runs": runs, "chosen_steps": chosen}  # fmt: skip
+           "target": PILOT_TARGET, "runs": runs, "chosen_steps": chosen,
+           "design": {k: getattr(args, k) for k in PILOT_SHARED}}  # fmt: skip
     (args.out / "pilot.json").write_text(json.dumps(rec, indent=1) + "\n")
     return rec
 
@@ -415,6 +435,9 @@ def main(argv=None):
             print(f"pilot: {json.dumps(rec)}")
             return args.out / "pilot.json"
         pilot = _pilot_record(args)
+        if pilot is not None and (why := pilot_conflicts(pilot, args)):
+            raise ValueError(f"{args.out / 'pilot.json'}: this run may not follow the pilot: "
+                             + "; ".join(why))  # fmt: skip
         if pilot is not None and pilot["chosen_steps"] not in (None, args.policy_steps):
             raise ValueError(f"{args.out / 'pilot.json'} chose {pilot['chosen_steps']} steps, "
                              f"not --policy-steps {args.policy_steps}")  # fmt: skip

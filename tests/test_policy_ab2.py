@@ -157,6 +157,39 @@ def test_the_preregistration_is_fixed_once_written(tmp_path):
         G.register(path, {"seeds": [0, 1], "steps": 10000})
 
 
+def test_a_registered_run_follows_its_pilot_only_on_its_data_and_apart_from_its_poses(
+    tmp_path, capsys
+):
+    from experiments import exp_policy_ab2 as X
+
+    base = ["--out", str(tmp_path / "ab2")]
+    args = X.parse(base)
+    # as run_pilot records it: its seeds, its pose stream (the trial seed + 1000), its design
+    pilot = {"seeds": [100, 101], "trial_seed": 3026, "chosen_steps": 6000,
+             "design": {k: getattr(args, k) for k in X.PILOT_SHARED}}  # fmt: skip
+    assert X.pilot_conflicts(pilot, args) == []
+    assert X.pilot_conflicts(pilot, X.parse([*base, "--post-episodes", "40", "--fps", "5"])) == [
+        "--post-episodes 36 in the pilot, 40 here", "--fps 10 in the pilot, 5 here"
+    ]  # fmt: skip
+    assert X.pilot_conflicts(pilot, X.parse([*base, "--trial-seed", "3026"])) == [
+        "the pose stream (--trial-seed 3026) is the pilot's"
+    ]
+    assert X.pilot_conflicts(pilot, X.parse([*base, "--seeds", "0", "101", "100"])) == [
+        "policy seed(s) 100, 101 are the pilot's"
+    ]
+    assert X.pilot_conflicts({k: v for k, v in pilot.items() if k != "design"}, args) == [
+        "the pilot records no design"
+    ]
+    # the script refuses to register after a pilot run on other data, before any step
+    (tmp_path / "ab2").mkdir()
+    (tmp_path / "ab2" / "pilot.json").write_text(json.dumps(pilot))
+    with pytest.raises(SystemExit) as e:
+        X.main([*base, "--post-mix", "freeze=1"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "may not follow the pilot: --post-mix freeze=2,expert=1" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "ab2" / "prereg.json").exists()
+
+
 def test_still_after_the_lift():
     q = np.zeros((30, 12))
     q[:10] = np.arange(10)[:, None] * 0.01  # moving until frame 9, then still
