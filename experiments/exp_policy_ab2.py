@@ -99,6 +99,13 @@ def parse(argv):
     args = p.parse_args(argv)
     if len(args.seeds) != len(set(args.seeds)) or args.trials < 1 or args.policy_steps < 1:
         p.error("--seeds must be distinct; --trials and --policy-steps at least 1")
+    from features.sim.episodes import parse_mix
+
+    for flag, text in (("--post-mix", args.post_mix), ("--critic-mix", args.critic_mix)):
+        try:  # before it is registered, not after the first step fails on it
+            parse_mix(text)
+        except ValueError as e:
+            p.error(f"{flag}: {e}")
     return args
 
 

@@ -188,6 +188,12 @@ def test_a_registered_run_follows_its_pilot_only_on_its_data_and_apart_from_its_
     err = capsys.readouterr().err
     assert e.value.code == 2 and "may not follow the pilot: --post-mix freeze=2,expert=1" in err
     assert len(err.strip().splitlines()) == 1 and not (tmp_path / "ab2" / "prereg.json").exists()
+    # a mix vf sim would refuse is refused before anything is registered
+    with pytest.raises(SystemExit) as e:
+        X.main(["--out", str(tmp_path / "mix"), "--post-mix", "freeze=2,frozen=1"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--post-mix: bad mix entry 'frozen=1'" in err
+    assert not (tmp_path / "mix").exists()
 
 
 def test_still_after_the_lift():
