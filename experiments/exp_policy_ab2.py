@@ -226,7 +226,8 @@ def freeze_masks(post: Path, frames: dict) -> dict[str, np.ndarray]:
 
 def gate_weights(args, frames, masks, fmasks) -> dict[str, Path]:
     """The gate arms' sidecars (no critic): clean-only, uniform, iwr, oracle; and the scored
-    oracle-late50. IWR's takeover weight on the takeover frames of every arm but clean-only."""
+    oracle-late50. IWR's takeover weight on the takeover frames of iwr, oracle and
+    oracle-late50; uniform is 1 everywhere, clean-only 0 on every frame of a takeover episode."""
     from vfjax.weights import iwr
 
     wdir = args.out / "weights"
