@@ -410,6 +410,13 @@ def tests(records: dict[str, list[dict]]) -> tuple[dict, list[list]]:
                      r["mcnemar"]["p"], r["sign_flip_p"],
                      "-" if r["holm_p"] is None else r["holm_p"],
                      ("win" if r["win"] else "no win") if a == G.PRIMARY else "-"])  # fmt: skip
+    if "oracle" in records:  # the ceiling a null result is placed against (no test of it here)
+        r = G.compare(records["oracle"], records[G.CONTROL])
+        lo, hi = r["interval"]
+        rows.append(["oracle (gate arm)", r["variant"], r["control"], r["difference"],
+                     f"[{lo:.3f}, {hi:.3f}]",
+                     f"{r['mcnemar']['only_variant']}/{r['mcnemar']['only_control']}",
+                     r["mcnemar"]["p"], r["sign_flip_p"], "-", "reference"])  # fmt: skip
     return out, rows
 
 

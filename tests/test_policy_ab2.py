@@ -146,6 +146,26 @@ def test_compare_counts_a_win_only_when_both_tests_agree():
     assert one["mcnemar"]["p"] < 0.01 and one["sign_flip_p"] == 1.0 and not one["win"]
 
 
+def test_the_reports_tests_holm_the_secondary_arms_and_place_them_beside_the_oracle():
+    from experiments import exp_policy_ab2 as X
+
+    wins = {"iwr": 14, "oracle": 23, "vf-mask": 20, "soft": 15, "awr": 14, "oracle-late50": 18}
+    results, rows = X.tests(_arms(wins))
+    assert set(results) == set(G.SCORED_ARMS) and results["vf-mask"]["holm_p"] is None
+    # discordant pairs all the variant's: 8 (w - 14) of them, p = 2^(1 - d); awr ties (p = 1)
+    p = {a: 2.0 ** (1 - 8 * (wins[a] - 14)) if wins[a] > 14 else 1.0 for a in X.SECONDARY}
+    assert p["soft"] == 2**-7 and p["oracle-late50"] == 2**-31
+    # Holm: oracle-late50 (smallest) x3, soft x2, awr x1 (and at least the one before)
+    want = {"oracle-late50": 3 * p["oracle-late50"], "soft": 2 * p["soft"], "awr": 1.0}
+    assert {a: results[a]["holm_p"] for a in X.SECONDARY} == pytest.approx(want)
+    assert results["vf-mask"]["win"] and results["vf-mask"]["difference"] == pytest.approx(6 / 25)
+    assert [r[0] for r in rows] == [*G.SCORED_ARMS, "oracle (gate arm)"]
+    ref = rows[-1]
+    assert ref[3] == pytest.approx(9 / 25) and ref[5] == "72/0" and ref[-1] == "reference"
+    lo, hi = G.paired_interval(72, 0, 200)
+    assert ref[4] == f"[{lo:.3f}, {hi:.3f}]" and hi == pytest.approx(72 / 200)
+
+
 def test_the_preregistration_is_fixed_once_written(tmp_path):
     path = tmp_path / "prereg.json"
     sha = G.register(path, {"seeds": [0, 1], "steps": 6000})
@@ -318,7 +338,7 @@ def test_once_the_gates_pass_the_critic_arms_are_trained_and_tested(tmp_path):
                for a in G.GATE_ARMS}  # fmt: skip
     objects = C.initial_conditions(X.TASK, 2, 2026)
     results, rows, recall = X.scored(args, steps, data, sidecars, records, objects, masks, fmasks)
-    assert set(results) == set(G.SCORED_ARMS) and len(rows) == len(G.SCORED_ARMS)
+    assert set(results) == set(G.SCORED_ARMS) and len(rows) == len(G.SCORED_ARMS) + 1
     assert results["vf-mask"]["holm_p"] is None
     assert all(0 <= results[a]["holm_p"] <= 1 for a in X.SECONDARY)
     import pyarrow.parquet as pq
