@@ -144,16 +144,20 @@ def _pilot_record(args) -> dict | None:
 def pilot_conflicts(pilot: dict, args) -> list[str]:
     """Why the registered run `args` may not follow this pilot (pilot.json): a shared setting
     that differs, or a pose stream or policy seed the pilot used; empty if none."""
-    ran = pilot.get("design")
-    if not isinstance(ran, dict):
-        return ["the pilot records no design"]
-    out = [f"--{k.replace('_', '-')} {ran.get(k)} in the pilot, {getattr(args, k)} here"
-           for k in PILOT_SHARED if ran.get(k) != getattr(args, k)]  # fmt: skip
+    out = _pilot_changes(pilot, args)
     if pilot.get("trial_seed") == args.trial_seed:
         out.append(f"the pose stream (--trial-seed {args.trial_seed}) is the pilot's")
     if same := sorted(set(pilot.get("seeds", ())) & set(args.seeds)):
         out.append(f"policy seed(s) {', '.join(map(str, same))} are the pilot's")
     return out
+
+
+def _pilot_changes(pilot: dict, args) -> list[str]:
+    ran = pilot.get("design")
+    if not isinstance(ran, dict):
+        return ["the pilot records no design"]
+    return [f"--{k.replace('_', '-')} {ran.get(k)} in the pilot, {getattr(args, k)} here"
+            for k in PILOT_SHARED if ran.get(k) != getattr(args, k)]  # fmt: skip
 
 
 def run_pilot(args, steps: V1.Steps, data, sidecars) -> dict:
@@ -445,6 +449,15 @@ def main(argv=None):
                 raise ValueError(
                     f"{args.out / 'prereg.json'} exists: the pilot comes before registration"
                 )
+            old = _pilot_record(args)  # a pilot again reuses its data and trials: the same one
+            if old is not None:
+                why = _pilot_changes(old, args)
+                if old.get("trial_seed") != args.trial_seed + PILOT_POSES:
+                    why.append(f"--trial-seed {old.get('trial_seed') - PILOT_POSES} in the "
+                               f"pilot, {args.trial_seed} here")  # fmt: skip
+                if why:
+                    raise ValueError(f"{args.out / 'pilot.json'}: a pilot with other settings "
+                                     f"ran here ({'; '.join(why)}); a new pilot needs a new --out")  # fmt: skip
             data, *_, sidecars = data_and_weights()
             rec = run_pilot(args, steps, data, sidecars)
             print(f"pilot: {json.dumps(rec)}")

@@ -208,6 +208,13 @@ def test_a_registered_run_follows_its_pilot_only_on_its_data_and_apart_from_its_
     err = capsys.readouterr().err
     assert e.value.code == 2 and "may not follow the pilot: --post-mix freeze=2,expert=1" in err
     assert len(err.strip().splitlines()) == 1 and not (tmp_path / "ab2" / "prereg.json").exists()
+    # nor does a second pilot on other settings (it would reuse the first one's data and trials)
+    for other in (["--post-mix", "freeze=1"], ["--trial-seed", "7"]):
+        with pytest.raises(SystemExit) as e:
+            X.main([*base, *other, "--pilot"])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and "a pilot with other settings ran here" in err
+    assert "--trial-seed 2026 in the pilot, 7 here" in err
     # a mix vf sim would refuse is refused before anything is registered
     with pytest.raises(SystemExit) as e:
         X.main(["--out", str(tmp_path / "mix"), "--post-mix", "freeze=2,frozen=1"])
