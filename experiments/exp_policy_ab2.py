@@ -457,7 +457,8 @@ def main(argv=None):
                                f"pilot, {args.trial_seed} here")  # fmt: skip
                 if why:
                     raise ValueError(f"{args.out / 'pilot.json'}: a pilot with other settings "
-                                     f"ran here ({'; '.join(why)}); a new pilot needs a new --out")  # fmt: skip
+                                     f"ran here ({'; '.join(why)}); a new pilot needs a new "
+                                     "--out")  # fmt: skip
             data, *_, sidecars = data_and_weights()
             rec = run_pilot(args, steps, data, sidecars)
             print(f"pilot: {json.dumps(rec)}")
