@@ -174,9 +174,18 @@ def make_data(args, steps: Steps) -> dict[str, Path]:
     return {"critic": critic, "post": post, "state": state}
 
 
-def make_critic(args, steps: Steps, data: dict[str, Path]) -> Path:
+def encoder_args(args) -> list[str]:
+    """vf extract's encoder flags: `args.encoder` when the caller has one (the second version:
+    efficientnet-lite0 by default), else this version's DINOv3 ViT-S/16, random-initialised
+    unless --weights gives real weights."""
+    if getattr(args, "encoder", "dinov3") == "efficientnet-lite0":
+        return ["--encoder", "efficientnet-lite0", "--resolution", str(args.resolution)]
     enc = ["--encoder-weights", str(args.weights)] if args.weights else ["--random-init"]
-    enc += ["--encoder-size", "vit-s16", "--resolution", str(args.resolution)]
+    return [*enc, "--encoder-size", "vit-s16", "--resolution", str(args.resolution)]
+
+
+def make_critic(args, steps: Steps, data: dict[str, Path]) -> Path:
+    enc = encoder_args(args)
     stores = {name: args.out / "stores" / name for name in ("critic", "post")}
     steps.vf(*[(f"extract-{name}", ["extract", f"{data[name]}=rollout", "--out",
                                     str(stores[name]), *enc], stores[name])
@@ -395,8 +404,7 @@ def rollouts(args, steps: Steps, variants: list[str]) -> dict[str, dict]:
         hw = (args.height, args.width)
         steps.timed("render-rollouts", write_rollouts, root, TASK, list(kept.values()), hw)
     store = args.out / "stores" / "rollouts"
-    enc = ["--encoder-weights", str(args.weights)] if args.weights else ["--random-init"]
-    enc += ["--encoder-size", "vit-s16", "--resolution", str(args.resolution)]
+    enc = encoder_args(args)
     steps.vf(("extract-rollouts", ["extract", f"{root}=rollout", "--out", str(store), *enc],
               store))  # fmt: skip
     run = load_run(args.out / "critic")

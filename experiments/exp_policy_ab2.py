@@ -80,8 +80,12 @@ def parse(argv):
     a("--height", type=int, default=120)
     a("--width", type=int, default=160)
     a("--vcodec", default="libsvtav1", help="the post set's video codec (vf sim --vcodec)")
-    a("--resolution", type=int, default=32, help="vf extract's encoder resolution")
-    a("--weights", type=Path, help="real DINOv3 weights for vf extract")
+    a("--encoder", choices=("efficientnet-lite0", "dinov3"), default="efficientnet-lite0",
+      help="the critic's encoder: the pretrained EfficientNet-Lite0 that installs with the "
+      "package, or DINOv3 (random-initialised ViT-S/16 unless --weights)")  # fmt: skip
+    a("--resolution", type=int, help="vf extract's encoder resolution (default: the frames' "
+      "height rounded up to 32 px for efficientnet-lite0, 32 for a random DINOv3)")  # fmt: skip
+    a("--weights", type=Path, help="real DINOv3 weights for vf extract (--encoder dinov3)")
     a("--critic-epochs", type=int, default=40)
     a("--policy-steps", type=int, default=6000)
     a("--batch-size", type=int, default=64)
@@ -97,6 +101,11 @@ def parse(argv):
       "step count with the oracle arm, write OUT/pilot.json")  # fmt: skip
     a("--force", action="store_true", help="delete OUT first")
     args = p.parse_args(argv)
+    if args.weights is not None and args.encoder != "dinov3":
+        p.error("--weights are DINOv3's: give --encoder dinov3 with them")
+    if args.resolution is None:
+        lite = args.encoder == "efficientnet-lite0"
+        args.resolution = -(-args.height // 32) * 32 if lite else 32
     if len(args.seeds) != len(set(args.seeds)) or args.trials < 1 or args.policy_steps < 1:
         p.error("--seeds must be distinct; --trials and --policy-steps at least 1")
     from features.sim.episodes import parse_mix

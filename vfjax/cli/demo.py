@@ -52,8 +52,8 @@ class DemoSize:
     height: int = 120
     width: int = 160
     # The simulated dataset's frame rate (`vf sim --fps`): the critic's rows are every 0.5 s,
-    # so 5 fps keeps every other frame; rendering and video coding cost per frame (the demo
-    # took 17.4 min at 10 fps, docs/benchmarks.md).
+    # so 5 fps keeps every other frame and the dataset holds half the frames of 10 fps (the
+    # simulation took as long: docs/benchmarks.md).
     fps: int = 5
     resolution: int | None = None  # None: `default_resolution` for the demo's encoder
     epochs: int = 40
