@@ -99,7 +99,9 @@ def parse(argv):
     a("--sim-workers", type=int, default=2, help="processes simulating the post set")
     a("--pilot", action="store_true", help="only the pilot (before registration): choose the "
       "step count with the oracle arm, write OUT/pilot.json")  # fmt: skip
-    a("--force", action="store_true", help="delete OUT first")
+    a("--force", action="store_true", help="start over: OUT is moved aside to "
+      "OUT.superseded-TIME when it holds a registration, gate or pilot record (every run is "
+      "reported), else deleted")  # fmt: skip
     args = p.parse_args(argv)
     if args.weights is not None and args.encoder != "dinov3":
         p.error("--weights are DINOv3's: give --encoder dinov3 with them")
@@ -433,14 +435,35 @@ def tests(records: dict[str, list[dict]]) -> tuple[dict, list[list]]:
     return out, rows
 
 
+RECORDS = ("prereg.json", "gate.json", "pilot.json")
+
+
+def clear_out(out: Path) -> Path | None:
+    """--force: an OUT that holds a record of a run (RECORDS) is moved aside, never deleted, so
+    that an abandoned or failed run stays on record (its path returned); anything else is
+    deleted."""
+    import shutil
+
+    if not any((out / name).exists() for name in RECORDS):
+        shutil.rmtree(out)
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    aside = out.with_name(f"{out.name}.superseded-{stamp}")
+    n = 1
+    while aside.exists():
+        aside, n = out.with_name(f"{out.name}.superseded-{stamp}-{n}"), n + 1
+    out.rename(aside)
+    return aside
+
+
 def main(argv=None):
     args = parse(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     if args.force and args.out.exists():
-        import shutil
-
-        shutil.rmtree(args.out)
+        aside = clear_out(args.out)
+        if aside is not None:
+            print(f"--force: the earlier run's records kept in {aside}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     steps = V1.Steps(args.out)

@@ -177,6 +177,28 @@ def test_the_preregistration_is_fixed_once_written(tmp_path):
         G.register(path, {"seeds": [0, 1], "steps": 10000})
 
 
+def test_force_keeps_a_registered_runs_records_and_deletes_anything_else(tmp_path):
+    from experiments import exp_policy_ab2 as X
+
+    scratch = tmp_path / "scratch"
+    (scratch / "data").mkdir(parents=True)
+    assert X.clear_out(scratch) is None and not scratch.exists()
+    for record in X.RECORDS:  # each record alone is enough to keep the run
+        out = tmp_path / record.split(".")[0]
+        out.mkdir()
+        (out / record).write_text("{}")
+        aside = X.clear_out(out)
+        assert not out.exists() and (aside / record).read_text() == "{}"
+        assert aside.name.startswith(f"{out.name}.superseded-")
+    out = tmp_path / "again"  # a second --force in the same second keeps both
+    names = set()
+    for _ in range(2):
+        out.mkdir()
+        (out / "gate.json").write_text("{}")
+        names.add(X.clear_out(out).name)
+    assert len(names) == 2
+
+
 def test_a_registered_run_follows_its_pilot_only_on_its_data_and_apart_from_its_poses(
     tmp_path, capsys
 ):
